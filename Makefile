@@ -1,0 +1,40 @@
+# dpcgjax: every user-facing job is a make target. Variables: CONFIG, DATA, WORKDIR, ED_WORKDIR.
+PY ?= .venv/bin/python
+CONFIG ?= cpu
+DATA ?=
+WORKDIR ?= runs/ed-$(CONFIG)
+GAN_WORKDIR ?= runs/gan-$(CONFIG)
+ED_WORKDIR ?= runs/ed-$(CONFIG)
+DATA_ARG = $(if $(DATA),--data $(DATA),)
+
+.PHONY: setup test bench data train-ed train-gan sweep demo reproduce
+
+setup:
+	python3 -m venv .venv
+	.venv/bin/pip install -q --upgrade pip
+	.venv/bin/pip install -q -e '.[dev,bench]'
+
+test:
+	$(PY) -m pytest
+
+bench:
+	$(PY) -m experiments.bench_losses
+	$(PY) -m experiments.bench_train
+
+data:
+	$(PY) -m dpcgjax.data build
+
+train-ed:
+	$(PY) -m dpcgjax.train.ed --config $(CONFIG) --workdir $(WORKDIR) $(DATA_ARG)
+
+train-gan:
+	$(PY) -m dpcgjax.train.gan --config $(CONFIG) --ed-workdir $(ED_WORKDIR) --workdir $(if $(filter train-gan,$(MAKECMDGOALS)),$(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR)),$(GAN_WORKDIR)) $(DATA_ARG)
+
+sweep:
+	$(PY) -m experiments.masking_sweep
+
+demo:
+	$(PY) -m dpcgjax demo
+
+reproduce:
+	$(PY) -m experiments.reproduce

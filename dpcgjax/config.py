@@ -1,0 +1,206 @@
+"""Configs as frozen dataclasses, with the named presets `paper`, `cpu` and `tiny`.
+
+`paper` is the paper's exact sizes and schedule (section III-A, IV-A2); `cpu` is sized for a
+2-core machine; `tiny` is for tests. Every job reads one of these and nothing else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+DECODERS = ("ndpc", "pcn", "folding", "fc", "topnet")
+FEATURE_LOSSES = ("l1", "l2", "none")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Encoder-decoder sizes (paper section III-A). `decoder` picks N-DPC or a baseline."""
+
+    decoder: str = "ndpc"
+    enc_mlp1: tuple[int, ...] = (128, 256)  # shared MLP before the first max-pool
+    enc_mlp2: tuple[int, ...] = (512, 1024)  # shared MLP after attention; last = GFV size
+    attention: bool = True
+    coarse_mlp: tuple[int, ...] = (1024, 1024)  # FC layers before the M x 3 output
+    n_coarse: int = 1024  # M
+    grid_size: int = 4  # a grid_size x grid_size folding grid per coarse point
+    grid_scale: float = 0.05  # grid spans [-grid_scale, grid_scale]^2
+    local_mlp: tuple[int, ...] = (64, 128, 256)  # PointNet++ local features
+    local_k: int = 16  # neighbours per coarse point for local grouping
+    fold_mlp: tuple[int, ...] = (512, 512)  # dense MLP hidden sizes; output 3
+
+    def __post_init__(self):
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {self.decoder!r}")
+
+    @property
+    def gfv_dim(self) -> int:
+        return self.enc_mlp2[-1]
+
+    @property
+    def n_dense(self) -> int:
+        return self.n_coarse * self.grid_size**2
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where training data comes from. `root=None` means the embedded synthetic benchmark."""
+
+    root: str | None = None
+    n_input: int = 2048  # partials are resampled to this many points (PCN's resample_pcd)
+    per_category: int = 48  # synthetic models per category (train split gets the rest)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class EDConfig:
+    """Encoder-decoder training (eq. 1): EMD(coarse) + alpha(step) * CD(dense)."""
+
+    name: str = "paper"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    batch_size: int = 24
+    num_steps: int = 60_000  # ~50 epochs of PCN's 28974 x 8 views at batch 24 is far more;
+    # the paper's alpha schedule ends at 50k steps, so training must pass it.
+    lr: float = 1e-4
+    lr_decay_steps: int = 50_000
+    lr_decay_rate: float = 0.7
+    alpha_boundaries: tuple[int, ...] = (10_000, 20_000, 50_000)
+    alpha_values: tuple[float, ...] = (0.01, 0.1, 0.5, 1.0)
+    eval_every: int = 2_000
+    ckpt_every: int = 2_000
+    keep: int = 3
+    n_val: int | None = None  # None: the whole validation split
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class GANConfig:
+    """GAN in GFV space (section III-B/C): G maps x to G(x); D judges d-sized chunks."""
+
+    name: str = "paper"
+    gen_dims: tuple[int, ...] = (512, 256, 256, 512)  # V1, V2, V3, V4; output = GFV size
+    chunk: int = 128  # d
+    disc_mlp: tuple[int, ...] = (128, 64)  # then 1 logit per chunk
+    feature_loss: str = "l1"  # "l1" | "l2" | "none" (Table V ablation)
+    adv_weight: float = 0.1  # alpha in eq. 6
+    feat_weight: float = 20.0  # beta in eq. 6
+    lr: float = 1e-4
+    b1: float = 0.5
+    b2: float = 0.999
+    d_steps: int = 5  # D updates per G update
+    batch_size: int = 32
+    epochs: int = 120
+    eval_every: int = 500
+    ckpt_every: int = 500
+    keep: int = 3
+    n_val: int | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.feature_loss not in FEATURE_LOSSES:
+            raise ValueError(f"feature_loss must be one of {FEATURE_LOSSES}, got {self.feature_loss!r}")
+
+
+def _paper() -> tuple[EDConfig, GANConfig]:
+    return EDConfig(), GANConfig()
+
+
+def _cpu() -> tuple[EDConfig, GANConfig]:
+    model = ModelConfig(
+        enc_mlp1=(128, 256),
+        enc_mlp2=(512, 1024),
+        coarse_mlp=(1024, 1024),
+        n_coarse=1024,
+        fold_mlp=(256, 256),
+    )
+    ed = EDConfig(
+        name="cpu",
+        model=model,
+        data=DataConfig(n_input=1024, per_category=48),
+        batch_size=8,
+        num_steps=3_000,
+        lr=3e-4,
+        lr_decay_steps=2_000,
+        alpha_boundaries=(500, 1_000, 2_000),
+        eval_every=500,
+        ckpt_every=250,
+        n_val=64,
+    )
+    gan = GANConfig(name="cpu", batch_size=32, epochs=60, eval_every=250, ckpt_every=250, n_val=64)
+    return ed, gan
+
+
+def _tiny() -> tuple[EDConfig, GANConfig]:
+    model = ModelConfig(
+        enc_mlp1=(16, 32),
+        enc_mlp2=(64, 128),
+        coarse_mlp=(64, 64),
+        n_coarse=32,
+        grid_size=2,
+        local_mlp=(8, 16, 32),
+        local_k=4,
+        fold_mlp=(32, 32),
+    )
+    ed = EDConfig(
+        name="tiny",
+        model=model,
+        data=DataConfig(n_input=128, per_category=4),
+        batch_size=4,
+        num_steps=30,
+        lr=1e-3,
+        lr_decay_steps=1_000,
+        alpha_boundaries=(10, 20, 25),
+        eval_every=15,
+        ckpt_every=10,
+        n_val=8,
+    )
+    gan = GANConfig(
+        name="tiny",
+        gen_dims=(64, 32, 32, 64),
+        chunk=32,
+        disc_mlp=(16, 8),
+        batch_size=8,
+        epochs=4,
+        lr=1e-3,
+        eval_every=10,
+        ckpt_every=10,
+        n_val=8,
+    )
+    return ed, gan
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def preset(name: str) -> tuple[EDConfig, GANConfig]:
+    """The (encoder-decoder, GAN) configs of a named preset."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _tuples(value: Any) -> Any:
+    return tuple(value) if isinstance(value, list) else value
+
+
+def from_dict(cls: type, d: dict) -> Any:
+    """Inverse of `to_dict` for the config classes here (lists come back as tuples)."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        value = d[f.name]
+        sub = {"model": ModelConfig, "data": DataConfig}.get(f.name)
+        kwargs[f.name] = from_dict(sub, value) if sub and isinstance(value, dict) else _tuples(value)
+    return cls(**kwargs)
+
+
+def dumps(cfg: Any) -> str:
+    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)

@@ -1,0 +1,1 @@
+"""Data: synthetic benchmark, partial views, PCN/KITTI formats, batching."""

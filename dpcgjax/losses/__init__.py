@@ -1,0 +1,1 @@
+"""Set distances between point clouds: Sinkhorn EMD (paper eq. 7) and kNN chamfer (eq. 8)."""

@@ -1,0 +1,1 @@
+"""Networks: encoder, decoders (N-DPC and baselines), generator, discriminator, classifier."""

@@ -1,0 +1,1 @@
+"""Training pipelines: shared loop machinery, encoder-decoder, GAN."""
