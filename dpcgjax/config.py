@@ -73,6 +73,8 @@ class EDConfig:
     ckpt_every: int = 2_000
     keep: int = 3
     n_val: int | None = None  # None: the whole validation split
+    n_gt: int | None = None  # GT points per sample for the dense CD (None: all 16384)
+    eval_points: int | None = 2048  # validation EMD on subsets of this size (None: full)
     seed: int = 0
 
 
@@ -156,6 +158,8 @@ def _tiny() -> tuple[EDConfig, GANConfig]:
         eval_every=15,
         ckpt_every=10,
         n_val=8,
+        n_gt=512,
+        eval_points=128,
     )
     gan = GANConfig(
         name="tiny",

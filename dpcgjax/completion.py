@@ -1,0 +1,57 @@
+"""The whole of Fig. 1 in one readable place: partial -> encoder -> (G) -> decoder -> dense.
+
+Every experiment, the training pipelines' validation and the user API go through these pure
+functions, never through a copy of the forward pass.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from dpcgjax.config import GANConfig, ModelConfig
+from dpcgjax.models.autoencoder import AutoEncoder
+from dpcgjax.models.generator import Generator
+
+
+def encode(ed_params, model_cfg: ModelConfig, points: jnp.ndarray, mask: jnp.ndarray | None = None) -> jnp.ndarray:
+    """points [B, N, 3] (mask [B, N]) -> GFV [B, D]."""
+    return AutoEncoder(model_cfg).apply({"params": ed_params}, points, mask, method=AutoEncoder.encode)
+
+
+def decode(ed_params, model_cfg: ModelConfig, gfv: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """GFV [B, D] -> (coarse [B, M, 3], dense [B, M * g^2, 3])."""
+    return AutoEncoder(model_cfg).apply({"params": ed_params}, gfv, method=AutoEncoder.decode)
+
+
+def generate(g_params, gan_cfg: GANConfig, gfv: jnp.ndarray) -> jnp.ndarray:
+    """x [B, D] -> G(x) [B, D] (paper Fig. 2)."""
+    return Generator(gan_cfg, gfv.shape[-1]).apply({"params": g_params}, gfv)
+
+
+@partial(jax.jit, static_argnames=("model_cfg", "gan_cfg"))
+def complete_batch(
+    ed_params,
+    g_params,
+    points: jnp.ndarray,
+    mask: jnp.ndarray | None = None,
+    *,
+    model_cfg: ModelConfig,
+    gan_cfg: GANConfig | None = None,
+) -> dict:
+    """Completes a batch of normalised partial clouds.
+
+    N-DPC when `g_params` is None (ED alone), DPCG-Net (ED + G) otherwise.
+
+    Args:
+      points: [B, N, 3] partial clouds in the training frame (PCN-normalised).
+      mask: optional [B, N] bool, False for padding.
+    Returns:
+      dict with `gfv` [B, D] (after G for DPCG-Net), `coarse` [B, M, 3], `dense` [B, M g^2, 3].
+    """
+    x = encode(ed_params, model_cfg, points, mask)
+    gfv = x if g_params is None else generate(g_params, gan_cfg, x)
+    coarse, dense = decode(ed_params, model_cfg, gfv)
+    return {"gfv": gfv, "coarse": coarse, "dense": dense}

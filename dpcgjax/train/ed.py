@@ -1,0 +1,262 @@
+"""Encoder-decoder (N-DPC) training: eq. 1, EMD(coarse, GT_M) + alpha(step) * CD(dense, GT).
+
+`train_and_evaluate(config, workdir)` is the notebook entry point; `python -m dpcgjax.train.ed`
+(`make train-ed`) only parses flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import time
+from functools import partial
+from typing import Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax.training import train_state
+
+from dpcgjax import config as C
+from dpcgjax.completion import complete_batch
+from dpcgjax.data.pcn import PackedSplit, load_packed
+from dpcgjax.data.pipeline import batch_iterator, steps_per_epoch
+from dpcgjax.evaluation import EvalConfig, evaluate
+from dpcgjax.losses import chamfer, emd
+from dpcgjax.models.autoencoder import AutoEncoder
+from dpcgjax.train import loop
+
+
+class TrainState(train_state.TrainState):
+    pass
+
+
+def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
+    """The step schedule of alpha in eq. 1 (paper IV-A2: 0.01 -> 0.1 -> 0.5 -> 1.0)."""
+    bounds = jnp.asarray(cfg.alpha_boundaries)
+    values = jnp.asarray(cfg.alpha_values, jnp.float32)
+
+    def schedule(step):
+        return values[jnp.searchsorted(bounds, step, side="right")]
+
+    return schedule
+
+
+def lr_schedule(cfg: C.EDConfig) -> optax.Schedule:
+    """PCN's staircase decay: lr x decay_rate every lr_decay_steps."""
+    return optax.exponential_decay(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate, staircase=True)
+
+
+def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> TrainState:
+    model = AutoEncoder(cfg.model)
+    dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
+    params = model.init(rng, dummy)["params"]
+    return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
+
+
+def ed_loss(params, apply_fn, batch: dict, alpha: jnp.ndarray, key: jax.Array, n_coarse: int):
+    """Eq. 1 on a batch: partial [B, N, 3], complete [B, G, 3] -> scalar loss, metrics."""
+    out = apply_fn({"params": params}, batch["partial"])
+    gt = batch["complete"]
+    # P'_gt: a random M-subset of the ground truth, fresh every step (PCN uses the first M of
+    # a shuffled cloud; a fresh subset avoids fitting one fixed subset).
+    idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
+    l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()
+    l_cd = chamfer(out["dense"], gt, variant="paper").mean()
+    loss = l_emd + alpha * l_cd
+    return loss, {"loss": loss, "emd_coarse": l_emd, "cd_dense": l_cd, "alpha": alpha}
+
+
+def make_train_step(cfg: C.EDConfig):
+    """A pure, jitted `train_step(state, batch) -> (state, metrics)` that donates the state."""
+    alpha_fn = alpha_schedule(cfg)
+    base_key = jax.random.key(cfg.seed)
+
+    @partial(jax.jit, donate_argnums=(0,))
+    def train_step(state: TrainState, batch: dict):
+        key = jax.random.fold_in(base_key, state.step)  # resumed runs draw the same keys
+        alpha = alpha_fn(state.step)
+        grad_fn = jax.grad(ed_loss, has_aux=True)
+        grads, metrics = grad_fn(state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse)
+        metrics["grad_norm"] = optax.global_norm(grads)
+        return state.apply_gradients(grads=grads), metrics
+
+    return train_step
+
+
+def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Iterator[dict]:
+    """An endless stream of training batches, deterministic by (seed, step): a resumed run at
+    step s sees exactly the batches an uninterrupted run sees from step s."""
+    spe = steps_per_epoch(packed, cfg.batch_size)
+    epoch, skip = divmod(start_step, spe)
+    while True:
+        for i, b in enumerate(
+            batch_iterator(packed, cfg.batch_size, cfg.data.n_input, seed=cfg.seed, epoch=epoch, n_gt=cfg.n_gt)
+        ):
+            if i < skip:
+                continue
+            yield {"partial": b["partial"], "complete": b["complete"]}
+        epoch, skip = epoch + 1, 0
+
+
+def validation_items(packed: PackedSplit, n_val: int | None, seed: int = 0):
+    """(partials, completes, labels) of the first view of every model (or n_val models,
+    stratified over categories) of a split."""
+    first_view = {}
+    for v in range(len(packed)):
+        first_view.setdefault(int(packed.partial_model[v]), v)
+    models = np.array(sorted(first_view))
+    labels = packed.labels[models]
+    if n_val is not None and n_val < len(models):
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(len(models))
+        # round-robin over categories so every category is represented
+        chosen, per_cat = [], {}
+        for i in order:
+            per_cat.setdefault(int(labels[i]), []).append(i)
+        while len(chosen) < n_val:
+            for c in sorted(per_cat):
+                if per_cat[c] and len(chosen) < n_val:
+                    chosen.append(per_cat[c].pop())
+        models = models[np.sort(chosen)]
+        labels = packed.labels[models]
+    partials = [packed.partial(first_view[int(m)]) for m in models]
+    completes = packed.complete[models]
+    return partials, completes, labels
+
+
+def resolve_data(cfg: C.EDConfig) -> pathlib.Path:
+    """The dataset root: the configured one, or the embedded synthetic set (built if absent)."""
+    from dpcgjax.data.build import ensure_dataset
+
+    if cfg.data.root is not None:
+        root = pathlib.Path(cfg.data.root)
+        if not root.exists():
+            raise FileNotFoundError(f"dataset root {root} does not exist (expected the PCN layout)")
+        return root
+    return ensure_dataset(None, per_category=cfg.data.per_category, seed=cfg.data.seed)
+
+
+def eval_config(cfg: C.EDConfig) -> EvalConfig:
+    return EvalConfig(n_input=cfg.data.n_input, eval_points=cfg.eval_points, batch_size=cfg.batch_size, seed=cfg.seed)
+
+
+def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
+    """Trains (or resumes) the encoder-decoder in `workdir`; returns the final validation metrics."""
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    _check_config_matches(workdir, cfg)
+    (workdir / "config.json").write_text(C.dumps(cfg))
+
+    root = resolve_data(cfg)
+    train = load_packed(root, "train")
+    val = load_packed(root, "val")
+    val_items = validation_items(val, cfg.n_val, cfg.seed)
+
+    state = create_train_state(cfg, jax.random.key(cfg.seed))
+    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+    start = 0
+    if ckpts.latest_step() is not None:
+        state, _ = ckpts.restore(state)
+        start = int(state.step)
+        print(f"[train-ed] resuming from step {start} in {workdir}")
+    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+    meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
+
+    step_fn = make_train_step(cfg)
+    ecfg = eval_config(cfg)
+
+    def do_eval(s, step):
+        m = evaluate(_predictor(s.params, cfg.model), *val_items, ecfg)
+        return m, m["emd_x10"]
+
+    spec = loop.LoopSpec(
+        num_steps=cfg.num_steps,
+        batch_size=cfg.batch_size,
+        ckpt_every=cfg.ckpt_every,
+        eval_every=cfg.eval_every,
+        meta=meta,
+        postfix=lambda m: {"loss": f"{m['loss']:.4f}", "alpha": f"{m['alpha']:.2f}"},
+        desc=f"train-ed[{cfg.name}]",
+    )
+    t0 = time.perf_counter()
+    state = loop.run_loop(spec, state, start, step_fn, batches_from(train, cfg, start), do_eval, ckpts, log)
+    wall = time.perf_counter() - t0
+    final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
+    ckpts.close()
+    loop.plot_curves(
+        workdir / "metrics.jsonl",
+        workdir / "curves.png",
+        {"train": ["loss", "emd_coarse", "cd_dense"], "val": ["emd_x10", "cd_paper_x1e3"]},
+    )
+    summary = {"step": int(state.step), "wall_s": wall, "val": final}
+    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _predictor(params, model_cfg: C.ModelConfig):
+    return lambda points: complete_batch(params, None, points, model_cfg=model_cfg)["dense"]
+
+
+def _check_config_matches(workdir: pathlib.Path, cfg: C.EDConfig) -> None:
+    """Refuses to resume a run with a different model: the checkpoint would not fit."""
+    path = workdir / "config.json"
+    if path.exists() and loop.has_checkpoint(workdir):
+        old = C.from_dict(C.EDConfig, json.loads(path.read_text()))
+        if old.model != cfg.model:
+            raise ValueError(
+                f"{workdir} holds a run of a different model ({old.name}); pick another --workdir "
+                "or delete it"
+            )
+
+
+def load_ed(workdir: str | pathlib.Path, which: str = "best"):
+    """(params, EDConfig) of a trained encoder-decoder run."""
+    workdir = pathlib.Path(workdir)
+    path = workdir / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{workdir} is not an encoder-decoder run (no config.json); run `make train-ed` first")
+    cfg = C.from_dict(C.EDConfig, json.loads(path.read_text()))
+    state = create_train_state(cfg, jax.random.key(0))
+    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+    try:
+        state, _ = ckpts.restore(state, which=which)
+    except FileNotFoundError:
+        state, _ = ckpts.restore(state, which="latest")
+    ckpts.close()
+    return state.params, cfg
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description="Train the DPCG-Net encoder-decoder (N-DPC), eq. 1.")
+    p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
+    p.add_argument("--workdir", default=None, help="default: runs/ed-<config>")
+    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
+    p.add_argument("--decoder", default=None, choices=C.DECODERS, help="train a baseline decoder instead of N-DPC")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    args = p.parse_args(argv)
+    cfg, _ = C.preset(args.config)
+    if args.data:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.data))
+    if args.decoder:
+        from dpcgjax.models.baselines import with_decoder
+
+        cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
+    if args.steps:
+        cfg = dataclasses.replace(cfg, num_steps=args.steps)
+    workdir = args.workdir or f"runs/ed-{args.config}"
+    try:
+        summary = train_and_evaluate(cfg, workdir)
+    except KeyboardInterrupt:
+        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}")
+    v = summary["val"]
+    print(f"done: {workdir}  step {summary['step']}  val EMD x10 {v['emd_x10']:.4f}  CD(paper) x1e3 {v['cd_paper_x1e3']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

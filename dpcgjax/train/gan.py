@@ -1,0 +1,314 @@
+"""The GAN in global-feature space (DPCG-Net proper, paper III-B/C, eqs. 2-6).
+
+The encoder and decoder of a trained ED run are frozen. x = Encoder(partial), y =
+Encoder(complete); G maps x to G(x); D judges (x, y) against (x, G(x)) in d-sized chunks. One
+training step is one compiled call: `d_steps` discriminator updates (a `lax.scan`), then one
+generator update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import time
+from functools import partial
+from typing import Iterator
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax.training import train_state
+from tqdm.auto import tqdm
+
+from dpcgjax import config as C
+from dpcgjax.completion import complete_batch, encode
+from dpcgjax.data.partials import mask_partial
+from dpcgjax.data.pcn import PackedSplit, load_packed
+from dpcgjax.data.pipeline import resample
+from dpcgjax.evaluation import EvalConfig, evaluate
+from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, generator_loss
+from dpcgjax.models.discriminator import Discriminator
+from dpcgjax.models.generator import Generator
+from dpcgjax.train import loop
+from dpcgjax.train.ed import load_ed, validation_items
+
+
+class GANState(flax.struct.PyTreeNode):
+    g: train_state.TrainState
+    d: train_state.TrainState
+    step: jnp.ndarray
+
+
+def create_gan_state(cfg: C.GANConfig, dim: int, rng: jax.Array) -> GANState:
+    kg, kd = jax.random.split(rng)
+    gen, disc = Generator(cfg, dim), Discriminator(cfg)
+    x = jnp.zeros((1, dim), jnp.float32)
+    g_params = gen.init(kg, x)["params"]
+    d_params = disc.init(kd, x, x)["params"]
+    tx = lambda: optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)  # noqa: E731  (paper IV-A2)
+    return GANState(
+        g=train_state.TrainState.create(apply_fn=gen.apply, params=g_params, tx=tx()),
+        d=train_state.TrainState.create(apply_fn=disc.apply, params=d_params, tx=tx()),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def make_gan_step(cfg: C.GANConfig):
+    """`gan_step(state, batch) -> (state, metrics)`; batch x, y: [d_steps, B, D].
+
+    D is updated on each of the d_steps minibatches (eqs. 2-3), then G once on the last
+    (eqs. 4-6).
+    """
+
+    def d_update(g_params, apply_g, d_state, xy):
+        x, y = xy
+        gx = jax.lax.stop_gradient(apply_g({"params": g_params}, x))
+
+        def loss_fn(dp):
+            real = d_state.apply_fn({"params": dp}, x, y)
+            fake = d_state.apply_fn({"params": dp}, x, gx)
+            return discriminator_loss(real, fake), (real, fake)
+
+        grads, (real, fake) = jax.grad(loss_fn, has_aux=True)(d_state.params)
+        acc_real, acc_fake = discriminator_accuracy(real, fake)
+        metrics = {
+            "loss_d": discriminator_loss(real, fake),
+            "d_acc_real": acc_real,
+            "d_acc_fake": acc_fake,
+            "d_prob_real": jax.nn.sigmoid(real).mean(),
+            "d_prob_fake": jax.nn.sigmoid(fake).mean(),
+        }
+        return d_state.apply_gradients(grads=grads), metrics
+
+    @partial(jax.jit, donate_argnums=(0,))
+    def gan_step(state: GANState, batch: dict):
+        body = lambda d, xy: d_update(state.g.params, state.g.apply_fn, d, xy)  # noqa: E731
+        d_state, d_metrics = jax.lax.scan(body, state.d, (batch["x"], batch["y"]))
+        x, y = batch["x"][-1], batch["y"][-1]
+
+        def g_loss_fn(gp):
+            gx = state.g.apply_fn({"params": gp}, x)
+            fake = d_state.apply_fn({"params": d_state.params}, x, gx)
+            total, parts = generator_loss(
+                fake, y, gx, feature_loss=cfg.feature_loss, adv_weight=cfg.adv_weight, feat_weight=cfg.feat_weight
+            )
+            return total, (total, parts, gx)
+
+        g_grads, (total, parts, gx) = jax.grad(g_loss_fn, has_aux=True)(state.g.params)
+        metrics = {k: v[-1] for k, v in d_metrics.items()}
+        metrics.update(loss_g=total, g_adv=parts["adv"], g_feat=parts["feat"], l1_gx_y=jnp.abs(gx - y).mean())
+        new = state.replace(g=state.g.apply_gradients(grads=g_grads), d=d_state, step=state.step + 1)
+        return new, metrics
+
+    return gan_step
+
+
+# ---------------------------------------------------------------------------------------------
+# Features of the frozen encoder.
+
+
+def _encode_all(ed_params, model_cfg, clouds: np.ndarray, batch_size: int, desc: str) -> np.ndarray:
+    enc = jax.jit(lambda p, pts: encode(p, model_cfg, pts))
+    n = len(clouds)
+    out = []
+    for start in tqdm(range(0, n, batch_size), desc=desc, leave=False):
+        idx = np.arange(start, min(start + batch_size, n))
+        padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
+        out.append(np.asarray(enc(ed_params, clouds[padded]))[: len(idx)])
+    return np.concatenate(out)
+
+
+def features(ed_params, model_cfg: C.ModelConfig, packed: PackedSplit, n_input: int, seed: int, batch_size: int = 16):
+    """x [V, D] for every partial view (resampled once, from `seed`) and y [M, D] for every
+    complete cloud (a fixed random n_input-subset: the encoder was trained on n_input points)."""
+    rng = np.random.default_rng(seed)
+    partials = np.stack([resample(packed.partial(v), n_input, rng) for v in range(len(packed))]).astype(np.float32)
+    completes = np.stack([c[rng.choice(len(c), n_input, replace=False)] for c in packed.complete]).astype(np.float32)
+    x = _encode_all(ed_params, model_cfg, partials, batch_size, "encode partials")
+    y = _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes")
+    return x, y
+
+
+def steps_per_epoch(n_pairs: int, cfg: C.GANConfig) -> int:
+    """An epoch shows every pair once to D: d_steps minibatches of batch_size per step."""
+    return max(1, n_pairs // (cfg.batch_size * cfg.d_steps))
+
+
+def gan_batches(x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_step: int) -> Iterator[dict]:
+    """Deterministic by (seed, step): epoch e uses permutation rng(seed, e)."""
+    n = len(x)
+    spe = steps_per_epoch(n, cfg)
+    per = cfg.batch_size * cfg.d_steps
+    epoch, skip = divmod(start_step, spe)
+    while True:
+        perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+        for i in range(skip, spe):
+            idx = perm[i * per : (i + 1) * per]
+            if len(idx) < per:  # fewer pairs than one step needs: wrap around
+                idx = np.resize(perm, per)
+            idx = idx.reshape(cfg.d_steps, cfg.batch_size)
+            yield {"x": x[idx], "y": y_of_pair[idx]}
+        epoch, skip = epoch + 1, 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation: ED alone against ED + G, on depth partials and masked partials.
+
+
+def masked_items(completes: np.ndarray, labels: np.ndarray, ratio: float, seed: int):
+    rng = np.random.default_rng([seed, int(ratio * 100)])
+    partials = [mask_partial(c, ratio, rng) for c in completes]
+    return partials, completes, labels
+
+
+def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items, ecfg: EvalConfig, desc="") -> dict:
+    """EMD x10 / CD of N-DPC (ED alone) and DPCG-Net (ED + G) on the same items."""
+    ned = lambda pts: complete_batch(ed_params, None, pts, model_cfg=ed_cfg.model)["dense"]  # noqa: E731
+    dpcg = lambda pts: complete_batch(ed_params, g_params, pts, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]  # noqa: E731
+    a = evaluate(ned, *items, ecfg, desc=f"{desc} ned")
+    b = evaluate(dpcg, *items, ecfg, desc=f"{desc} dpcg")
+    return {"ned": a, "dpcg": b, "rel_change_emd": (b["emd_x10"] - a["emd_x10"]) / a["emd_x10"]}
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def train_and_evaluate(
+    cfg: C.GANConfig, workdir: str | pathlib.Path, ed_workdir: str | pathlib.Path, data: str | None = None
+) -> dict:
+    """Trains (or resumes) G and D on the frozen encoder of `ed_workdir`."""
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    ed_params, ed_cfg = load_ed(ed_workdir)
+    root = pathlib.Path(data) if data else _ed_data_root(ed_workdir, ed_cfg)
+    (workdir / "config.json").write_text(C.dumps(cfg))
+    (workdir / "ed.json").write_text(json.dumps({"ed_workdir": str(pathlib.Path(ed_workdir).absolute()), "data_root": str(root)}))
+
+    n_input = ed_cfg.data.n_input
+    train = load_packed(root, "train")
+    val = load_packed(root, "val")
+    t0 = time.perf_counter()
+    x, y = features(ed_params, ed_cfg.model, train, n_input, cfg.seed)
+    t_feat = time.perf_counter() - t0
+    y_of_pair = y[train.partial_model]
+    val_items = validation_items(val, cfg.n_val, cfg.seed)
+    vx = _encode_all(ed_params, ed_cfg.model, np.stack([resample(p, n_input, np.random.default_rng(cfg.seed)) for p in val_items[0]]).astype(np.float32), 16, "encode val")
+    vy = _encode_all(ed_params, ed_cfg.model, np.stack([c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)] for c in val_items[1]]).astype(np.float32), 16, "encode val gt")
+
+    dim = x.shape[1]
+    state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
+    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+    start = 0
+    if ckpts.latest_step() is not None:
+        state, _ = ckpts.restore(state)
+        start = int(state.step)
+        print(f"[train-gan] resuming from step {start} in {workdir}")
+    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+    num_steps = cfg.epochs * steps_per_epoch(len(x), cfg)
+    ecfg = EvalConfig(n_input=n_input, eval_points=ed_cfg.eval_points, batch_size=ed_cfg.batch_size, seed=cfg.seed)
+    gen = Generator(cfg, dim)
+    l1_x = float(np.abs(vx - vy).mean())
+
+    def do_eval(s, step):
+        gx = np.asarray(gen.apply({"params": s.g.params}, vx))
+        dense = lambda pts: complete_batch(ed_params, s.g.params, pts, model_cfg=ed_cfg.model, gan_cfg=cfg)["dense"]  # noqa: E731
+        m = evaluate(dense, *val_items, ecfg)
+        return {"l1_gx_y": float(np.abs(gx - vy).mean()), "l1_x_y": l1_x, "emd_x10": m["emd_x10"], "cd_paper_x1e3": m["cd_paper_x1e3"]}, m["emd_x10"]
+
+    spec = loop.LoopSpec(
+        num_steps=num_steps,
+        batch_size=cfg.batch_size * cfg.d_steps,
+        ckpt_every=cfg.ckpt_every,
+        eval_every=cfg.eval_every,
+        meta={"kind": "gan", "config": C.to_dict(cfg), "ed_workdir": str(ed_workdir)},
+        postfix=lambda m: {
+            "D": f"{m['loss_d']:.3f}",
+            "G": f"{m['loss_g']:.3f}",
+            "acc r/f": f"{m['d_acc_real']:.2f}/{m['d_acc_fake']:.2f}",
+            "L1": f"{m['l1_gx_y']:.4f}",
+        },
+        desc=f"train-gan[{cfg.name}]",
+    )
+    t1 = time.perf_counter()
+    state = loop.run_loop(spec, state, start, make_gan_step(cfg), gan_batches(x, y_of_pair, cfg, start), do_eval, ckpts, log)
+    wall = time.perf_counter() - t1
+    ckpts.close()
+    loop.plot_curves(
+        workdir / "metrics.jsonl",
+        workdir / "curves.png",
+        {"train": ["loss_d", "loss_g", "g_adv", "g_feat", "l1_gx_y"], "val": ["l1_gx_y", "l1_x_y", "emd_x10"]},
+    )
+    g_params = state.g.params
+    summary = {
+        "step": int(state.step),
+        "wall_s": wall,
+        "feature_cache_s": t_feat,
+        "depth": compare(ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth"),
+        "mask80": compare(ed_params, g_params, ed_cfg, cfg, masked_items(val_items[1], val_items[2], 0.8, cfg.seed), ecfg, "mask80"),
+    }
+    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _ed_data_root(ed_workdir, ed_cfg: C.EDConfig) -> pathlib.Path:
+    from dpcgjax.train.ed import resolve_data
+
+    return resolve_data(ed_cfg)
+
+
+def load_gan(workdir: str | pathlib.Path, dim: int, which: str = "best"):
+    """(g_params, GANConfig) of a trained GAN run."""
+    workdir = pathlib.Path(workdir)
+    path = workdir / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{workdir} is not a GAN run (no config.json); run `make train-gan` first")
+    cfg = C.from_dict(C.GANConfig, json.loads(path.read_text()))
+    state = create_gan_state(cfg, dim, jax.random.key(0))
+    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+    try:
+        state, _ = ckpts.restore(state, which=which)
+    except FileNotFoundError:
+        state, _ = ckpts.restore(state, which="latest")
+    ckpts.close()
+    return state.g.params, cfg
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder.")
+    p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
+    p.add_argument("--ed-workdir", default=None, help="the encoder-decoder run to freeze (default runs/ed-<config>)")
+    p.add_argument("--workdir", default=None, help="default: runs/gan-<config>")
+    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the ED run's data)")
+    p.add_argument("--feature-loss", default=None, choices=C.FEATURE_LOSSES)
+    p.add_argument("--chunk", type=int, default=None, help="discriminator chunk size d")
+    p.add_argument("--epochs", type=int, default=None)
+    args = p.parse_args(argv)
+    ed_cfg, cfg = C.preset(args.config)
+    overrides = {k: v for k, v in {"feature_loss": args.feature_loss, "chunk": args.chunk, "epochs": args.epochs}.items() if v is not None}
+    cfg = dataclasses.replace(cfg, **overrides)
+    ed_workdir = pathlib.Path(args.ed_workdir or f"runs/ed-{args.config}")
+    workdir = args.workdir or f"runs/gan-{args.config}"
+    try:
+        if not loop.has_checkpoint(ed_workdir):
+            print(f"[train-gan] no encoder-decoder checkpoint in {ed_workdir}: training it first")
+            from dpcgjax.train import ed as ed_mod
+
+            if args.data:
+                ed_cfg = dataclasses.replace(ed_cfg, data=dataclasses.replace(ed_cfg.data, root=args.data))
+            ed_mod.train_and_evaluate(ed_cfg, ed_workdir)
+        s = train_and_evaluate(cfg, workdir, ed_workdir, args.data)
+    except KeyboardInterrupt:
+        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}")
+    for name in ("depth", "mask80"):
+        r = s[name]
+        print(f"{name}: EMD x10 N-DPC {r['ned']['emd_x10']:.4f}  DPCG-Net {r['dpcg']['emd_x10']:.4f}  change {100 * r['rel_change_emd']:+.1f}%")
+
+
+if __name__ == "__main__":
+    main()
