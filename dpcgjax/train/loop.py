@@ -35,24 +35,22 @@ def count_compilations() -> Iterator[list[str]]:
     Yields a list that fills with one entry per XLA compilation.
     """
     names: list[str] = []
+    prefix = "Finished XLA compilation of "
 
     class _Handler(logging.Handler):
         def emit(self, record: logging.LogRecord) -> None:
             msg = record.getMessage()
-            if msg.startswith("Compiling "):
-                names.append(msg.split(" ")[1])
+            if msg.startswith(prefix):
+                names.append(msg[len(prefix) :].split(" in ")[0])
 
-    handler = _Handler(level=logging.DEBUG)
+    handler = _Handler(level=logging.WARNING)
     logger = logging.getLogger("jax")
-    old_level = logger.level
     logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG)
     try:
         with jax.log_compiles(True):
             yield names
     finally:
         logger.removeHandler(handler)
-        logger.setLevel(old_level)
 
 
 # ---------------------------------------------------------------------------------------------
