@@ -1,0 +1,85 @@
+"""The N-DPC encoder (paper section III-A): PointNet with self-attention -> GFV.
+
+points [B, N, 3] -> shared MLP enc_mlp1 -> f [B, N, 256] -> max-pool g [B, 256]
+-> F = concat(f, tile(g)) [B, N, 512] -> self-attention F' [B, N, 512]
+-> shared MLP enc_mlp2 -> max-pool -> GFV G [B, 1024].
+
+Clouds of different sizes share a batch by padding with a mask: padded points are left out
+of both max-pools and are never attended to, so a padded cloud gets the GFV of the unpadded one.
+
+Memory: the attention matrix is N x N per cloud (2048 points: 4M float32 entries, 16 MiB per
+cloud; 400 MiB for a batch of 24, about twice that when the backward pass keeps the softmax).
+"""
+
+from __future__ import annotations
+
+import chex
+import flax.linen as nn
+import jax.numpy as jnp
+
+from dpcgjax.config import ModelConfig
+from dpcgjax.models.layers import MLP, check_points, masked_max_pool
+
+
+class SelfAttention(nn.Module):
+    """SAGAN-style self-attention over the points of each cloud.
+
+    q = W_q F, k = W_k F (C/8 channels), v = W_v F (C channels);
+    A = softmax_keys(q k^T / sqrt(C/8)); F' = gamma * A v + F, gamma a scalar initialised to 0,
+    so the block starts as the identity. The 1/sqrt(C/8) scale is the Transformer's, not
+    SAGAN's: without it the logits of 512-channel features are large enough to saturate the
+    softmax at initialisation.
+    """
+
+    @nn.compact
+    def __call__(self, feats: jnp.ndarray, mask: jnp.ndarray | None = None) -> jnp.ndarray:
+        """feats [B, N, C], mask [B, N] bool or None -> [B, N, C]."""
+        c = feats.shape[-1]
+        c_qk = max(c // 8, 1)
+        q = nn.Dense(c_qk, name="query")(feats)
+        k = nn.Dense(c_qk, name="key")(feats)
+        v = nn.Dense(c, name="value")(feats)
+        logits = jnp.einsum("bnc,bmc->bnm", q, k) / jnp.sqrt(float(c_qk))
+        if mask is not None:
+            # Padded keys get a finite minimum: exp() of it underflows to exactly 0, and a cloud
+            # with no real point gets a uniform row instead of NaN.
+            logits = jnp.where(mask[:, None, :], logits, jnp.finfo(logits.dtype).min)
+        attn = nn.softmax(logits, axis=-1)
+        gamma = self.param("gamma", nn.initializers.zeros_init(), ())
+        return gamma * jnp.einsum("bnm,bmc->bnc", attn, v) + feats
+
+
+class Encoder(nn.Module):
+    """PointNet encoder with self-attention (paper III-A), giving the GFV.
+
+    enc_mlp1 has a ReLU after each layer. enc_mlp2 has a ReLU on its hidden layers and none
+    after the last (PCN's convention), so the GFV is a max of linear features: real-valued,
+    possibly negative. The generator's output is linear to match.
+
+    Attributes:
+      cfg: sizes; `cfg.attention=False` drops the attention block (PCN's encoder).
+    """
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, points: jnp.ndarray, mask: jnp.ndarray | None = None) -> jnp.ndarray:
+        """Encodes a batch of clouds.
+
+        Args:
+          points: [B, N, 3].
+          mask: [B, N] bool, False for padding, or None. Every cloud needs one real point.
+        Returns:
+          GFV [B, cfg.gfv_dim].
+        """
+        points, mask = check_points(points, mask, "Encoder")
+        b, n, _ = points.shape
+        f = MLP(self.cfg.enc_mlp1, activate_last=True, name="mlp1")(points)
+        g = masked_max_pool(f, mask)
+        feats = jnp.concatenate([f, jnp.broadcast_to(g[:, None, :], f.shape[:2] + g.shape[-1:])], axis=-1)
+        if self.cfg.attention:
+            feats = SelfAttention(name="attention")(feats, mask)
+        h = MLP(self.cfg.enc_mlp2, name="mlp2")(feats)
+        gfv = masked_max_pool(h, mask)
+        chex.assert_shape(gfv, (b, self.cfg.gfv_dim))
+        return gfv
