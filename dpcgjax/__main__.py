@@ -1,0 +1,103 @@
+"""The command line: `python -m dpcgjax complete|demo|export-weights|data ...` (also `dpcgjax`).
+
+Errors a user can cause print one line and exit with status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+OUT_FORMATS = (".pcd", ".ply", ".npy", ".xyz")
+
+
+def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path]:
+    if len(inputs) == 1 and out.suffix:
+        if out.suffix.lower() not in OUT_FORMATS:
+            raise ValueError(f"output {out}: unsupported format {out.suffix!r}; use one of {', '.join(OUT_FORMATS)}")
+        return [out]
+    if out.suffix:
+        raise ValueError(f"{len(inputs)} inputs need an output directory, got the file name {out}")
+    return [out / f"{p.stem}_completed.ply" for p in inputs]
+
+
+def cmd_complete(args) -> None:
+    from tqdm.auto import tqdm
+
+    from dpcgjax.api import load
+    from dpcgjax.io import read_points, write_points
+
+    inputs = [pathlib.Path(p) for p in args.inputs]
+    outputs = _outputs(inputs, pathlib.Path(args.output))
+    clouds = [read_points(p, n=args.mesh_points) for p in tqdm(inputs, desc="read", disable=len(inputs) < 4)]
+    completer = load(args.weights, model=args.model)
+    results, frames = completer.complete_with_frames(clouds, normalization=args.normalization, progress=len(inputs) >= 4)
+    for src, cloud, result, dst, frame in zip(inputs, clouds, results, outputs, frames):
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        write_points(dst, result)
+        print(f"{src} ({len(cloud)} points) -> {dst} ({len(result)} points; normalisation: {frame.mode})")
+    if args.render:
+        from dpcgjax.viz import plot_clouds
+
+        plot_clouds([[c, r] for c, r in zip(clouds, results)], [["input", f"completion ({args.model})"]] * len(clouds), args.render)
+        print(f"figure: {args.render}")
+
+
+def cmd_demo(args) -> None:
+    from dpcgjax.demo import run_demo
+
+    run_demo(out_dir=pathlib.Path(args.out), weights=args.weights)
+
+
+def cmd_export(args) -> None:
+    from dpcgjax.api import save_weights
+    from dpcgjax.train.ed import load_ed
+    from dpcgjax.train.gan import load_gan
+
+    ed_params, ed_cfg = load_ed(args.ed)
+    g_params, gan_cfg = load_gan(args.gan, ed_cfg.model.gfv_dim) if args.gan else (None, None)
+    path = save_weights(args.out, ed_params, ed_cfg, g_params, gan_cfg)
+    print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dpcgjax", description="Dense point cloud completion (DPCG-Net) in JAX.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("complete", help="complete scans: any of .pcd .ply .xyz .txt .npy .npz .h5, or a mesh (sampled)")
+    c.add_argument("inputs", nargs="+")
+    c.add_argument("-o", "--output", required=True, help="output file (.pcd/.ply/.npy/.xyz) for one input, a directory for several")
+    c.add_argument("--weights", default="cpu", help="shipped weights name, a weights .npz, or a run directory")
+    c.add_argument("--model", default="dpcg", choices=("dpcg", "ned"), help="DPCG-Net (ED + G) or the encoder-decoder alone")
+    c.add_argument("--normalization", default="auto", choices=("auto", "bbox", "none"))
+    c.add_argument("--mesh-points", type=int, default=16384, help="points sampled from mesh inputs")
+    c.add_argument("--render", default=None, help="also draw input and completion side by side into this PNG")
+    c.set_defaults(fn=cmd_complete)
+    d = sub.add_parser("demo", help="complete a few scans of the embedded benchmark with the shipped weights")
+    d.add_argument("--out", default="results/demo")
+    d.add_argument("--weights", default="cpu")
+    d.set_defaults(fn=cmd_demo)
+    e = sub.add_parser("export-weights", help="pack trained runs into a small float16 weights file")
+    e.add_argument("--ed", required=True)
+    e.add_argument("--gan", default=None)
+    e.add_argument("--out", required=True)
+    e.set_defaults(fn=cmd_export)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["data"]:  # `dpcgjax data build ...` is `python -m dpcgjax.data build ...`
+        from dpcgjax.data.__main__ import main as data_main
+
+        return data_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except (ValueError, FileNotFoundError, OSError) as e:
+        print(f"dpcgjax: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+if __name__ == "__main__":
+    main()

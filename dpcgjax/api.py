@@ -1,0 +1,191 @@
+"""Completing a user's own scans: `Completer`, `load`, and the shipped-weights format.
+
+The models are trained on PCN-normalised clouds (centred, inside [-0.5, 0.5]^3, +y up). A scan
+already in that frame is completed as it is; any other scan is centred at its bounding-box
+centre and scaled so its longest side is `partial_extent` (the typical extent of a partial
+view of a unit-sized object), and the completion is mapped back into the scan's frame.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from dataclasses import dataclass
+from typing import Sequence
+
+import jax
+import numpy as np
+from flax import traverse_util
+from tqdm.auto import tqdm
+
+from dpcgjax import config as C
+from dpcgjax.completion import complete_batch
+from dpcgjax.data.pipeline import resample
+
+MIN_POINTS = 32
+WEIGHTS_DIR = pathlib.Path(__file__).parent / "weights"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """x_model = (x_input - center) / scale; `mode` says which normalisation was applied."""
+
+    center: np.ndarray
+    scale: float
+    mode: str
+
+
+def check_cloud(points, name: str = "input") -> np.ndarray:
+    """A user's cloud as float32 [N, 3], or a one-line ValueError saying what is wrong."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[-1] != 3:
+        raise ValueError(f"{name}: expected points of shape [N, 3], got {pts.shape}")
+    if len(pts) < MIN_POINTS:
+        raise ValueError(f"{name}: {len(pts)} points; completion needs at least {MIN_POINTS}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{name}: contains NaN or inf coordinates")
+    extent = float((pts.max(0) - pts.min(0)).max())
+    if extent <= 1e-6:
+        raise ValueError(f"{name}: all points coincide (extent {extent:.2e}); nothing to complete")
+    if extent > 1e4 or np.abs(pts).max() > 1e6:
+        raise ValueError(
+            f"{name}: extent {extent:.3g} (max |coord| {np.abs(pts).max():.3g}) is far outside any plausible object "
+            "scale; inputs are centred and scaled to a unit-sized object, so pass metres or similar units"
+        )
+    return pts.astype(np.float32)
+
+
+def normalize(points: np.ndarray, normalization: str = "auto", partial_extent: float = 0.8) -> tuple[np.ndarray, Frame]:
+    """Puts a scan into the training frame.
+
+    `auto` keeps a scan that already lies in [-0.55, 0.55]^3 (PCN data does) and otherwise
+    centres and scales it (`bbox`); `none` never changes it.
+    """
+    lo, hi = points.min(0), points.max(0)
+    if normalization == "none" or (normalization == "auto" and np.abs(points).max() <= 0.55):
+        return points, Frame(np.zeros(3, np.float32), 1.0, "none")
+    if normalization not in ("auto", "bbox"):
+        raise ValueError(f"normalization must be 'auto', 'bbox' or 'none', got {normalization!r}")
+    center = (lo + hi) / 2
+    scale = float((hi - lo).max()) / partial_extent
+    return (points - center) / scale, Frame(center.astype(np.float32), scale, "bbox")
+
+
+def denormalize(points: np.ndarray, frame: Frame) -> np.ndarray:
+    return points * frame.scale + frame.center
+
+
+class Completer:
+    """partial [N, 3] -> dense [n_dense, 3] (16384 for the shipped models), in the input's frame.
+
+    `model="dpcg"` is DPCG-Net (encoder -> G -> decoder); `model="ned"` the encoder-decoder alone.
+    """
+
+    def __init__(self, ed_params, ed_cfg: C.EDConfig, g_params=None, gan_cfg: C.GANConfig | None = None, *, model: str = "dpcg", batch_size: int = 8):
+        if model not in ("dpcg", "ned"):
+            raise ValueError(f"model must be 'dpcg' (ED + G) or 'ned' (ED alone), got {model!r}")
+        if model == "dpcg" and g_params is None:
+            raise ValueError("model='dpcg' needs generator weights; load a GAN run or use model='ned'")
+        self.ed_params, self.ed_cfg = ed_params, ed_cfg
+        self.g_params = g_params if model == "dpcg" else None
+        self.gan_cfg = gan_cfg
+        self.model = model
+        self.batch_size = batch_size
+        self.n_input = ed_cfg.data.n_input
+
+    @classmethod
+    def from_checkpoint(cls, path: str | pathlib.Path = "cpu", *, model: str = "dpcg", batch_size: int = 8) -> "Completer":
+        """Loads shipped weights by name (`"cpu"`), a weights `.npz`, a GAN run directory
+        (its ED run is found through `ed.json`) or an ED run directory (`model="ned"`)."""
+        path = pathlib.Path(path)
+        if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
+            path = WEIGHTS_DIR / f"{path}.npz"
+        if not path.exists():
+            raise FileNotFoundError(f"no checkpoint at {path} (shipped weights: {sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})")
+        if path.suffix == ".npz":
+            ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
+            return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
+        from dpcgjax.train.ed import load_ed
+
+        if (path / "ed.json").exists():  # a GAN run
+            from dpcgjax.train.gan import load_gan
+
+            ed_params, ed_cfg = load_ed(json.loads((path / "ed.json").read_text())["ed_workdir"])
+            g_params, gan_cfg = load_gan(path, ed_cfg.model.gfv_dim)
+            return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
+        ed_params, ed_cfg = load_ed(path)
+        if model == "dpcg":
+            raise ValueError(f"{path} is an encoder-decoder run without a GAN; use model='ned' or a GAN run")
+        return cls(ed_params, ed_cfg, model=model, batch_size=batch_size)
+
+    def _predict(self, batch: np.ndarray) -> np.ndarray:
+        out = complete_batch(self.ed_params, self.g_params, batch, model_cfg=self.ed_cfg.model, gan_cfg=self.gan_cfg)
+        return np.asarray(out["dense"])
+
+    def complete(self, clouds, *, normalization: str = "auto", seed: int = 0):
+        """Completes one cloud [N, 3] or a list of clouds of different sizes.
+
+        Returns [n_dense, 3] float32 for one cloud, a list of them for a list.
+        """
+        single = isinstance(clouds, np.ndarray) and clouds.ndim == 2
+        result, _ = self.complete_with_frames([clouds] if single else list(clouds), normalization=normalization, seed=seed)
+        return result[0] if single else result
+
+    def complete_with_frames(
+        self, items: Sequence, *, normalization: str = "auto", seed: int = 0, progress: bool = False
+    ) -> tuple[list[np.ndarray], list[Frame]]:
+        """Like `complete` for a list, also returning the normalisation applied to each cloud."""
+        rng = np.random.default_rng(seed)
+        inputs, frames = [], []
+        for i, c in enumerate(items):
+            pts, frame = normalize(check_cloud(c, name=f"cloud {i}"), normalization)
+            inputs.append(resample(pts, self.n_input, rng))
+            frames.append(frame)
+        outs = []
+        bs = self.batch_size
+        for start in tqdm(range(0, len(inputs), bs), desc="complete", disable=not progress):
+            chunk = inputs[start : start + bs]
+            padded = np.stack(chunk + [chunk[-1]] * (bs - len(chunk))).astype(np.float32)  # one compile per batch size
+            outs.extend(self._predict(padded)[: len(chunk)])
+        return [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)], frames
+
+
+def load(name_or_path: str | pathlib.Path = "cpu", **kw) -> Completer:
+    """`dpcgjax.load("cpu")`: the shipped DPCG-Net trained on the embedded synthetic benchmark."""
+    return Completer.from_checkpoint(name_or_path, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# Shipped weights: one .npz of float16 parameters plus the configs as JSON.
+
+
+def save_weights(path: str | pathlib.Path, ed_params, ed_cfg: C.EDConfig, g_params=None, gan_cfg: C.GANConfig | None = None, dtype=np.float16) -> pathlib.Path:
+    path = pathlib.Path(path)
+    arrays = {}
+    for prefix, params in (("ed", ed_params), ("g", g_params)):
+        if params is None:
+            continue
+        for k, v in traverse_util.flatten_dict(jax.device_get(params), sep="/").items():
+            arrays[f"{prefix}/{k}"] = np.asarray(v).astype(dtype)
+    meta = {"ed": C.to_dict(ed_cfg), "gan": C.to_dict(gan_cfg) if gan_cfg else None}
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def load_weights(path: str | pathlib.Path):
+    """(ed_params, ed_cfg, g_params or None, gan_cfg or None) from `save_weights`' file, in float32."""
+    with np.load(path) as z:
+        meta = json.loads(bytes(z["__meta__"]).decode())
+        groups: dict[str, dict] = {"ed": {}, "g": {}}
+        for k in z.files:
+            if k == "__meta__":
+                continue
+            prefix, rest = k.split("/", 1)
+            groups[prefix][rest] = np.asarray(z[k], dtype=np.float32)
+    ed_params = traverse_util.unflatten_dict(groups["ed"], sep="/")
+    g_params = traverse_util.unflatten_dict(groups["g"], sep="/") if groups["g"] else None
+    ed_cfg = C.from_dict(C.EDConfig, meta["ed"])
+    gan_cfg = C.from_dict(C.GANConfig, meta["gan"]) if meta["gan"] else None
+    return ed_params, ed_cfg, g_params, gan_cfg
