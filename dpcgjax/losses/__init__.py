@@ -1,1 +1,2 @@
 """Set distances between point clouds: Sinkhorn EMD (paper eq. 7) and kNN chamfer (eq. 8)."""
+from dpcgjax.losses.chamfer import chamfer
