@@ -1,0 +1,96 @@
+import dataclasses
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpcgjax.config import preset
+from dpcgjax.models.encoder import Encoder
+
+TINY = preset("tiny")[0].model
+
+
+def _init_with_gamma(cfg, points, gamma):
+    """Encoder params with the attention gamma set, so attention actually changes F."""
+    params = Encoder(cfg).init(jax.random.key(0), points)["params"]
+    params = flax.core.unfreeze(params)
+    params["attention"]["gamma"] = jnp.asarray(gamma, jnp.float32)
+    return params
+
+
+def _cloud(n, seed):
+    return jax.random.normal(jax.random.key(seed), (n, 3))
+
+
+def test_shapes_tiny_and_paper():
+    pts = jnp.zeros((2, 40, 3))
+    params = Encoder(TINY).init(jax.random.key(0), pts)["params"]
+    assert Encoder(TINY).apply({"params": params}, pts).shape == (2, TINY.gfv_dim)
+    paper = preset("paper")[0].model
+    out = jax.eval_shape(lambda p: Encoder(paper).init_with_output(jax.random.key(0), p)[0], jnp.zeros((3, 2048, 3)))
+    assert out.shape == (3, 1024)
+
+
+def test_attention_params_follow_sagan():
+    params = Encoder(TINY).init(jax.random.key(0), jnp.zeros((1, 8, 3)))["params"]
+    c = 2 * TINY.enc_mlp1[-1]  # F = concat(f, g)
+    att = params["attention"]
+    assert att["query"]["kernel"].shape == (c, c // 8)
+    assert att["key"]["kernel"].shape == (c, c // 8)
+    assert att["value"]["kernel"].shape == (c, c)
+    assert att["gamma"].shape == () and float(att["gamma"]) == 0.0
+    no_att = dataclasses.replace(TINY, attention=False)
+    assert "attention" not in Encoder(no_att).init(jax.random.key(0), jnp.zeros((1, 8, 3)))["params"]
+
+
+def test_padded_masked_cloud_gives_unpadded_gfv():
+    a, b = _cloud(30, 1), _cloud(19, 2)
+    params = _init_with_gamma(TINY, a[None], 0.8)
+    enc = Encoder(TINY)
+    ref_a = enc.apply({"params": params}, a[None])
+    ref_b = enc.apply({"params": params}, b[None])
+    # Pad b with far-away junk: if padding leaked into a max-pool or the attention it would show.
+    junk = 50.0 + _cloud(11, 3)
+    batch = jnp.stack([a, jnp.concatenate([b, junk])])
+    mask = jnp.stack([jnp.ones(30, bool), jnp.arange(30) < 19])
+    out = enc.apply({"params": params}, batch, mask)
+    np.testing.assert_allclose(out[0], ref_a[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out[1], ref_b[0], rtol=1e-5, atol=1e-5)
+    # Without the mask the junk changes the GFV (the check above can fail).
+    unmasked = enc.apply({"params": params}, batch)
+    assert np.abs(np.asarray(unmasked[1] - ref_b[0])).max() > 1e-2
+
+
+def test_attention_is_active_and_permutation_invariant():
+    a = _cloud(25, 4)
+    params = _init_with_gamma(TINY, a[None], 0.8)
+    enc = Encoder(TINY)
+    out = enc.apply({"params": params}, a[None])
+    perm = jax.random.permutation(jax.random.key(5), 25)
+    np.testing.assert_allclose(enc.apply({"params": params}, a[perm][None]), out, rtol=1e-5, atol=1e-5)
+    params0 = _init_with_gamma(TINY, a[None], 0.0)
+    assert np.abs(np.asarray(enc.apply({"params": params0}, a[None]) - out)).max() > 1e-3
+
+
+def test_gfv_is_max_of_linear_features():
+    # The last enc_mlp2 layer is linear, so the GFV can be negative (the generator is linear to match).
+    pts = jax.random.normal(jax.random.key(0), (4, 64, 3))
+    params = Encoder(TINY).init(jax.random.key(1), pts)["params"]
+    gfv = Encoder(TINY).apply({"params": params}, pts)
+    assert float(gfv.min()) < 0.0
+
+
+@pytest.mark.parametrize(
+    "points, mask, match",
+    [
+        (np.zeros((10, 3)), None, r"\[B, N, 3\]"),
+        (np.zeros((2, 10, 2)), None, r"\[B, N, 3\]"),
+        (np.zeros((2, 10, 3)), np.ones((2, 9), bool), "mask must have shape"),
+    ],
+)
+def test_bad_input_raises(points, mask, match):
+    params = Encoder(TINY).init(jax.random.key(0), jnp.zeros((1, 8, 3)))["params"]
+    with pytest.raises(ValueError, match=match):
+        Encoder(TINY).apply({"params": params}, points, mask)
