@@ -158,3 +158,14 @@ def test_missing_file_and_bad_writes(tmp_path):
         write_points(tmp_path / "a.obj", np.zeros((5, 3)))
     with pytest.raises(ValueError, match="zero points"):
         write_points(tmp_path / "a.ply", np.zeros((0, 3)))
+
+
+@pytest.mark.parametrize("ext", [".obj", ".off", ".stl", ".glb", ".ply"])
+def test_mesh_formats_sample_on_the_surface(tmp_path, ext):
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=2.0)
+    path = tmp_path / f"sphere{ext}"
+    mesh.export(path)
+    pts = read_points(path, n=300, seed=0)
+    assert pts.shape == (300, 3)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, pts)
+    assert dist.max() < 1e-5

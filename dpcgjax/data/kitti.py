@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
 
-import chex
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -127,6 +126,13 @@ def transform_from_box(corners: np.ndarray) -> KittiTransform:
     return KittiTransform(tuple(center.tolist()), yaw, scale)
 
 
+def _points3(points: np.ndarray, who: str) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{who} expects points of shape [N, 3], got {list(points.shape)}")
+    return points
+
+
 def normalize(points: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, KittiTransform]:
     """PCN's KITTI normalisation: ``((p - center) @ R(yaw) / length) @ SWAP_YZ``.
 
@@ -138,9 +144,7 @@ def normalize(points: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, Kitt
       ``(points_n [N, 3] float32, transform)``: the car with its box centred, nose along +x,
       length 1, up along +y (the PCN/ShapeNet frame), and what undoes it.
     """
-    points = np.asarray(points)
-    chex.assert_rank(points, 2)
-    chex.assert_axis_dimension(points, 1, 3)
+    points = _points3(points, "normalize")
     t = transform_from_box(corners)
     out = ((points.astype(np.float64) - t.center) @ t.rotation / t.scale) @ _SWAP_YZ
     return out.astype(np.float32), t
@@ -148,9 +152,7 @@ def normalize(points: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, Kitt
 
 def denormalize(points_n: np.ndarray, transform: KittiTransform) -> np.ndarray:
     """The inverse of `normalize`: ``(p_n @ SWAP_YZ) * length @ R(yaw)^T + center``, ``[N, 3]``."""
-    points_n = np.asarray(points_n)
-    chex.assert_rank(points_n, 2)
-    chex.assert_axis_dimension(points_n, 1, 3)
+    points_n = _points3(points_n, "denormalize")
     t = transform
     out = (points_n.astype(np.float64) @ _SWAP_YZ) * t.scale @ t.rotation.T + np.asarray(t.center)
     return out.astype(np.float32)

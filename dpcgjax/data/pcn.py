@@ -25,6 +25,7 @@ import os
 import struct
 import zipfile
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple
 
@@ -179,7 +180,7 @@ class PackedSplit:
     def n_models(self) -> int:
         return len(self.complete)
 
-    @property
+    @cached_property  # fine on a frozen dataclass: it writes __dict__, not the fields
     def labels(self) -> np.ndarray:
         """``[M] int32``: each model's index in CATEGORIES (-1 for a synset outside PCN's 8)."""
         return np.array([_LABEL.get(str(t), -1) for t in self.taxonomy_ids], dtype=np.int32)

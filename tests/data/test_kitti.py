@@ -83,6 +83,8 @@ def test_file_errors(tmp_path):
         kitti.parse_car_id("car_3")
     with pytest.raises(FileNotFoundError, match="no such box file"):
         kitti.read_bbox(tmp_path / "none.txt")
+    with pytest.raises(ValueError, match=r"normalize expects points of shape \[N, 3\]"):
+        kitti.normalize(np.zeros((4, 2)), kitti.box_corners((0, 0, 0), 0.0, 4, 2, 1.5))
     with pytest.raises(ValueError, match=r"8 finite corners \[8, 3\]"):
         kitti.normalize(np.zeros((4, 3)), np.zeros((4, 3)))
 
