@@ -91,15 +91,13 @@ def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Itera
     """An endless stream of training batches, deterministic by (seed, step): a resumed run at
     step s sees exactly the batches an uninterrupted run sees from step s."""
     spe = steps_per_epoch(packed, cfg.batch_size)
-    epoch, skip = divmod(start_step, spe)
+    epoch, start = divmod(start_step, spe)
     while True:
-        for i, b in enumerate(
-            batch_iterator(packed, cfg.batch_size, cfg.data.n_input, seed=cfg.seed, epoch=epoch, n_gt=cfg.n_gt)
+        for b in batch_iterator(
+            packed, cfg.batch_size, cfg.data.n_input, seed=cfg.seed, epoch=epoch, n_gt=cfg.n_gt, start=start
         ):
-            if i < skip:
-                continue
             yield {"partial": b["partial"], "complete": b["complete"]}
-        epoch, skip = epoch + 1, 0
+        epoch, start = epoch + 1, 0
 
 
 def validation_items(packed: PackedSplit, n_val: int | None, seed: int = 0):
