@@ -1,0 +1,268 @@
+"""Build the embedded synthetic benchmark in PCN's on-disk layout (paper IV-A1, synthesised).
+
+For each category, `per_category` procedural models are split into train / val / test
+(val = test = max(1, round(0.1 * N)), train the rest). Every model gets a 16384-point ground
+truth and depth partials (8 views in train, view 00 in val/test, as PCN):
+
+    DIR/{train,val,test}/partial/<synset>/<model_id>/NN.pcd
+    DIR/{train,val,test}/complete/<synset>/<model_id>.pcd
+    DIR/PCN.json                      (PCN's split-file schema)
+    DIR/cache/{train,val,test}.npz    (dpcgjax.data.pcn.pack_split)
+    DIR/synthetic.json                (the build parameters)
+
+Model `i` of category `c` draws all its randomness from `default_rng([seed, c, i])` (shape and
+ground truth) and `default_rng([seed, c, i, 1])` (views), so the set depends on the seed only,
+never on the worker order. A model is written into a temporary folder and renamed into place,
+its ground truth last, so an interrupted build resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import pathlib
+import shutil
+import tempfile
+from collections.abc import Sequence
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dpcgjax.data.partials import N_VIEWS, depth_views
+from dpcgjax.data.synthetic import CATEGORIES, N_COMPLETE, SYNSETS, make_model
+
+DEFAULT_PER_CATEGORY = 80  # ~2 minutes on 2 cores (see the report in build's docstring)
+SPLITS = ("train", "val", "test")
+VIEWS_PER_SPLIT = {"train": N_VIEWS, "val": 1, "test": 1}
+MANIFEST = "synthetic.json"
+ENV_ROOT = "DPCGJAX_DATA"
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelTask:
+    """One model to write: which category and index, which split, and its seed."""
+
+    category: str
+    index: int
+    split: str
+    seed: int
+
+    @property
+    def model_id(self) -> str:
+        return f"syn_{self.category}_{self.index:05d}"
+
+    @property
+    def rng_key(self) -> list[int]:
+        return [self.seed, CATEGORIES.index(self.category), self.index]
+
+
+def default_root() -> pathlib.Path:
+    """`$DPCGJAX_DATA` if set, else ``data/synthetic`` (relative to the working directory)."""
+    return pathlib.Path(os.environ.get(ENV_ROOT) or "data/synthetic")
+
+
+def split_sizes(per_category: int) -> dict[str, int]:
+    """Models per split for one category: val = test = max(1, round(0.1 N)), train the rest."""
+    if per_category < 3:
+        raise ValueError(f"per_category must be at least 3 (one model per split), got {per_category}")
+    n_eval = max(1, round(0.1 * per_category))
+    return {"train": per_category - 2 * n_eval, "val": n_eval, "test": n_eval}
+
+
+def _check_categories(categories: Sequence[str]) -> tuple[str, ...]:
+    categories = tuple(categories)
+    unknown = [c for c in categories if c not in CATEGORIES]
+    if unknown or not categories:
+        raise ValueError(f"unknown or no categories {unknown or list(categories)}; choose from {CATEGORIES}")
+    return tuple(c for c in CATEGORIES if c in categories)  # PCN order, no repeats
+
+
+def plan(per_category: int, seed: int = 0, categories: Sequence[str] = CATEGORIES) -> list[ModelTask]:
+    """Every model of a build: per category, indices 0.. go to train, then val, then test."""
+    sizes = split_sizes(per_category)
+    tasks = []
+    for category in _check_categories(categories):
+        index = 0
+        for split in SPLITS:
+            for _ in range(sizes[split]):
+                tasks.append(ModelTask(category, index, split, int(seed)))
+                index += 1
+    return tasks
+
+
+def model_paths(root: pathlib.Path, task: ModelTask) -> tuple[pathlib.Path, list[pathlib.Path]]:
+    """(ground-truth file, view files) of `task` under `root`."""
+    synset = SYNSETS[task.category]
+    complete = root / task.split / "complete" / synset / f"{task.model_id}.pcd"
+    folder = root / task.split / "partial" / synset / task.model_id
+    return complete, [folder / f"{v:02d}.pcd" for v in range(VIEWS_PER_SPLIT[task.split])]
+
+
+def is_done(root: pathlib.Path, task: ModelTask) -> bool:
+    """True when the model's ground truth and all its views are on disk."""
+    complete, views = model_paths(root, task)
+    return complete.exists() and all(v.exists() for v in views)
+
+
+def model_data(task: ModelTask) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(complete [16384, 3], views [K_v, 3] each) of a task, computed from its seed alone."""
+    mesh, complete = make_model(task.category, task.rng_key, N_COMPLETE)
+    views = depth_views(mesh, VIEWS_PER_SPLIT[task.split], np.random.default_rng([*task.rng_key, 1]))
+    return complete, views
+
+
+def write_model(root: pathlib.Path, task: ModelTask) -> str:
+    """Compute and write one model atomically (views first, the ground truth last); its id."""
+    from dpcgjax.io import write_points
+
+    complete, views = model_data(task)
+    complete_path, view_paths = model_paths(root, task)
+    tmp_root = root / ".tmp"
+    tmp_root.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f"{task.model_id}-", dir=tmp_root))
+    try:
+        for path, view in zip(view_paths, views):
+            write_points(tmp / "partial" / path.name, view)
+        write_points(tmp / "complete.pcd", complete)
+        folder = view_paths[0].parent
+        if folder.exists():  # left by an interrupted write: its ground truth never landed
+            shutil.rmtree(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        complete_path.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp / "partial", folder)
+        os.replace(tmp / "complete.pcd", complete_path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return task.model_id
+
+
+def _write_model_job(args: tuple[str, ModelTask]) -> str:
+    return write_model(pathlib.Path(args[0]), args[1])
+
+
+def _manifest(per_category: int, seed: int, categories: tuple[str, ...]) -> dict:
+    return {"per_category": int(per_category), "seed": int(seed), "categories": list(categories),
+            "n_complete": N_COMPLETE, "views": VIEWS_PER_SPLIT}
+
+
+def _read_manifest(root: pathlib.Path) -> dict | None:
+    path = root / MANIFEST
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _check_manifest(root: pathlib.Path, wanted: dict) -> None:
+    found = _read_manifest(root)
+    if found is not None and found != wanted:
+        raise ValueError(
+            f"{root} already holds a synthetic build with per_category={found.get('per_category')}, "
+            f"seed={found.get('seed')}, categories={found.get('categories')}; asked for "
+            f"per_category={wanted['per_category']}, seed={wanted['seed']}, categories={wanted['categories']}. "
+            "Choose another output folder or delete this one.")
+    if found is None and root.exists() and any(root.iterdir()):
+        raise ValueError(f"{root} exists, is not empty and is not a synthetic build (no {MANIFEST}); "
+                         "choose an empty or new output folder")
+
+
+def write_split_file(root: pathlib.Path, tasks: Sequence[ModelTask]) -> pathlib.Path:
+    """Write ``root/PCN.json``: a list of {taxonomy_id, taxonomy_name, train, val, test}."""
+    entries = []
+    for category in dict.fromkeys(t.category for t in tasks):
+        ids = {s: [t.model_id for t in tasks if t.category == category and t.split == s] for s in SPLITS}
+        entries.append({"taxonomy_id": SYNSETS[category], "taxonomy_name": category, **ids})
+    path = root / "PCN.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(entries, indent=4))
+    os.replace(tmp, path)
+    return path
+
+
+def build(
+    out: str | os.PathLike | None = None,
+    per_category: int = DEFAULT_PER_CATEGORY,
+    seed: int = 0,
+    workers: int | None = None,
+    categories: Sequence[str] = CATEGORIES,
+    progress: bool = True,
+) -> pathlib.Path:
+    """Build (or resume) the synthetic benchmark at `out` and pack its split caches.
+
+    Args:
+      out: output folder (default `default_root()`).
+      per_category: models per category, split as `split_sizes`.
+      seed: dataset seed; the same seed gives the same files.
+      workers: processes (default: all cores); 1 runs in this process.
+      categories: a subset of `CATEGORIES` (tests build one or two).
+      progress: show tqdm bars.
+
+    Returns:
+      The dataset root.
+    """
+    from dpcgjax.data.pcn import pack_split
+
+    root = pathlib.Path(out) if out is not None else default_root()
+    categories = _check_categories(categories)
+    tasks = plan(per_category, seed, categories)
+    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    wanted = _manifest(per_category, seed, categories)
+    _check_manifest(root, wanted)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / MANIFEST).write_text(json.dumps(wanted, indent=2))
+    todo = [t for t in tasks if not is_done(root, t)]
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="synthetic models", unit="model",
+               disable=not progress)
+    with bar:
+        if workers == 1 or len(todo) <= 1:
+            for task in todo:
+                write_model(root, task)
+                bar.update()
+        else:
+            # spawn, not fork: the caller may have started JAX's threads
+            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+                for _ in pool.imap_unordered(_write_model_job, [(str(root), t) for t in todo], chunksize=1):
+                    bar.update()
+    shutil.rmtree(root / ".tmp", ignore_errors=True)
+    write_split_file(root, tasks)
+    for split in SPLITS:
+        pack_split(root, split, progress=progress)
+    return root
+
+
+def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int | None = None) -> bool:
+    """True when `root` holds a finished build (with these parameters, where given)."""
+    from dpcgjax.data.pcn import cache_path
+
+    root = pathlib.Path(root)
+    found = _read_manifest(root)
+    if found is None or not (root / "PCN.json").exists():
+        return False
+    if (per_category is not None and found["per_category"] != per_category) or (seed is not None and found["seed"] != seed):
+        return False
+    return all(cache_path(root, s).exists() for s in SPLITS)
+
+
+def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | None = None, seed: int = 0,
+                   workers: int | None = None, progress: bool = True) -> pathlib.Path:
+    """The synthetic benchmark's root, built (or resumed) first if it is not finished.
+
+    With `root=None` the default build (`DEFAULT_PER_CATEGORY`, seed 0) lives at
+    `default_root()`; other sizes or seeds get a sibling ``<default_root>-n<N>-s<seed>``, so
+    builds of different sizes never collide. An explicit `root` holding a build with other
+    parameters raises ValueError. `per_category=None` accepts whatever size `root` holds
+    (else `DEFAULT_PER_CATEGORY`).
+    """
+    if root is None:
+        base = default_root()
+        n = DEFAULT_PER_CATEGORY if per_category is None else per_category
+        root = base if (n, seed) == (DEFAULT_PER_CATEGORY, 0) else base.with_name(f"{base.name}-n{n}-s{seed}")
+        per_category = n
+    root = pathlib.Path(root)
+    if per_category is None:
+        found = _read_manifest(root)
+        per_category = found["per_category"] if found else DEFAULT_PER_CATEGORY
+    if is_built(root, per_category, seed):
+        return root
+    return build(root, per_category, seed, workers, progress=progress)
