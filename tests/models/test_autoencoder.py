@@ -49,8 +49,10 @@ def test_encode_decode_methods_compose_to_call(name):
     pts = jax.random.normal(jax.random.key(1), (2, 50, 3))  # another N than at init
     mask = jnp.arange(50)[None] < jnp.array([[50], [31]])
     out = jax.jit(model.apply)({"params": params}, pts, mask)
-    gfv = model.apply({"params": params}, pts, mask, method=AutoEncoder.encode)
-    coarse, dense = model.apply({"params": params}, gfv, method=AutoEncoder.decode)
+    encode = jax.jit(lambda p, x, m: model.apply({"params": p}, x, m, method=AutoEncoder.encode))
+    decode = jax.jit(lambda p, g: model.apply({"params": p}, g, method=AutoEncoder.decode))
+    gfv = encode(params, pts, mask)
+    coarse, dense = decode(params, gfv)
     np.testing.assert_allclose(out["gfv"], gfv, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(out["dense"], dense, rtol=1e-5, atol=1e-6)
     assert coarse.shape == (2, cfg.n_coarse, 3) and dense.shape == (2, cfg.n_dense, 3)

@@ -1,3 +1,4 @@
+import dataclasses
 import functools
 
 import jax
@@ -139,3 +140,9 @@ def test_bad_gfv_raises():
         Decoder(TINY).apply({"params": params}, gfv[:, :10])
     with pytest.raises(ValueError, match="gfv must have shape"):
         Decoder(TINY).apply({"params": params}, gfv[0])
+
+
+def test_local_k_larger_than_coarse_raises():
+    cfg = dataclasses.replace(TINY, local_k=TINY.n_coarse + 1)
+    with pytest.raises(ValueError, match="local_k must be in"):
+        Decoder(cfg).init(jax.random.key(0), jnp.zeros((1, cfg.gfv_dim)))

@@ -14,7 +14,7 @@ TINY = preset("tiny")[0].model
 
 def _init_with_gamma(cfg, points, gamma):
     """Encoder params with the attention gamma set, so attention actually changes F."""
-    params = Encoder(cfg).init(jax.random.key(0), points)["params"]
+    params = jax.jit(Encoder(cfg).init)(jax.random.key(0), points)["params"]
     params = flax.core.unfreeze(params)
     params["attention"]["gamma"] = jnp.asarray(gamma, jnp.float32)
     return params
@@ -48,30 +48,30 @@ def test_attention_params_follow_sagan():
 def test_padded_masked_cloud_gives_unpadded_gfv():
     a, b = _cloud(30, 1), _cloud(19, 2)
     params = _init_with_gamma(TINY, a[None], 0.8)
-    enc = Encoder(TINY)
-    ref_a = enc.apply({"params": params}, a[None])
-    ref_b = enc.apply({"params": params}, b[None])
+    apply = jax.jit(Encoder(TINY).apply)
+    ref_a = apply({"params": params}, a[None])
+    ref_b = apply({"params": params}, b[None])
     # Pad b with far-away junk: if padding leaked into a max-pool or the attention it would show.
     junk = 50.0 + _cloud(11, 3)
     batch = jnp.stack([a, jnp.concatenate([b, junk])])
     mask = jnp.stack([jnp.ones(30, bool), jnp.arange(30) < 19])
-    out = enc.apply({"params": params}, batch, mask)
+    out = apply({"params": params}, batch, mask)
     np.testing.assert_allclose(out[0], ref_a[0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out[1], ref_b[0], rtol=1e-5, atol=1e-5)
     # Without the mask the junk changes the GFV (the check above can fail).
-    unmasked = enc.apply({"params": params}, batch)
+    unmasked = apply({"params": params}, batch)
     assert np.abs(np.asarray(unmasked[1] - ref_b[0])).max() > 1e-2
 
 
 def test_attention_is_active_and_permutation_invariant():
     a = _cloud(25, 4)
     params = _init_with_gamma(TINY, a[None], 0.8)
-    enc = Encoder(TINY)
-    out = enc.apply({"params": params}, a[None])
+    apply = jax.jit(Encoder(TINY).apply)
+    out = apply({"params": params}, a[None])
     perm = jax.random.permutation(jax.random.key(5), 25)
-    np.testing.assert_allclose(enc.apply({"params": params}, a[perm][None]), out, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(apply({"params": params}, a[perm][None]), out, rtol=1e-5, atol=1e-5)
     params0 = _init_with_gamma(TINY, a[None], 0.0)
-    assert np.abs(np.asarray(enc.apply({"params": params0}, a[None]) - out)).max() > 1e-3
+    assert np.abs(np.asarray(apply({"params": params0}, a[None]) - out)).max() > 1e-3
 
 
 def test_gfv_is_max_of_linear_features():
