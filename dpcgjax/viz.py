@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-VIEW = {"elev": 25.0, "azim": -35.0}  # one camera for every panel
+VIEW = {"elev": 25.0, "azim": -55.0}  # one camera for every panel
 LIMIT = 0.5  # half-side of the plotted cube; normalised clouds fit inside it
 
 
@@ -108,4 +108,4 @@ def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2
         views = depth_views(mesh, n_partials, np.random.default_rng([seed, ci, 0, 1]))
         rows.append([complete, *views])
         titles.append([f"{name}: complete ({len(complete)})", *(f"depth view {k} ({len(v)})" for k, v in enumerate(views))])
-    return plot_clouds(rows, titles, path, point_size=0.3)
+    return plot_clouds(rows, titles, path, point_size=0.35, panel_size=2.8)

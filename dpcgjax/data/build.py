@@ -31,10 +31,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dpcgjax.data.partials import N_VIEWS, depth_views
+from dpcgjax.data.pcn import SPLITS, cache_path, pack_split
 from dpcgjax.data.synthetic import CATEGORIES, N_COMPLETE, SYNSETS, make_model
 
-DEFAULT_PER_CATEGORY = 80  # ~2 minutes on 2 cores (see the report in build's docstring)
-SPLITS = ("train", "val", "test")
+DEFAULT_PER_CATEGORY = 80  # 640 models, 4096 train views: 35-41 s on 2 shared cores, 364 MB
 VIEWS_PER_SPLIT = {"train": N_VIEWS, "val": 1, "test": 1}
 MANIFEST = "synthetic.json"
 ENV_ROOT = "DPCGJAX_DATA"
@@ -199,8 +199,6 @@ def build(
     Returns:
       The dataset root.
     """
-    from dpcgjax.data.pcn import pack_split
-
     root = pathlib.Path(out) if out is not None else default_root()
     categories = _check_categories(categories)
     tasks = plan(per_category, seed, categories)
@@ -231,38 +229,40 @@ def build(
     return root
 
 
-def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int | None = None) -> bool:
-    """True when `root` holds a finished build (with these parameters, where given)."""
-    from dpcgjax.data.pcn import cache_path
-
+def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int | None = None,
+             categories: Sequence[str] | None = CATEGORIES) -> bool:
+    """True when `root` holds a finished build (with these parameters, where not None)."""
     root = pathlib.Path(root)
     found = _read_manifest(root)
     if found is None or not (root / "PCN.json").exists():
         return False
-    if (per_category is not None and found["per_category"] != per_category) or (seed is not None and found["seed"] != seed):
-        return False
+    for key, value in (("per_category", per_category), ("seed", seed),
+                       ("categories", None if categories is None else list(_check_categories(categories)))):
+        if value is not None and found.get(key) != value:
+            return False
     return all(cache_path(root, s).exists() for s in SPLITS)
 
 
-def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | None = None, seed: int = 0,
+def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | None = None, seed: int | None = None,
                    workers: int | None = None, progress: bool = True) -> pathlib.Path:
     """The synthetic benchmark's root, built (or resumed) first if it is not finished.
 
     With `root=None` the default build (`DEFAULT_PER_CATEGORY`, seed 0) lives at
     `default_root()`; other sizes or seeds get a sibling ``<default_root>-n<N>-s<seed>``, so
-    builds of different sizes never collide. An explicit `root` holding a build with other
-    parameters raises ValueError. `per_category=None` accepts whatever size `root` holds
-    (else `DEFAULT_PER_CATEGORY`).
+    builds of different sizes never collide. With an explicit `root`, `per_category=None` or
+    `seed=None` accept what `root` holds (a new build uses `DEFAULT_PER_CATEGORY` and seed 0),
+    and a build there with other parameters raises ValueError.
     """
     if root is None:
         base = default_root()
         n = DEFAULT_PER_CATEGORY if per_category is None else per_category
-        root = base if (n, seed) == (DEFAULT_PER_CATEGORY, 0) else base.with_name(f"{base.name}-n{n}-s{seed}")
-        per_category = n
+        s = 0 if seed is None else seed
+        root = base if (n, s) == (DEFAULT_PER_CATEGORY, 0) else base.with_name(f"{base.name}-n{n}-s{s}")
+        per_category, seed = n, s
     root = pathlib.Path(root)
-    if per_category is None:
-        found = _read_manifest(root)
-        per_category = found["per_category"] if found else DEFAULT_PER_CATEGORY
+    found = _read_manifest(root) or {}
+    per_category = found.get("per_category", DEFAULT_PER_CATEGORY) if per_category is None else per_category
+    seed = found.get("seed", 0) if seed is None else seed
     if is_built(root, per_category, seed):
         return root
     return build(root, per_category, seed, workers, progress=progress)

@@ -534,17 +534,17 @@ def _car(p: Params) -> Parts:
 def _watercraft_params(rng: np.random.Generator) -> Params:
     kind = _pick(rng, ("motorboat", "sailboat", "ship", "canoe"), p=(0.32, 0.3, 0.28, 0.1))
     beam = {"motorboat": (0.28, 0.38), "sailboat": (0.25, 0.32), "ship": (0.12, 0.17), "canoe": (0.1, 0.15)}[kind]
-    depth = {"motorboat": (0.1, 0.15), "sailboat": (0.09, 0.13), "ship": (0.09, 0.13), "canoe": (0.05, 0.08)}[kind]
+    depth = {"motorboat": (0.14, 0.2), "sailboat": (0.1, 0.14), "ship": (0.1, 0.14), "canoe": (0.05, 0.08)}[kind]
     return {
         "kind": kind,
         "beam": _u(rng, *beam),
         "depth": _u(rng, *depth),
-        "sheer": _u(rng, 0.01, 0.06),
+        "sheer": _u(rng, 0.02, 0.07),
         "hull": _pick(rng, ("v", "round")),
         "bow_len": _u(rng, 0.3, 0.5),
         "transom": _u(rng, 0.6, 0.9) if kind in ("motorboat", "ship") else (_u(rng, 0.4, 0.75) if kind == "sailboat" else 0.03),
         "cabin_len": _u(rng, 0.22, 0.38),
-        "cabin_h": _u(rng, 0.06, 0.12),
+        "cabin_h": _u(rng, 0.1, 0.16),
         "mast_h": _u(rng, 0.8, 1.2),
         "jib": bool(rng.random() < 0.7),
         "decks": int(rng.integers(1, 4)),
@@ -554,7 +554,7 @@ def _watercraft_params(rng: np.random.Generator) -> Params:
 
 def _hull_half_width(u: float, p: Params) -> float:
     """Hull half-width at station u (0 = bow, 1 = stern)."""
-    bow = np.sin(np.pi / 2 * min(u / p["bow_len"], 1.0)) ** 0.7
+    bow = np.sin(np.pi / 2 * min(u / p["bow_len"], 1.0))
     stern = 1 - (1 - p["transom"]) * max(0.0, (u - 0.6) / 0.4) ** 2
     return max(0.004, p["beam"] / 2 * bow * stern)
 
@@ -562,7 +562,7 @@ def _hull_half_width(u: float, p: Params) -> float:
 def _watercraft(p: Params) -> Parts:
     dep, q = p["depth"], (1.1 if p["hull"] == "v" else 3.0)
     stations = []
-    for u in np.linspace(0, 1, 17):
+    for u in np.linspace(0, 1, 21) ** 1.3:  # denser stations where the bow curves
         w = _hull_half_width(u, p)
         deck = dep + p["sheer"] * (1 - u) ** 2
         keel = 0.7 * dep * max(0.0, 1 - u / 0.3) ** 2  # the forefoot rises towards the bow
@@ -576,7 +576,7 @@ def _watercraft(p: Params) -> Parts:
         x1 = x0 - p["cabin_len"]
         hc = p["cabin_h"]
         prof = [(x1, dep - 0.01), (x0 + 0.02, dep - 0.01), (x0 - 0.6 * p["cabin_len"] * 0.5, dep + hc), (x1 + 0.02, dep + hc)]
-        parts.append(prism(prof, -0.33 * beam, 0.33 * beam))
+        parts.append(prism(prof, -0.36 * beam, 0.36 * beam))
     elif kind == "sailboat":
         xm = 0.5 - 0.4
         top = dep + p["mast_h"] * 0.55
@@ -590,10 +590,10 @@ def _watercraft(p: Params) -> Parts:
     elif kind == "ship":  # stacked superstructure decks aft of midships, then funnels
         x_aft = 0.5 - 0.62
         for k in range(p["decks"]):
-            ln, wd = 0.26 - 0.06 * k, 0.8 * beam - 0.1 * beam * k
-            y0 = dep - 0.005 + 0.045 * k
-            parts.append(box_span([x_aft - ln / 2, y0, -wd / 2], [x_aft + ln / 2, y0 + 0.045, wd / 2]))
-        ytop = dep + 0.045 * p["decks"]
+            ln, wd = 0.3 - 0.07 * k, 0.8 * beam - 0.1 * beam * k
+            y0 = dep - 0.005 + 0.055 * k
+            parts.append(box_span([x_aft - ln / 2, y0, -wd / 2], [x_aft + ln / 2, y0 + 0.055, wd / 2]))
+        ytop = dep + 0.055 * p["decks"]
         for f in range(p["funnels"]):
             xf = x_aft - 0.05 - 0.08 * f
             parts.append(frustum([xf, ytop - 0.01, 0], [xf, ytop + 0.07, 0], 0.025, 0.02, 12))
