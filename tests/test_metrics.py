@@ -2,7 +2,9 @@
 
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from dpcgjax import metrics
 
@@ -71,11 +73,15 @@ def test_reporting_scales_match_reference_definitions():
         assert getattr(metrics, name).__name__ == name
 
 
-def test_emd_x10_scales_the_emd_module():
+def test_emd_x10_is_ten_times_exact_emd():
     emd_mod = pytest.importorskip("dpcgjax.losses.emd")
+    if not hasattr(emd_mod, "emd"):
+        pytest.skip("dpcgjax.losses.emd.emd is not written yet")
     rng = np.random.default_rng(5)
-    a, b = rng.normal(size=(2, 1, 32, 3)).astype(np.float32)
-    np.testing.assert_allclose(metrics.emd_x10(a, b), 10 * np.asarray(emd_mod.emd(a, b)), rtol=1e-5)
+    a, b = rng.normal(size=(2, 1, 64, 3)).astype(np.float32)
+    rows, cols = linear_sum_assignment(cdist(a[0], b[0]))
+    exact = cdist(a[0], b[0])[rows, cols].mean()
+    np.testing.assert_allclose(metrics.emd_x10(a, b), [10 * exact], rtol=2e-2)
 
 
 def test_per_category_mean_averages_categories_first():

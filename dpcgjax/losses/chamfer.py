@@ -220,7 +220,15 @@ def _knn_brute(x, y, xm, ym):
     return jax.lax.map(lambda a: _knn_brute_pair(*a), (x, y, xm, ym))
 
 
-def nearest_indices(x, y, x_mask=None, y_mask=None, backend: str = "auto"):
+def _nearest_indices(x, y, x_mask, y_mask, backend: str):
+    x, y = jax.lax.stop_gradient(x), jax.lax.stop_gradient(y)  # integer output: no gradient
+    xm = jnp.ones(x.shape[:2], bool) if x_mask is None else x_mask
+    ym = jnp.ones(y.shape[:2], bool) if y_mask is None else y_mask
+    search = _knn_kdtree if _resolve_backend(backend) == "kdtree" else _knn_brute
+    return search(x, y, xm, ym)
+
+
+def nearest_indices(x, y, *, x_mask=None, y_mask=None, backend: str = "auto"):
     """Exact nearest-neighbour indices in both directions (no gradient).
 
     Args:
@@ -234,12 +242,11 @@ def nearest_indices(x, y, x_mask=None, y_mask=None, backend: str = "auto"):
       (idx_xy [B, N] int32: nearest valid y of each x, idx_yx [B, M] int32: nearest valid x
       of each y). Entries of padding points are arbitrary.
     """
-    backend = _resolve_backend(backend)
-    x, y = jax.lax.stop_gradient(x), jax.lax.stop_gradient(y)
-    xm = jnp.ones(x.shape[:2], bool) if x_mask is None else x_mask
-    ym = jnp.ones(y.shape[:2], bool) if y_mask is None else y_mask
-    search = _knn_kdtree if backend == "kdtree" else _knn_brute
-    return search(x, y, xm, ym)
+    x, y, x_mask, y_mask = validate_pair(x, y, x_mask, y_mask)
+    idx_xy, idx_yx = _nearest_indices(x, y, x_mask, y_mask, backend)
+    chex.assert_shape(idx_xy, x.shape[:2])
+    chex.assert_shape(idx_yx, y.shape[:2])
+    return idx_xy, idx_yx
 
 
 # ----------------------------------------------------------------------------- distances
@@ -252,7 +259,7 @@ def _gathered_sq_dists(x, y, idx):
 
 
 def _nearest_sq_dists(x, y, x_mask, y_mask, backend):
-    idx_xy, idx_yx = nearest_indices(x, y, x_mask, y_mask, backend)
+    idx_xy, idx_yx = _nearest_indices(x, y, x_mask, y_mask, backend)
     return _gathered_sq_dists(x, y, idx_xy), _gathered_sq_dists(y, x, idx_yx)
 
 
@@ -268,7 +275,6 @@ def nearest_sq_dists(x, y, *, x_mask=None, y_mask=None, backend: str = "auto"):
        d2 [B, M]: squared distance of each y to its nearest valid x).
     """
     x, y, x_mask, y_mask = validate_pair(x, y, x_mask, y_mask)
-    _resolve_backend(backend)
     d1, d2 = _nearest_sq_dists(x, y, x_mask, y_mask, backend)
     chex.assert_shape(d1, x.shape[:2])
     chex.assert_shape(d2, y.shape[:2])
