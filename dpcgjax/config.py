@@ -50,7 +50,7 @@ class DataConfig:
 
     root: str | None = None
     n_input: int = 2048  # partials are resampled to this many points (PCN's resample_pcd)
-    per_category: int = 48  # synthetic models per category (train split gets the rest)
+    per_category: int = 200  # synthetic models per category (10 % val, 10 % test, the rest train)
     seed: int = 0
 
 
@@ -121,7 +121,7 @@ def _cpu() -> tuple[EDConfig, GANConfig]:
     ed = EDConfig(
         name="cpu",
         model=model,
-        data=DataConfig(n_input=1024, per_category=48),
+        data=DataConfig(n_input=1024),
         batch_size=8,
         num_steps=3_000,
         lr=3e-4,

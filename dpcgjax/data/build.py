@@ -34,7 +34,7 @@ from dpcgjax.data.partials import N_VIEWS, depth_views
 from dpcgjax.data.pcn import SPLITS, cache_path, pack_split
 from dpcgjax.data.synthetic import CATEGORIES, N_COMPLETE, SYNSETS, make_model
 
-DEFAULT_PER_CATEGORY = 80  # 640 models, 4096 train views: 35-41 s on 2 shared cores, 364 MB
+DEFAULT_PER_CATEGORY = 200  # 1600 models, 10240 train views (80 per category took 35-41 s on 2 shared cores)
 VIEWS_PER_SPLIT = {"train": N_VIEWS, "val": 1, "test": 1}
 MANIFEST = "synthetic.json"
 ENV_ROOT = "DPCGJAX_DATA"

@@ -1,0 +1,174 @@
+"""What every experiment shares: which runs hold which model, training the missing ones, the
+evaluation items, and writing a table, a JSON file and figures under `results/<name>/`.
+
+Every model is trained by the same two pipelines (`dpcgjax.train.ed`, `dpcgjax.train.gan`)
+with a config switch, and every completion goes through `dpcgjax.completion.complete_batch`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from dpcgjax import config as C
+from dpcgjax.completion import complete_batch
+from dpcgjax.train import loop
+
+# The paper's rows, in its order (Tables I-III, VII). TopNet is trained only when asked for.
+MODELS = ("fc", "folding", "pcn", "ned", "dpcg")
+LABELS = {"fc": "FC", "folding": "Folding", "topnet": "TopNet", "pcn": "PCN", "ned": "N-DPC", "dpcg": "DPCG-Net (ours)"}
+RATIOS = (0.3, 0.5, 0.6, 0.8)
+
+
+@dataclass(frozen=True)
+class Runs:
+    """Where the runs of a preset live: `runs/ed-<preset>[-<decoder>]`, `runs/gan-<preset>[-<variant>]`."""
+
+    preset: str = "cpu"
+    root: pathlib.Path = pathlib.Path("runs")
+    data: str | None = None  # dataset root; None = the embedded synthetic set
+    baseline_steps: int | None = None  # override the ED steps for baselines (None: same as N-DPC)
+
+    def ed_dir(self, decoder: str = "ndpc") -> pathlib.Path:
+        return self.root / (f"ed-{self.preset}" if decoder == "ndpc" else f"ed-{self.preset}-{decoder}")
+
+    def gan_dir(self, feature_loss: str = "l1", chunk: int | None = None) -> pathlib.Path:
+        default_chunk = C.preset(self.preset)[1].chunk
+        if feature_loss == "l1" and chunk in (None, default_chunk):
+            return self.root / f"gan-{self.preset}"
+        return self.root / f"gan-{self.preset}-{feature_loss}-d{chunk or default_chunk}"
+
+    def ed_config(self, decoder: str = "ndpc") -> C.EDConfig:
+        from dpcgjax.models.baselines import with_decoder
+
+        cfg, _ = C.preset(self.preset)
+        if self.data:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=self.data))
+        if decoder != "ndpc":
+            cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, decoder))
+            if self.baseline_steps:
+                cfg = dataclasses.replace(cfg, num_steps=self.baseline_steps)
+        return cfg
+
+
+def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> pathlib.Path:
+    """The workdir of a finished ED run of `decoder`, training (or resuming) it if needed."""
+    from dpcgjax.train import ed
+
+    workdir = runs.ed_dir(decoder)
+    if not (workdir / "summary.json").exists():
+        if not train_missing:
+            raise FileNotFoundError(f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config {runs.preset}" + (f" --decoder {decoder}" if decoder != "ndpc" else "") + f" --workdir {workdir}`")
+        print(f"[experiments] training {decoder} in {workdir}")
+        ed.train_and_evaluate(runs.ed_config(decoder), workdir)
+    return workdir
+
+
+def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, train_missing: bool = True) -> pathlib.Path:
+    from dpcgjax.train import gan
+
+    workdir = runs.gan_dir(feature_loss, chunk)
+    if not (workdir / "summary.json").exists():
+        ed_dir = ensure_ed(runs, "ndpc", train_missing)
+        if not train_missing:
+            raise FileNotFoundError(f"no finished GAN run in {workdir}; train it with `make train-gan CONFIG={runs.preset}`")
+        _, cfg = C.preset(runs.preset)
+        cfg = dataclasses.replace(cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk)
+        print(f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}) in {workdir}")
+        gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
+    return workdir
+
+
+def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None) -> tuple[Callable, int]:
+    """(predict [B, n_input, 3] -> dense [B, K, 3], n_input) for one of MODELS (or "topnet")."""
+    from dpcgjax.train.ed import load_ed
+    from dpcgjax.train.gan import load_gan
+
+    decoder = {"ned": "ndpc", "dpcg": "ndpc"}.get(model, model)
+    ed_params, ed_cfg = load_ed(ensure_ed(runs, decoder, train_missing))
+    g_params, gan_cfg = None, None
+    if model == "dpcg":
+        g_params, gan_cfg = load_gan(gan_dir or ensure_gan(runs, train_missing=train_missing), ed_cfg.model.gfv_dim)
+
+    def predict(points):
+        return complete_batch(ed_params, g_params, points, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]
+
+    return predict, ed_cfg.data.n_input
+
+
+def test_items(runs: Runs, n_per_category: int | None = None):
+    """(completes [M, G, 3], depth partials (view 0), labels) of the test split."""
+    from dpcgjax.data.pcn import load_packed
+    from dpcgjax.train.ed import resolve_data, validation_items
+
+    root = resolve_data(runs.ed_config())
+    packed = load_packed(root, "test")
+    n = None if n_per_category is None else n_per_category * len(set(packed.labels.tolist()))
+    partials, completes, labels = validation_items(packed, n)
+    return partials, completes, labels
+
+
+def masked(completes: np.ndarray, ratio: float, seed: int = 0, method: str = "nearest") -> list[np.ndarray]:
+    """Masking test inputs (paper IV-B): remove the ratio x N points nearest a random point
+    (`nearest`), or nearest a random viewpoint (`viewpoint`, PF-Net/PoinTr)."""
+    from dpcgjax.data.partials import mask_partial, viewpoint_crop
+
+    rng = np.random.default_rng([seed, int(round(ratio * 100))])
+    fn = mask_partial if method == "nearest" else viewpoint_crop
+    return [fn(c, ratio, rng) for c in completes]
+
+
+# ---------------------------------------------------------------------------------------------
+# Output.
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence], floatfmt: str = ".3f") -> str:
+    def cell(v):
+        return format(v, floatfmt) if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def out_dir(name: str, root: str | pathlib.Path = "results") -> pathlib.Path:
+    path = pathlib.Path(root) / name
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def write_results(path: pathlib.Path, title: str, tables: dict[str, str], data: dict, notes: Sequence[str] = ()) -> None:
+    """`path/table.md` (every table under its heading, then notes) and `path/results.json`."""
+    md = [f"# {title}", ""]
+    for heading, table in tables.items():
+        md += [f"## {heading}", "", table, ""]
+    md += [f"- {n}" for n in notes]
+    (path / "table.md").write_text("\n".join(md) + "\n")
+    (path / "results.json").write_text(json.dumps(data, indent=2, default=float))
+
+
+def base_parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS), help="preset of the runs to use (or train)")
+    p.add_argument("--runs", default="runs", help="folder of the training runs")
+    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
+    p.add_argument("--out", default="results", help="results folder")
+    p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(LABELS))
+    p.add_argument("--per-category", type=int, default=None, help="test shapes per category (default: all)")
+    p.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
+    p.add_argument("--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders")
+    return p
+
+
+def runs_from(args) -> Runs:
+    return Runs(preset=args.config, root=pathlib.Path(args.runs), data=args.data, baseline_steps=args.baseline_steps)
+
+
+def finished(workdir: pathlib.Path) -> bool:
+    return loop.has_checkpoint(workdir) and (workdir / "summary.json").exists()
