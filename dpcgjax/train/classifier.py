@@ -1,0 +1,430 @@
+"""Training and applying the PointNet classifier of the classification test (paper IV-E, Table VII).
+
+The paper trains the classifier on the ground truths of ShapeNet (PCN's training split) and
+then classifies partial clouds and completions. Here: complete clouds of the train split,
+a fresh random subset of ``n_points`` per model per step, light augmentation (PCN data is
+canonically aligned, so no rotations: an isotropic scale and clipped Gaussian jitter), Adam
+with PointNet's staircase decay, a jitted step and the shared step loop of `train.loop`.
+
+`train_classifier(cfg, root, workdir)` is the notebook entry point; `python -m
+dpcgjax.train.classifier` only parses flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import pathlib
+import tempfile
+import time
+from dataclasses import dataclass
+from typing import Iterator, Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax.training import train_state
+
+from dpcgjax.data.pcn import CATEGORIES, PackedSplit, load_packed
+from dpcgjax.data.pipeline import epoch_order, resample
+from dpcgjax.models.classifier import PointNetClassifier
+from dpcgjax.train import loop
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """The classifier's training run. The paper gives the network, not the schedule: the
+    defaults follow PointNet's recipe (batch 32, Adam 1e-3, x0.7 every 200k samples)."""
+
+    n_points: int = 2048  # points per training cloud (a fresh random subset each step)
+    batch_size: int = 32
+    steps: int = 50_000
+    lr: float = 1e-3
+    seed: int = 0
+    lr_decay_steps: int = 6_250  # 200k samples at batch 32
+    lr_decay_rate: float = 0.7
+    point_mlp: tuple[int, ...] = (64, 128, 256, 1024)  # paper IV-E
+    head_mlp: tuple[int, ...] = (512, 256)  # then n_classes
+    dropout_rate: float = 0.3
+    n_classes: int = len(CATEGORIES)  # labels index dpcgjax.data.pcn.CATEGORIES
+    scale_range: tuple[float, float] = (0.9, 1.1)  # isotropic scale, uniform
+    jitter: float = 0.01  # Gaussian sigma per coordinate (PCN units: the unit-length box)
+    jitter_clip: float = 0.03
+    eval_split: str = "val"
+    n_eval: int | None = None  # evaluate on the first n_eval models of eval_split (None: all)
+    eval_every: int = 2_000
+    ckpt_every: int = 2_000
+    keep: int = 2
+    name: str = "paper"
+
+    def __post_init__(self):
+        positive = {k: getattr(self, k) for k in ("n_points", "batch_size", "steps", "lr_decay_steps",
+                                                    "n_classes", "eval_every", "ckpt_every", "keep")}
+        bad = [k for k, v in positive.items() if int(v) != v or v < 1]
+        if bad:
+            raise ValueError(f"ClassifierConfig: {bad} must be positive integers, got {[positive[k] for k in bad]}")
+        lo, hi = self.scale_range
+        if not (self.lr > 0 and 0 < lo <= hi and self.jitter >= 0 and self.jitter_clip >= 0
+                and 0 <= self.dropout_rate < 1):
+            raise ValueError("ClassifierConfig needs lr > 0, 0 < scale_range[0] <= scale_range[1], "
+                             "jitter >= 0, jitter_clip >= 0 and dropout_rate in [0, 1)")
+
+
+def _cpu() -> ClassifierConfig:
+    return ClassifierConfig(name="cpu", n_points=1024, batch_size=16, steps=600, lr_decay_steps=300,
+                            eval_every=200, ckpt_every=200, n_eval=160)
+
+
+def _tiny() -> ClassifierConfig:
+    return ClassifierConfig(name="tiny", n_points=256, batch_size=8, steps=40, lr=2e-3, lr_decay_steps=1_000,
+                            point_mlp=(32, 64, 128), head_mlp=(64, 32), dropout_rate=0.0,
+                            eval_every=40, ckpt_every=20)
+
+
+PRESETS = {"paper": ClassifierConfig, "cpu": _cpu, "tiny": _tiny}
+
+
+def preset(name: str) -> ClassifierConfig:
+    """The classifier config of a named preset: ``paper``, ``cpu`` (2 cores) or ``tiny`` (tests)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown classifier preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+# ---------------------------------------------------------------------------------------------
+# Model, state, step
+
+
+class TrainState(train_state.TrainState):
+    pass
+
+
+def make_model(cfg: ClassifierConfig) -> PointNetClassifier:
+    return PointNetClassifier(n_classes=cfg.n_classes, point_mlp=cfg.point_mlp, head_mlp=cfg.head_mlp,
+                              dropout_rate=cfg.dropout_rate)
+
+
+def model_from_params(params) -> PointNetClassifier:
+    """The `PointNetClassifier` whose parameters these are (layer widths read off the kernels),
+    so trained params alone are enough to classify."""
+    try:
+        point = params["points"]
+        point_mlp = tuple(point[f"dense_{i}"]["kernel"].shape[1] for i in range(len(point)))
+        heads = sorted(k for k in params if k.startswith("head_"))
+        head_mlp = tuple(params[f"head_{i}"]["kernel"].shape[1] for i in range(len(heads)))
+        n_classes = params["logits"]["kernel"].shape[1]
+    except (KeyError, TypeError, AttributeError, IndexError):
+        raise ValueError("params are not PointNetClassifier parameters (expected 'points/dense_i', "
+                         "'head_i' and 'logits' kernels, as train_classifier returns them)") from None
+    return PointNetClassifier(n_classes=n_classes, point_mlp=point_mlp, head_mlp=head_mlp)
+
+
+def create_train_state(cfg: ClassifierConfig, rng: jax.Array) -> TrainState:
+    model = make_model(cfg)
+    params = jax.jit(model.init)(rng, jnp.zeros((1, cfg.n_points, 3), jnp.float32))["params"]
+    lr = optax.exponential_decay(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate, staircase=True)
+    return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
+
+
+def augment(key: jax.Array, points: jnp.ndarray, cfg: ClassifierConfig) -> jnp.ndarray:
+    """points [B, N, 3] -> [B, N, 3]: one isotropic scale per cloud, clipped jitter per point.
+
+    No rotation: PCN clouds are canonically aligned (up = +y, nose = +x), and so are the
+    partials and completions the classifier is tested on.
+    """
+    k_scale, k_jit = jax.random.split(key)
+    lo, hi = cfg.scale_range
+    scale = jax.random.uniform(k_scale, (points.shape[0], 1, 1), minval=lo, maxval=hi)
+    noise = jnp.clip(cfg.jitter * jax.random.normal(k_jit, points.shape), -cfg.jitter_clip, cfg.jitter_clip)
+    return points * scale + noise
+
+
+def make_train_step(cfg: ClassifierConfig):
+    """A pure, jitted `train_step(state, batch) -> (state, metrics)` that donates the state.
+
+    ``batch``: ``{"points": [B, n_points, 3] f32, "label": [B] i32}``. The step's keys are
+    the seed folded with the step, so a resumed run draws what an uninterrupted one draws.
+    """
+    base_key = jax.random.key(cfg.seed)
+
+    @functools.partial(jax.jit, donate_argnums=(0,))
+    def train_step(state: TrainState, batch: dict):
+        k_aug, k_drop = jax.random.split(jax.random.fold_in(base_key, state.step))
+        points = augment(k_aug, batch["points"], cfg)
+
+        def loss_fn(params):
+            logits = state.apply_fn({"params": params}, points, train=True, rngs={"dropout": k_drop})
+            return optax.softmax_cross_entropy_with_integer_labels(logits, batch["label"]).mean(), logits
+
+        (loss, logits), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        metrics = {"loss": loss, "accuracy": jnp.mean(logits.argmax(-1) == batch["label"]),
+                   "grad_norm": optax.tree.norm(grads)}
+        return state.apply_gradients(grads=grads), metrics
+
+    return train_step
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def training_models(packed: PackedSplit) -> np.ndarray:
+    """``[M'] int64``: the models of a split whose synset is one of PCN's 8 (label >= 0)."""
+    models = np.flatnonzero(packed.labels >= 0)
+    if len(models) == 0:
+        raise ValueError("the split has no model of PCN's 8 categories (all labels are -1); "
+                         f"expected synsets of {CATEGORIES}")
+    return models
+
+
+def batch_at(packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, step: int) -> dict[str, np.ndarray]:
+    """The batch of training step ``step``, a pure function of (seed, step).
+
+    Models go in epochs (a permutation per epoch; fewer models than a batch repeat within
+    it); each complete cloud gives a fresh random ``n_points`` subset.
+
+    Returns:
+      ``{"points": [B, n_points, 3] f32, "label": [B] i32}``.
+    """
+    b = cfg.batch_size
+    per_epoch = max(1, len(models) // b)
+    epoch, i = divmod(step, per_epoch)
+    order = np.resize(models[epoch_order(len(models), cfg.seed, epoch)], per_epoch * b)
+    chosen = order[i * b:(i + 1) * b]
+    rng = np.random.default_rng([cfg.seed, step, 1])
+    points = np.stack([resample(packed.complete[m], cfg.n_points, rng) for m in chosen]).astype(np.float32)
+    return {"points": points, "label": packed.labels[chosen].astype(np.int32)}
+
+
+def _batches(packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, start: int) -> Iterator[dict]:
+    step = start
+    while True:
+        yield batch_at(packed, models, cfg, step)
+        step += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Inference
+
+
+@functools.lru_cache(maxsize=16)
+def _logits_fn(model: PointNetClassifier):
+    return jax.jit(lambda params, points: model.apply({"params": params}, points))
+
+
+def _clouds(clouds) -> list[np.ndarray]:
+    if not isinstance(clouds, (list, tuple)):
+        arr = np.asarray(clouds)
+        if arr.ndim != 3 or arr.shape[2] != 3:
+            raise ValueError(f"clouds must be [K, N, 3] or a list of [N_i, 3] arrays, got shape {list(arr.shape)}")
+        clouds = list(arr)
+    out = []
+    for i, c in enumerate(clouds):
+        c = np.asarray(c)
+        if c.ndim != 2 or c.shape[1] != 3 or len(c) == 0 or not np.isfinite(c).all():
+            raise ValueError(f"cloud {i} must be a non-empty finite [N, 3] array, got shape {list(c.shape)}")
+        out.append(c)
+    if not out:
+        raise ValueError("no clouds to classify; expected at least one [N, 3] array")
+    return out
+
+
+def predict_logits(params, clouds: Sequence[np.ndarray] | np.ndarray, n_points: int = 2048,
+                   batch_size: int = 32, seed: int = 0) -> np.ndarray:
+    """Class logits ``[K, n_classes]`` of K clouds of any sizes.
+
+    Each cloud is resampled to ``n_points`` (`dpcgjax.data.pipeline.resample`, seeded by
+    ``seed``), then batches of a fixed size go through one compiled forward pass (the last
+    batch is padded by repeating its last cloud).
+    """
+    clouds = _clouds(clouds)
+    if int(n_points) != n_points or n_points < 1 or int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"n_points and batch_size must be positive integers, got {n_points} and {batch_size}")
+    model = model_from_params(params)
+    fn = _logits_fn(model)
+    rng = np.random.default_rng(seed)
+    points = np.stack([resample(c, n_points, rng) for c in clouds]).astype(np.float32)
+    b = min(batch_size, len(points))
+    out = []
+    for start in range(0, len(points), b):
+        chunk = points[start:start + b]
+        padded = np.concatenate([chunk, np.repeat(chunk[-1:], b - len(chunk), axis=0)])
+        out.append(np.asarray(fn(params, padded))[:len(chunk)])
+    logits = np.concatenate(out)
+    chex.assert_shape(logits, (len(clouds), model.n_classes))
+    return logits
+
+
+def predict_labels(params, clouds: Sequence[np.ndarray] | np.ndarray, n_points: int = 2048,
+                   batch_size: int = 32, seed: int = 0) -> np.ndarray:
+    """Predicted labels ``[K] int64`` (indices into `CATEGORIES`); see `predict_logits`."""
+    return predict_logits(params, clouds, n_points, batch_size, seed).argmax(-1)
+
+
+def accuracy(params, clouds: Sequence[np.ndarray] | np.ndarray, labels: np.ndarray, n_points: int = 2048,
+             batch_size: int = 32, seed: int = 0) -> float:
+    """The fraction of clouds whose predicted label equals ``labels [K]`` (Table VII)."""
+    labels = np.asarray(labels)
+    n = len(clouds)
+    if labels.shape != (n,):
+        raise ValueError(f"accuracy needs one label per cloud: {n} clouds, labels of shape {list(labels.shape)}")
+    return float(np.mean(predict_labels(params, clouds, n_points, batch_size, seed) == labels))
+
+
+def confusion_matrix(labels: np.ndarray, predicted: np.ndarray, n_classes: int = len(CATEGORIES)) -> np.ndarray:
+    """``[C, C] int64``: row = true class, column = predicted class (paper Fig. 8)."""
+    labels, predicted = np.asarray(labels), np.asarray(predicted)
+    if labels.shape != predicted.shape or labels.ndim != 1:
+        raise ValueError(f"labels and predicted must be [K] each, got {list(labels.shape)} and {list(predicted.shape)}")
+    if len(labels) and (min(labels.min(), predicted.min()) < 0 or max(labels.max(), predicted.max()) >= n_classes):
+        raise ValueError(f"labels must lie in [0, {n_classes})")
+    out = np.zeros((n_classes, n_classes), np.int64)
+    np.add.at(out, (labels, predicted), 1)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+
+
+def train_classifier(cfg: ClassifierConfig, root: str | pathlib.Path, workdir: str | pathlib.Path | None = None):
+    """Trains the classifier on the complete clouds of ``root``'s train split.
+
+    Args:
+      cfg: the run.
+      root: a dataset in PCN layout (`dpcgjax.data.pcn`), e.g. the synthetic build.
+      workdir: checkpoints, ``metrics.jsonl``, ``config.json`` and ``summary.json`` go here.
+        A finished run there is reloaded instead of retrained; an unfinished one resumes.
+        None: train in a temporary folder that is removed afterwards.
+
+    Returns:
+      ``(params, metrics)``; metrics: ``step``, ``train_loss``, ``train_accuracy`` (the last
+      logged training batch), ``eval_accuracy`` (complete clouds of ``cfg.eval_split``, or
+      None if that split is absent), ``wall_s``, ``reloaded``.
+
+    Raises:
+      FileNotFoundError: no dataset at ``root``.
+      ValueError: ``workdir`` holds a run of another config.
+    """
+    if workdir is None:
+        with tempfile.TemporaryDirectory(prefix="dpcgjax-classifier-") as tmp:
+            return _train(cfg, pathlib.Path(root), pathlib.Path(tmp))
+    return _train(cfg, pathlib.Path(root), pathlib.Path(workdir))
+
+
+def _eval_items(root: pathlib.Path, cfg: ClassifierConfig):
+    try:
+        packed = load_packed(root, cfg.eval_split)
+    except FileNotFoundError:
+        return None
+    models = training_models(packed)[: cfg.n_eval]
+    return packed.complete[models], packed.labels[models]
+
+
+def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
+    workdir.mkdir(parents=True, exist_ok=True)
+    config_path, summary_path = workdir / "config.json", workdir / "summary.json"
+    if config_path.exists() and loop.has_checkpoint(workdir):
+        old = json.loads(config_path.read_text())
+        if old != json.loads(_dumps(cfg)):
+            raise ValueError(f"{workdir} holds a classifier run of another config ({old.get('name')}); "
+                             "pick another workdir or delete it")
+    state = create_train_state(cfg, jax.random.key(cfg.seed))
+    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+    start = 0
+    if ckpts.latest_step() is not None:
+        state, _ = ckpts.restore(state)
+        start = int(state.step)
+    if start >= cfg.steps and summary_path.exists():
+        ckpts.close()
+        return state.params, dict(json.loads(summary_path.read_text()), reloaded=True)
+
+    config_path.write_text(_dumps(cfg))
+    train = load_packed(root, "train")
+    models = training_models(train)
+    items = _eval_items(root, cfg)
+    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+
+    def evaluate(s, step):
+        if items is None:
+            return {}, 0.0
+        acc = accuracy(s.params, *items, n_points=cfg.n_points, batch_size=cfg.batch_size, seed=cfg.seed)
+        return {"accuracy": acc}, 1.0 - acc
+
+    spec = loop.LoopSpec(
+        num_steps=cfg.steps, batch_size=cfg.batch_size, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
+        meta={"kind": "classifier", "config": json.loads(_dumps(cfg)), "data_root": str(root)},
+        postfix=lambda m: {"loss": f"{m['loss']:.3f}", "acc": f"{m['accuracy']:.2f}"},
+        desc=f"train-classifier[{cfg.name}]",
+    )
+    t0 = time.perf_counter()
+    state = loop.run_loop(spec, state, start, make_train_step(cfg), _batches(train, models, cfg, start),
+                          evaluate, ckpts, log)
+    wall = time.perf_counter() - t0
+    ckpts.close()
+    rows = loop.read_metrics(workdir / "metrics.jsonl")
+    last_train = ([r for r in rows if r["split"] == "train"] or [{}])[-1]
+    last_eval = ([r for r in rows if r["split"] == "val"] or [{}])[-1]
+    metrics = {"step": int(state.step), "train_loss": last_train.get("loss"),
+               "train_accuracy": last_train.get("accuracy"),
+               "eval_accuracy": last_eval.get("accuracy"), "eval_split": cfg.eval_split, "wall_s": wall,
+               "train_models": int(len(models))}
+    summary_path.write_text(json.dumps(metrics, indent=2))
+    return state.params, dict(metrics, reloaded=False)
+
+
+def load_classifier(workdir: str | pathlib.Path):
+    """(params, ClassifierConfig) of a finished or interrupted run in ``workdir``."""
+    workdir = pathlib.Path(workdir)
+    path = workdir / "config.json"
+    if not path.exists() or not loop.has_checkpoint(workdir):
+        raise FileNotFoundError(f"{workdir} holds no classifier run (config.json and checkpoints/); "
+                                "train one with train_classifier first")
+    cfg = _from_dict(json.loads(path.read_text()))
+    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+    state, _ = ckpts.restore(create_train_state(cfg, jax.random.key(0)))
+    ckpts.close()
+    return state.params, cfg
+
+
+def _dumps(cfg: ClassifierConfig) -> str:
+    return json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True)
+
+
+def _from_dict(d: dict) -> ClassifierConfig:
+    names = {f.name for f in dataclasses.fields(ClassifierConfig)}
+    return ClassifierConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description="Train the PointNet classifier of the paper's Table VII.")
+    p.add_argument("--config", default="cpu", choices=sorted(PRESETS))
+    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
+    p.add_argument("--workdir", default=None, help="default: runs/classifier-<config>")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    args = p.parse_args(argv)
+    cfg = preset(args.config)
+    if args.steps:
+        cfg = dataclasses.replace(cfg, steps=args.steps)
+    if args.data is None:
+        from dpcgjax.data.build import ensure_dataset
+
+        root = ensure_dataset()
+    else:
+        root = pathlib.Path(args.data)
+    workdir = args.workdir or f"runs/classifier-{args.config}"
+    try:
+        _, metrics = train_classifier(cfg, root, workdir)
+    except KeyboardInterrupt:
+        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}")
+    print(json.dumps(metrics, indent=2))
+
+
+if __name__ == "__main__":
+    main()
