@@ -1,2 +1,3 @@
 """Set distances between point clouds: Sinkhorn EMD (paper eq. 7) and kNN chamfer (eq. 8)."""
 from dpcgjax.losses.chamfer import chamfer
+from dpcgjax.losses.emd import emd
