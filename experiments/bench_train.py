@@ -1,0 +1,445 @@
+"""Benchmark: the encoder-decoder training step (eq. 1) and inference, against a plain PyTorch model.
+
+All in one process, since this machine's speed drifts (REFERENCE.md):
+
+* The real ED train step (`dpcgjax.train.ed.make_train_step`: forward, grad, Adam) for the
+  `cpu` and `paper` presets: samples/s (median of steps after warm-up) and model FLOPs
+  utilisation, FLOPs / step time / float32 matmul peak. The peak is the best `jnp.dot` of two
+  square matrices, measured here before each section. Two FLOP counts are reported:
+    - `xla`: XLA's cost analysis of the compiled step. It counts a loop body once (Sinkhorn's
+      `lax.scan` over its sweeps, `lax.map` over pairs) and not at all the custom calls (the
+      cKDTree kNN of chamfer is a `pure_callback`), so it is a lower bound on the work done.
+    - `model`: the network's matmul FLOPs counted by hand (`forward_matmul_flops`), times 3
+      for forward + backward, as MFU is usually quoted; the losses are not in it.
+* Inference: one 16384-point completion (`complete_batch`, `paper` preset, batch 1, ED alone
+  and ED + G) and clouds/s of the `cpu` preset at batch 8.
+* The PyTorch reference (`experiments.torch_reference`, a straightforward CPU implementation
+  of the same model and loss), its steps interleaved with the JAX steps: (a) paper sizes at
+  batch 4, (b) half width, 1024 inputs, 512 coarse and 2048 dense points at batch 16.
+* For the paper step, where the time goes: encoder, decoder, EMD, chamfer and Adam timed as
+  separate jitted pieces on the same shapes.
+
+    python -m experiments.bench_train [--quick] [--skip-torch] [--json PATH]
+
+`--quick` runs the cpu preset only, with few steps and no torch (a smoke run). The results go
+to results/bench_train.json (results/bench_train_quick.json with --quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import statistics
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from dpcgjax import config as C
+from dpcgjax.completion import complete_batch, decode, encode
+from dpcgjax.models.autoencoder import AutoEncoder
+from dpcgjax.models.generator import Generator
+from dpcgjax.train.ed import create_train_state, make_train_step
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TARGETS = {"paper_mfu": 0.40, "torch_speedup": 5.0, "completion_16384_s": 0.5}
+# Reference figures measured by the issue's author (samples/s of the torch reference).
+ISSUE_TORCH = {"paper_b4": 0.086, "half_b16": 2.3}
+PAPER_BATCH = 4
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def make_batch(batch: int, n_input: int, n_gt: int, seed: int = 0) -> dict:
+    """Synthetic ED batch: ellipsoid surfaces and the half of each facing a random view.
+
+    Returns:
+      dict(partial [batch, n_input, 3], complete [batch, n_gt, 3]) float32 numpy arrays,
+      inside the unit sphere like PCN-normalised clouds.
+    """
+    rng = np.random.default_rng(seed)
+    radii = np.array([0.45, 0.3, 0.2])
+    p = rng.normal(size=(batch, n_gt, 3))
+    complete = p / np.linalg.norm(p, axis=-1, keepdims=True) * radii
+    partial = np.empty((batch, n_input, 3))
+    for b in range(batch):
+        view = rng.normal(size=3)
+        visible = complete[b][complete[b] @ view > 0]
+        partial[b] = visible[rng.choice(len(visible), n_input, replace=len(visible) < n_input)]
+    return {"partial": partial.astype(np.float32), "complete": complete.astype(np.float32)}
+
+
+def half_width(cfg: C.EDConfig) -> C.EDConfig:
+    """Case (b): every layer half as wide, 1024 inputs, 512 coarse and 2048 dense points (2x2 grid)."""
+    m = cfg.model
+    halve = lambda widths: tuple(w // 2 for w in widths)  # noqa: E731
+    model = dataclasses.replace(
+        m, enc_mlp1=halve(m.enc_mlp1), enc_mlp2=halve(m.enc_mlp2), coarse_mlp=halve(m.coarse_mlp),
+        local_mlp=halve(m.local_mlp), fold_mlp=halve(m.fold_mlp), n_coarse=512, grid_size=2,
+    )
+    data = dataclasses.replace(cfg.data, n_input=1024)
+    return dataclasses.replace(cfg, name="half", model=model, data=data, batch_size=16, n_gt=2048)
+
+
+# ----------------------------------------------------------------------------- FLOPs
+
+
+def xla_flops(compiled) -> float:
+    """The "flops" of a compiled computation's cost analysis (a dict, or a list of dicts)."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, dict):
+        cost = [cost]
+    return float(sum(c.get("flops", 0.0) for c in cost or []))
+
+
+def _mlp_flops(rows: int, widths) -> int:
+    """2 * rows * sum(in * out) of a shared MLP with layer sizes widths = (in, h1, ..., out)."""
+    return 2 * rows * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
+
+
+def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
+    """Matmul FLOPs of one AutoEncoder forward as dpcgjax computes it (ndpc decoder).
+
+    Encoder: mlp1, self-attention (q, k, v projections, q k^T and A v), mlp2. Decoder: the
+    coarse FC head, the kNN distance einsum, the local MLP on M * k neighbours, the folding
+    MLP with its first layer factorised (W_L L and W_C C per coarse point, W_G G per cloud,
+    W_grid grid once), then the rest per dense point. Elementwise work is not counted.
+    """
+    n, m, gg, k = n_input, cfg.n_coarse, cfg.grid_size**2, cfg.local_k
+    c = 2 * cfg.enc_mlp1[-1]
+    enc = _mlp_flops(n, (3, *cfg.enc_mlp1)) + _mlp_flops(n, (c, *cfg.enc_mlp2))
+    if cfg.attention:
+        c_qk = max(c // 8, 1)
+        enc += 2 * n * c * (2 * c_qk + c) + 2 * n * n * (c_qk + c)
+    h0 = cfg.fold_mlp[0]
+    dec = _mlp_flops(1, (cfg.gfv_dim, *cfg.coarse_mlp, 3 * m))
+    dec += 2 * m * m * 3 + _mlp_flops(m * k, (3, *cfg.local_mlp))
+    dec += 2 * m * (cfg.local_mlp[-1] + 3) * h0 + 2 * cfg.gfv_dim * h0
+    dec += _mlp_flops(m * gg, (*cfg.fold_mlp, 3))
+    return batch * (enc + dec) + 2 * gg * 2 * h0
+
+
+def matmul_peak(n: int = 2048, reps: int = 8) -> float:
+    """Best float32 FLOP/s of a jitted [n, n] @ [n, n] over `reps` timings."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+    dot = jax.jit(jnp.dot)
+    dot(a, b).block_until_ready()
+    best = min(_timed(lambda: dot(a, b).block_until_ready()) for _ in range(reps))
+    return 2.0 * n**3 / best
+
+
+class Peak:
+    """The float32 matmul peak, re-measured on demand; the best sample so far is the peak."""
+
+    def __init__(self):
+        self.samples: list[float] = []
+
+    def measure(self) -> float:
+        self.samples.append(max(matmul_peak(2048), matmul_peak(4096, reps=3)))
+        return self.value
+
+    @property
+    def value(self) -> float:
+        return max(self.samples)
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def _timed(fn: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def interleaved(cases: dict[str, tuple[Callable[[], object], int]], rounds: int, desc: str) -> dict[str, list[float]]:
+    """Times several callables round-robin, so drifts in machine speed hit them alike.
+
+    Args:
+      cases: name -> (fn, calls per round); each fn must already be warm.
+      rounds: number of rounds.
+    Returns:
+      name -> list of the seconds of each call.
+    """
+    times = {name: [] for name in cases}
+    for _ in tqdm(range(rounds), desc=desc, unit="round", leave=False):
+        for name, (fn, per_round) in cases.items():
+            times[name] += [_timed(fn) for _ in range(per_round)]
+    return times
+
+
+class JaxStep:
+    """The real ED train step on a fixed batch, compiled once ahead of time; calling it runs one step."""
+
+    def __init__(self, cfg: C.EDConfig, batch: dict):
+        self.cfg = cfg
+        self.batch = jax.device_put(batch)
+        self.state = create_train_state(cfg, jax.random.key(cfg.seed))
+        t0 = time.perf_counter()
+        self.compiled = make_train_step(cfg).lower(self.state, self.batch).compile()
+        self.compile_s = time.perf_counter() - t0
+        self.flops_xla = xla_flops(self.compiled)
+        self.flops_model = 3 * forward_matmul_flops(cfg.model, batch["partial"].shape[0], batch["partial"].shape[1])
+        self()  # warm-up
+
+    def __call__(self) -> None:
+        self.state, metrics = self.compiled(self.state, self.batch)
+        jax.block_until_ready(metrics)
+
+
+def step_record(name: str, step: JaxStep, times: list[float], peak: float) -> dict:
+    """Samples/s and both MFUs of a JAX step from its timings."""
+    t = statistics.median(times)
+    b = step.batch["partial"].shape[0]
+    return dict(
+        case=name, framework="jax", batch=b, n_input=step.batch["partial"].shape[1],
+        n_gt=step.batch["complete"].shape[1], n_dense=step.cfg.model.n_dense, steps=len(times),
+        step_s=t, step_min_s=min(times), samples_per_s=b / t, compile_s=step.compile_s,
+        flops_xla=step.flops_xla, flops_model=step.flops_model, peak_flops=peak,
+        mfu_xla=step.flops_xla / t / peak, mfu_model=step.flops_model / t / peak,
+    )
+
+
+def torch_record(name: str, trainer, batch: dict, times: list[float], issue: float | None) -> dict:
+    t = statistics.median(times)
+    b = batch["partial"].shape[0]
+    return dict(case=name, framework="torch", batch=b, steps=len(times), step_s=t, step_min_s=min(times),
+                samples_per_s=b / t, issue_samples_per_s=issue, threads=trainer.threads)
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def bench_step(name: str, cfg: C.EDConfig, batch_size: int, steps: int, peak: Peak) -> dict:
+    """Samples/s and MFU of the ED train step of `cfg` at `batch_size`."""
+    cfg = dataclasses.replace(cfg, batch_size=batch_size)
+    n_gt = cfg.n_gt or 16384
+    step = JaxStep(cfg, make_batch(batch_size, cfg.data.n_input, n_gt))
+    peak.measure()
+    times = interleaved({"jax": (step, 1)}, steps, desc=f"step[{name}]")["jax"]
+    return step_record(name, step, times, peak.value)
+
+
+def bench_vs_torch(name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, peak: Peak, issue: float) -> list[dict]:
+    """The JAX step and the torch reference on the same batch, interleaved; returns both records."""
+    from experiments import torch_reference
+
+    n_gt = cfg.n_gt or 16384
+    batch = make_batch(cfg.batch_size, cfg.data.n_input, n_gt, seed=1)
+    step = JaxStep(cfg, batch)
+    trainer = TorchTrainer(torch_reference, cfg)
+    trainer.step(batch)  # warm-up
+    peak.measure()
+    times = interleaved({"jax": (step, jax_per_round), "torch": (lambda: trainer.step(batch), 1)},
+                        rounds, desc=f"vs-torch[{name}]")
+    return [step_record(name, step, times["jax"], peak.value),
+            torch_record(name, trainer, batch, times["torch"], issue)]
+
+
+class TorchTrainer:
+    """The torch reference `Trainer`, using every core as XLA does."""
+
+    def __init__(self, module, cfg: C.EDConfig):
+        import torch
+
+        torch.set_num_threads(os.cpu_count() or 1)
+        self.threads = torch.get_num_threads()
+        self.trainer = module.Trainer(cfg.model, lr=cfg.lr, alpha=float(cfg.alpha_values[0]), seed=cfg.seed)
+
+    def step(self, batch: dict) -> float:
+        return self.trainer.step(batch["partial"], batch["complete"])
+
+
+def bench_inference(name: str, cfg: C.EDConfig, batch_size: int, reps: int, with_g: bool) -> dict:
+    """Seconds of one `complete_batch` call (median) and clouds/s; random weights."""
+    batch = make_batch(batch_size, cfg.data.n_input, 16, seed=2)
+    points = jax.device_put(batch["partial"])
+    params = create_train_state(cfg, jax.random.key(0)).params
+    gan_cfg = C.preset(cfg.name)[1] if cfg.name in C.PRESETS else C.GANConfig()
+    g_params = None
+    if with_g:
+        g_params = Generator(gan_cfg, cfg.model.gfv_dim).init(jax.random.key(1), jnp.zeros((1, cfg.model.gfv_dim)))["params"]
+    run = lambda: complete_batch(  # noqa: E731
+        params, g_params, points, model_cfg=cfg.model, gan_cfg=gan_cfg if with_g else None
+    )["dense"].block_until_ready()
+    first = _timed(run)
+    times = interleaved({"infer": (run, 1)}, reps, desc=f"infer[{name}]")["infer"]
+    t = statistics.median(times)
+    return dict(case=name, model="ED+G" if with_g else "ED", batch=batch_size, n_input=cfg.data.n_input,
+                n_dense=cfg.model.n_dense, time_s=t, time_min_s=min(times), clouds_per_s=batch_size / t,
+                first_call_s=first, reps=reps)
+
+
+def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
+    """Seconds of each part of the paper step (forward + backward each), as separate jitted pieces."""
+    from dpcgjax.losses import chamfer, emd
+
+    cfg = dataclasses.replace(cfg, batch_size=batch_size)
+    batch = jax.device_put(make_batch(batch_size, cfg.data.n_input, cfg.n_gt or 16384, seed=3))
+    state = create_train_state(cfg, jax.random.key(0))
+    params, model = state.params, cfg.model
+    out = jax.jit(lambda p, x: AutoEncoder(model).apply({"params": p}, x))(params, batch["partial"])
+    gt_sub = batch["complete"][:, : model.n_coarse]
+    rng = np.random.default_rng(0)
+    ct = {k: jnp.asarray(rng.normal(size=v.shape).astype(np.float32)) for k, v in out.items()}
+
+    def enc_loss(p):
+        return jnp.vdot(encode(p, model, batch["partial"]), ct["gfv"])
+
+    def dec_loss(p):
+        coarse, dense = decode(p, model, out["gfv"])
+        return jnp.vdot(coarse, ct["coarse"]) + jnp.vdot(dense, ct["dense"])
+
+    tx = optax.adam(1e-4)
+    opt_state = tx.init(params)
+    pieces = {
+        "encoder": (jax.jit(jax.grad(enc_loss)), (params,)),
+        "decoder": (jax.jit(jax.grad(dec_loss)), (params,)),
+        "emd_coarse": (jax.jit(jax.grad(lambda c: emd(c, gt_sub, mode="train").mean())), (out["coarse"],)),
+        "chamfer_dense": (jax.jit(jax.grad(lambda d: chamfer(d, batch["complete"], "paper").mean())), (out["dense"],)),
+        "adam": (jax.jit(lambda g, s, p: optax.apply_updates(p, tx.update(g, s, p)[0])), (params, opt_state, params)),
+    }
+    fns, flops = {}, {}
+    for name, (fn, args) in pieces.items():
+        compiled = fn.lower(*args).compile()
+        flops[name] = xla_flops(compiled)
+        fns[name] = (_bind(compiled, args), 1)
+        fns[name][0]()  # warm-up
+    times = interleaved(fns, reps, desc="profile[paper]")
+    return {name: dict(time_s=statistics.median(t), flops_xla=flops[name]) for name, t in times.items()}
+
+
+def _bind(compiled, args):
+    return lambda: jax.block_until_ready(compiled(*args))
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def run(quick: bool = False, skip_torch: bool = False) -> dict:
+    """Runs every section; returns the results (seconds, samples/s, FLOPs, ratios)."""
+    peak = Peak()
+    peak.measure()
+    cpu, _ = C.preset("cpu")
+    paper, _ = C.preset("paper")
+    res = {"quick": quick, "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": [], "torch": [],
+           "inference": [], "profile": {}, "notes": []}
+    res["train"].append(bench_step("cpu", cpu, cpu.batch_size, 3 if quick else 7, peak))
+    res["inference"].append(bench_inference("cpu", cpu, 8, 3 if quick else 7, with_g=False))
+    if not quick:
+        for with_g in (False, True):
+            res["inference"].append(bench_inference("paper", paper, 1, 7, with_g=with_g))
+    torch_ok = not (quick or skip_torch)
+    if torch_ok:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            torch_ok = False
+            res["notes"].append("torch is not installed: pip install -e '.[torchref]' (torch==2.13.0, CPU) "
+                                "for the reference comparison")
+    if not quick:
+        paper_b = dataclasses.replace(paper, batch_size=PAPER_BATCH)
+        if torch_ok:
+            recs = bench_vs_torch("paper", paper_b, rounds=3, jax_per_round=2, peak=peak, issue=ISSUE_TORCH["paper_b4"])
+            res["train"].append(recs[0])
+            res["torch"].append(recs[1])
+            recs = bench_vs_torch("half", half_width(paper), rounds=5, jax_per_round=2, peak=peak,
+                                  issue=ISSUE_TORCH["half_b16"])
+            res["train"].append(recs[0])
+            res["torch"].append(recs[1])
+        else:
+            res["train"].append(bench_step("paper", paper_b, PAPER_BATCH, 5, peak))
+        res["profile"] = profile_step(paper, PAPER_BATCH, reps=3)
+    res["peak_flops"] = peak.value
+    res["peak_samples"] = peak.samples
+    res["checks"] = targets(res)
+    res["notes"] += [
+        "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) and omits "
+        "custom calls (chamfer's cKDTree kNN is a pure_callback): a lower bound on the step's work",
+        "flops_model = 3 x the network's forward matmul FLOPs (forward_matmul_flops); losses not included",
+        "weights are random: times do not depend on them except through the kNN searches",
+    ]
+    return res
+
+
+def targets(res: dict) -> dict:
+    """The issue's targets against what was measured (None where a number was not measured)."""
+    train = {r["case"]: r for r in res["train"]}
+    torch = {r["case"]: r for r in res["torch"]}
+    infer = [r for r in res["inference"] if r["case"] == "paper" and r["batch"] == 1]
+    out = {}
+    if "paper" in train:
+        out["paper_mfu_xla"] = dict(value=train["paper"]["mfu_xla"], target=TARGETS["paper_mfu"])
+        out["paper_mfu_model"] = dict(value=train["paper"]["mfu_model"], target=TARGETS["paper_mfu"])
+    for case in torch:
+        ratio = train[case]["samples_per_s"] / torch[case]["samples_per_s"]
+        out[f"torch_speedup_{case}"] = dict(value=ratio, target=TARGETS["torch_speedup"])
+    for r in infer:
+        out[f"completion_16384_{r['model']}_s"] = dict(value=r["time_s"], target=TARGETS["completion_16384_s"],
+                                                        lower_is_better=True)
+    for v in out.values():
+        v["met"] = v["value"] <= v["target"] if v.get("lower_is_better") else v["value"] >= v["target"]
+    return out
+
+
+def format_report(res: dict) -> str:
+    gf = 1e9
+    lines = [f"float32 matmul peak (best jnp.dot): {res['peak_flops'] / gf:.1f} GFLOP/s "
+             f"(samples {', '.join(f'{s / gf:.0f}' for s in res['peak_samples'])})", "",
+             "ED train step (forward + grad + Adam)",
+             f"{'case':>6} {'fw':>5} {'B':>3} {'step s':>8} {'samples/s':>9} {'GFLOP xla':>9} {'GFLOP mdl':>9} "
+             f"{'MFU xla':>7} {'MFU mdl':>7} {'compile s':>9}"]
+    for r in res["train"]:
+        lines.append(f"{r['case']:>6} {'jax':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f} "
+                     f"{r['flops_xla'] / gf:>9.1f} {r['flops_model'] / gf:>9.1f} {r['mfu_xla']:>7.1%} "
+                     f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f}")
+    for r in res["torch"]:
+        lines.append(f"{r['case']:>6} {'torch':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f}"
+                     f"   (issue's figure {r['issue_samples_per_s']} samples/s, {r['threads']} threads)")
+    lines += ["", "Inference (complete_batch, random weights)",
+              f"{'case':>6} {'model':>5} {'B':>3} {'dense':>6} {'time s':>8} {'clouds/s':>8} {'first call s':>12}"]
+    for r in res["inference"]:
+        lines.append(f"{r['case']:>6} {r['model']:>5} {r['batch']:>3} {r['n_dense']:>6} {r['time_s']:>8.3f} "
+                     f"{r['clouds_per_s']:>8.2f} {r['first_call_s']:>12.1f}")
+    if res["profile"]:
+        lines += ["", f"Paper step by part (batch {PAPER_BATCH}, forward + backward each, separate jits)"]
+        total = sum(p["time_s"] for p in res["profile"].values())
+        for name, p in res["profile"].items():
+            lines.append(f"{name:>14} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
+                         f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla)")
+        lines.append(f"{'sum':>14} {total:>8.3f} s")
+    if res["checks"]:
+        lines += ["", "Targets"]
+        for name, c in res["checks"].items():
+            op = "<=" if c.get("lower_is_better") else ">="
+            lines.append(f"{name:>28} {c['value']:>9.3f} (target {op} {c['target']}) {'met' if c['met'] else 'MISSED'}")
+    lines += ["", *(f"note: {n}" for n in res["notes"])]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="cpu preset only, few steps, no torch")
+    parser.add_argument("--skip-torch", action="store_true", help="leave out the PyTorch reference")
+    parser.add_argument("--json", default=None,
+                        help="results file (default results/bench_train.json, or results/bench_train_quick.json)")
+    args = parser.parse_args(argv)
+    res = run(quick=args.quick, skip_torch=args.skip_torch)
+    print(format_report(res))
+    path = pathlib.Path(args.json or REPO / "results" / ("bench_train_quick.json" if args.quick else "bench_train.json"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
