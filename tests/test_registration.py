@@ -32,6 +32,9 @@ def test_icp_recovers_a_rigid_motion_of_a_real_scan(car_scan, seed, degrees):
     # Without the centroid alignment the same start is far away: that step matters.
     R0, t0, _ = reg.icp(car_scan, target, iters=1, centroid_align=False)
     assert reg.translation_error(t0, t_true) > 0.05 * extent
+    # Started at the answer, ICP stays there.
+    R1, t1, info1 = reg.icp(car_scan, target, init=reg.to_matrix(R_true, t_true), centroid_align=False)
+    assert info1["iters"] <= 2 and info1["converged"] and info1["rmse"] < 1e-9
 
 
 def test_icp_is_order_free_and_trimmed_icp_ignores_outliers(car_scan):
@@ -107,6 +110,8 @@ def test_bad_inputs_raise_value_errors():
         reg.icp(np.full((5, 3), np.nan), pts)
     with pytest.raises(ValueError, match="max_dist"):
         reg.icp(pts, pts + 100.0, centroid_align=False, max_dist=1e-3)
+    with pytest.raises(ValueError, match="init"):
+        reg.icp(pts, pts, init=np.eye(3))
     with pytest.raises(ValueError, match="iters"):
         reg.icp(pts, pts, iters=0)
     with pytest.raises(ValueError, match="not a rotation"):
