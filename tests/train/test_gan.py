@@ -1,0 +1,60 @@
+"""GAN pipeline: one compiled step for the 5:1 loop, stability on real features, resume."""
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from dpcgjax import config as C
+from dpcgjax.data.pcn import load_packed
+from dpcgjax.train import ed, gan, loop
+
+
+def _tiny_gan(**kw) -> C.GANConfig:
+    _, cfg = C.preset("tiny")
+    return dataclasses.replace(cfg, **kw)
+
+
+def _features(tiny_ed_run):
+    params, ed_cfg = ed.load_ed(tiny_ed_run)
+    train = load_packed(ed_cfg.data.root, "train")
+    x, y = gan.features(params, ed_cfg.model, train, ed_cfg.data.n_input, seed=0)
+    return x, y[train.partial_model]
+
+
+def test_step_compiles_once_and_stays_stable(tiny_ed_run):
+    """A few hundred steps on cached real features: finite losses, L1(G(x), y) falls."""
+    x, y = _features(tiny_ed_run)
+    cfg = _tiny_gan()
+    state = gan.create_gan_state(cfg, x.shape[1], jax.random.key(0))
+    step = gan.make_gan_step(cfg)
+    batches = gan.gan_batches(x, y, cfg, 0)
+    history = []
+    with loop.count_compilations() as names:
+        for _ in range(300):
+            state, m = step(state, next(batches))
+            history.append(jax.device_get(m))
+    assert len([n for n in names if "gan_step" in n]) == 1
+    for key in ("loss_d", "loss_g", "g_adv", "g_feat"):
+        assert np.isfinite([h[key] for h in history]).all(), key
+    l1 = [h["l1_gx_y"] for h in history]
+    assert np.mean(l1[-20:]) < 0.5 * np.mean(l1[:5])
+    assert int(state.step) == 300
+
+
+def test_train_and_evaluate_and_resume(tmp_path, tiny_ed_run):
+    cfg = _tiny_gan()
+    straight = gan.train_and_evaluate(cfg, tmp_path / "a", tiny_ed_run)
+    assert {"depth", "mask80"} <= set(straight)
+    for name in ("ned", "dpcg"):
+        assert np.isfinite(straight["mask80"][name]["emd_x10"])
+    assert (tmp_path / "a" / "curves.png").exists()
+
+    n = straight["step"]
+    gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), tmp_path / "b", tiny_ed_run)
+    gan.train_and_evaluate(cfg, tmp_path / "b", tiny_ed_run)
+    a, _ = gan.load_gan(tmp_path / "a", 128, which="latest")
+    b, _ = gan.load_gan(tmp_path / "b", 128, which="latest")
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    assert n > 1
