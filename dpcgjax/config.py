@@ -111,27 +111,24 @@ def _paper() -> tuple[EDConfig, GANConfig]:
 
 
 def _cpu() -> tuple[EDConfig, GANConfig]:
-    model = ModelConfig(
-        enc_mlp1=(128, 256),
-        enc_mlp2=(512, 1024),
-        coarse_mlp=(1024, 1024),
-        n_coarse=1024,
-        fold_mlp=(256, 256),
-    )
+    # The paper's topology and 16384 output points, narrower where the 2-core CPU pays most:
+    # 1024 inputs, local features k=8 with [32, 64, 128], dense MLP [256, 256]. Measured on
+    # 2 shared cores: the paper's local-feature widths alone cost ~2.4 s of a ~5.9 s step.
+    model = ModelConfig(local_k=8, local_mlp=(32, 64, 128), fold_mlp=(256, 256))
     ed = EDConfig(
         name="cpu",
         model=model,
         data=DataConfig(n_input=1024),
         batch_size=8,
-        num_steps=3_000,
+        num_steps=1_500,
         lr=3e-4,
-        lr_decay_steps=2_000,
-        alpha_boundaries=(500, 1_000, 2_000),
-        eval_every=500,
-        ckpt_every=250,
+        lr_decay_steps=1_000,
+        alpha_boundaries=(250, 500, 1_000),
+        eval_every=250,
+        ckpt_every=100,
         n_val=64,
     )
-    gan = GANConfig(name="cpu", batch_size=32, epochs=60, eval_every=250, ckpt_every=250, n_val=64)
+    gan = GANConfig(name="cpu", epochs=120, eval_every=1_000, ckpt_every=500, n_val=64)
     return ed, gan
 
 

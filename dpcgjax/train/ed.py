@@ -81,7 +81,7 @@ def make_train_step(cfg: C.EDConfig):
         alpha = alpha_fn(state.step)
         grad_fn = jax.grad(ed_loss, has_aux=True)
         grads, metrics = grad_fn(state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse)
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         return state.apply_gradients(grads=grads), metrics
 
     return train_step
