@@ -68,6 +68,9 @@ class EMDOptions:
       sweeps: Sinkhorn sweeps (an f and a g update each) per epsilon level.
       final_sweeps: extra sweeps at eps_end.
       omega: over-relaxation factor (1 = plain Sinkhorn; anything in (0, 2) converges).
+      scale: the length the relative epsilons multiply; None: each pair's diameter. Either
+        way it is a constant for the gradient (a loss that could lower its entropic bias by
+        shrinking the cloud's extent would pull its extreme points inward).
       readout: value of the sinkhorn method: "lower" (the certified c-transform bound) or
         "entropic" (the differentiable entropic dual: the training loss).
       tile_rows, tile_cols: block shape of the tiled kernels (about 8 MB at 256 x 8192).
@@ -75,6 +78,7 @@ class EMDOptions:
       exact_max: eval with method "auto": N up to which scipy's exact LSA is used.
       k_near, k_moved: sparse: each point's candidates are its k_near nearest points of the
         other cloud and the k_moved nearest to its predicted destination.
+      k_cap: sparse: most candidates kept per point (hubs beyond it lose their costliest).
       coarse, coarse_eps: sparse: subsample size and final epsilon of the coarse solve.
       refine_mid, refine_end, refine_sweeps, refine_final: sparse: the first sparse stage
         anneals coarse_eps -> refine_mid, candidates are rebuilt from its plan, the second
@@ -91,6 +95,7 @@ class EMDOptions:
     sweeps: int = 10
     final_sweeps: int = 100
     omega: float = 1.5
+    scale: float | None = None
     readout: str = "lower"
     tile_rows: int = 256
     tile_cols: int = 8192
@@ -98,6 +103,7 @@ class EMDOptions:
     exact_max: int = 2048
     k_near: int = 16
     k_moved: int = 32
+    k_cap: int = 64
     coarse: int = 1024
     coarse_eps: float = 0.02
     refine_mid: float = 2e-3
@@ -116,10 +122,12 @@ class EMDOptions:
                 raise ValueError(f"need 0 < {lo} <= {hi}, got {lo}={getattr(self, lo)}, {hi}={getattr(self, hi)}")
         if not 0.0 < self.eps_factor < 1.0:
             raise ValueError(f"eps_factor must lie in (0, 1), got {self.eps_factor}")
+        if self.scale is not None and not self.scale > 0:
+            raise ValueError(f"scale must be > 0 (a length) or None (the diameter), got {self.scale}")
         if not 0.0 < self.omega < 2.0:
             raise ValueError(f"omega must lie in (0, 2) for Sinkhorn to converge, got {self.omega}")
         positive = ("sweeps", "final_sweeps", "tile_rows", "tile_cols", "tile_threshold", "k_near", "coarse")
-        positive += ("refine_sweeps", "refine_final")
+        positive += ("refine_sweeps", "refine_final", "k_cap")
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
@@ -130,7 +138,7 @@ class EMDOptions:
 # The metric: accurate. The loss: a short schedule that stops near the point spacing of a
 # 1024-point cloud, cheap enough for batch 32 every training step.
 EVAL = EMDOptions()
-TRAIN = EMDOptions(method="sinkhorn", eps_end=0.03, sweeps=3, final_sweeps=6, readout="entropic")
+TRAIN = EMDOptions(method="sinkhorn", eps_start=0.25, eps_end=0.01, sweeps=2, final_sweeps=6, readout="entropic")
 PRESETS = {"eval": EVAL, "train": TRAIN}
 
 
@@ -322,7 +330,7 @@ def _bilinear_cost(a, b, u, v, tiles) -> jnp.ndarray:
 # ----------------------------------------------------------------------------- Sinkhorn
 
 
-def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=None):
+def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=None, scale=None):
     """Log-domain Sinkhorn with epsilon scaling and over-relaxation, for one pair.
 
     Each sweep at eps_s = schedule[s] * diameter updates
@@ -336,11 +344,12 @@ def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=
       omega: over-relaxation; tiles: None for one dense cost (built once, reused by every
         sweep), else the block shape of the tiled kernels.
       init: optional starting potentials (f [N], g [M]).
+      scale: the length the schedule multiplies (default: the pair's diameter).
     Returns:
       f: [N], g: [M], eps: the final absolute epsilon.
     """
     chex.assert_rank([x, y], 2)
-    eps_all = jnp.asarray(schedule, x.dtype) * diameter(x, y)
+    eps_all = jnp.asarray(schedule, x.dtype) * (diameter(x, y) if scale is None else scale)
     if tiles is None:
         cost = pairwise_dist(x, y)
         rows = lambda g, e: softmin_dense(cost, g, e)
@@ -503,7 +512,7 @@ def coarse_guide(x, y, sub, opts: EMDOptions):
     return f0, g0, tx, ty
 
 
-def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int):
+def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int, cap: int | None = None):
     """Host (numpy, cKDTree): the sparse support S of one pair, as padded row and column views.
 
     S is the union, over each x_i, of its k_near nearest y and the k_moved nearest y to tx_i,
@@ -511,6 +520,7 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int):
 
     Args:
       x, y: [N, 3] clouds; tx, ty: [N, 3] predicted destinations.
+      cap: most edges per row and per column (None: no limit).
     Returns:
       (ridx, rcost, cidx, ccost): ridx [N, K] int32 the columns of each row's edges (0 on
       padding), rcost [N, K] float32 their costs (inf on padding), and cidx, ccost the same
@@ -521,18 +531,37 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int):
     kn, km = min(k_near, n), min(k_moved, n)
     tree_y, tree_x = cKDTree(y), cKDTree(x)
     own = np.arange(n)
-    pairs = [(own, tree_y.query(x, kn)[1]), (own, tree_y.query(tx, km)[1]) if km else None]
-    pairs += [(tree_x.query(y, kn)[1], own), (tree_x.query(ty, km)[1], own) if km else None]
+    pairs = [(own, tree_y.query(x, kn, workers=-1)[1]), (own, tree_y.query(tx, km, workers=-1)[1]) if km else None]
+    pairs += [(tree_x.query(y, kn, workers=-1)[1], own), (tree_x.query(ty, km, workers=-1)[1], own) if km else None]
     rows, cols = [], []
     for p in filter(None, pairs):
         r, c = np.broadcast_arrays(p[0].reshape(n, -1), p[1].reshape(n, -1))
         rows.append(r.reshape(-1))
         cols.append(c.reshape(-1))
-    key = np.unique(np.concatenate(rows).astype(np.int64) * n + np.concatenate(cols))
+    key = np.sort(np.concatenate(rows).astype(np.int64) * n + np.concatenate(cols))
+    key = key[np.r_[True, key[1:] != key[:-1]]]  # unique; np.unique's hashing was 10x slower
     r, c = key // n, key % n
     cost = np.linalg.norm(x[r] - y[c], axis=1)
+    if cap:
+        # Hubs (a point that is many others' candidate) set the padded width: drop their
+        # costliest edges, from both views so they describe one set, but keep every row's and
+        # column's cheapest edge.
+        order = np.argsort(cost, kind="stable")
+        r, c, cost = r[order], c[order], cost[order]
+        rank_r, rank_c = _rank_within(r, n), _rank_within(c, n)
+        keep = ((rank_r < cap) & (rank_c < cap)) | (rank_r == 0) | (rank_c == 0)
+        r, c, cost = r[keep], c[keep], cost[keep]
     width = 8 * -(-max(np.bincount(r, minlength=n).max(), np.bincount(c, minlength=n).max()) // 8)
     return _padded_view(r, c, cost, n, width) + _padded_view(c, r, cost, n, width)
+
+
+def _rank_within(group: np.ndarray, n: int) -> np.ndarray:
+    """Position of each element among those of its group, in the current order."""
+    order = np.argsort(group, kind="stable")
+    sorted_group = group[order]
+    rank = np.empty(len(group), np.int64)
+    rank[order] = np.arange(len(group)) - np.searchsorted(sorted_group, sorted_group)
+    return rank
 
 
 def _padded_view(owner: np.ndarray, other: np.ndarray, cost: np.ndarray, n: int, width: int):
@@ -637,7 +666,7 @@ def sparse_emd_pair(x, y, opts: EMDOptions, with_upper: bool = False):
     stage1 = _schedule(opts.coarse_eps, opts.refine_mid, opts.eps_factor, opts.refine_sweeps, opts.refine_sweeps)
     stage2 = _schedule(2 * opts.refine_mid, opts.refine_end, opts.eps_factor, opts.refine_sweeps, opts.refine_final)
     for sched in (stage1, stage2):
-        sets = tuple(jnp.asarray(a) for a in candidate_sets(x, y, tx, ty, opts.k_near, opts.k_moved))
+        sets = tuple(jnp.asarray(a) for a in candidate_sets(x, y, tx, ty, opts.k_near, opts.k_moved, opts.k_cap))
         f, g, eps, tx, ty = _refine_stage(x, y, sets, f, g, jnp.asarray(sched), opts.omega)
     tiles = (opts.tile_rows, opts.tile_cols)
     lower, upper = _sparse_readout(x, y, sets, f, g, eps, tiles, with_upper)
@@ -697,7 +726,12 @@ def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
     big = n > opts.tile_threshold
     tiles = (opts.tile_rows, opts.tile_cols) if big else (n, n)
     f, g, eps = sinkhorn_potentials(
-        lax.stop_gradient(x), lax.stop_gradient(y), eps_schedule(opts), omega=opts.omega, tiles=tiles if big else None
+        lax.stop_gradient(x),
+        lax.stop_gradient(y),
+        eps_schedule(opts),
+        omega=opts.omega,
+        tiles=tiles if big else None,
+        scale=opts.scale,
     )
     f, g, eps = lax.stop_gradient((f, g, eps))
     want_lower = with_bounds or opts.readout == "lower"

@@ -1,0 +1,199 @@
+"""EMD (eq. 7) against scipy's exact assignment, finite differences and its own paths."""
+
+import importlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
+
+from dpcgjax.losses import emd
+from experiments.bench_losses import SHAPES, surface_pair
+
+E = importlib.import_module("dpcgjax.losses.emd")  # the module (the package exports the function)
+
+
+def exact(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Independent reference: scipy LSA on the float64 distance matrix, per pair -> [B]."""
+    out = []
+    for a, b in zip(x, y):
+        cost = cdist(np.asarray(a, np.float64), np.asarray(b, np.float64))
+        r, c = linear_sum_assignment(cost)
+        out.append(cost[r, c].mean())
+    return np.asarray(out)
+
+
+def batch(n: int, kinds=("near", "far"), shapes=SHAPES):
+    pairs = [surface_pair(s, n, k, seed=i) for i, (s, k) in enumerate((s, k) for s in shapes for k in kinds)]
+    return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+
+@pytest.fixture(scope="module")
+def clouds512():
+    x, y = batch(512)
+    return x, y, exact(x, y)
+
+
+def test_eval_default_is_exact_at_small_n(clouds512):
+    x, y, ref = clouds512
+    np.testing.assert_allclose(np.asarray(emd(x, y)), ref, rtol=1e-5)
+
+
+def test_sparse_method_within_1pct_and_certified(clouds512):
+    x, y, ref = clouds512
+    value, lower, upper = (np.asarray(v) for v in emd(x, y, method="sparse", return_bounds=True))
+    np.testing.assert_allclose(value, ref, rtol=0.01)
+    assert np.all(lower <= ref * (1 + 1e-5)) and np.all(upper >= ref * (1 - 1e-5))
+
+
+def test_sparse_method_on_larger_far_pairs():
+    # At 2048 a far pair moves points past their 16 nearest neighbours: the predicted
+    # destinations must carry the candidates.
+    x, y = batch(2048, kinds=("far",), shapes=("torus",))
+    np.testing.assert_allclose(np.asarray(emd(x, y, method="sparse")), exact(x, y), rtol=0.01)
+
+
+def test_dense_sinkhorn_within_1pct_and_bounds(clouds512):
+    x, y, ref = clouds512
+    value, lower, upper = (np.asarray(v) for v in emd(x, y, method="sinkhorn", eps_end=1e-3, return_bounds=True))
+    np.testing.assert_allclose(value, ref, rtol=0.01)
+    assert np.all(lower <= ref * (1 + 1e-5)), (lower, ref)
+    assert np.all(upper >= ref * (1 - 1e-5)), (upper, ref)
+    assert np.all(upper - lower > 0)
+
+
+def test_c_transform_bound_is_a_lower_bound_for_any_potential():
+    x, y = surface_pair("box", 200, "far", seed=3)
+    ref = exact(x[None], y[None])[0]
+    for seed in range(3):
+        g = jnp.asarray(np.random.default_rng(seed).normal(size=200), jnp.float32)
+        assert float(E.c_transform_bound(jnp.asarray(x), jnp.asarray(y), g, (200, 200))) <= ref * (1 + 1e-6)
+
+
+def test_train_mode_ranks_near_below_far():
+    for shape in SHAPES:
+        x, yn = surface_pair(shape, 256, "near", seed=1)
+        _, yf = surface_pair(shape, 256, "far", seed=1)
+        v = np.asarray(emd(np.stack([x, x]), np.stack([yn, yf]), mode="train"))
+        assert v[0] < v[1], (shape, v)
+
+
+def test_train_mode_ranks_like_exact_over_shifts():
+    shifts = (0.0, 0.05, 0.1, 0.2, 0.4)
+    pairs = [surface_pair("torus", 256, "far", seed=0, shift=s) for s in shifts]
+    x, y = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+    ref = exact(x, y)
+    train = np.asarray(emd(x, y, mode="train"))
+    assert np.all(np.diff(ref) > 0)
+    np.testing.assert_array_equal(np.argsort(train), np.argsort(ref))
+
+
+def test_gradient_matches_finite_differences():
+    x, y = (a[None] for a in surface_pair("sphere", 24, "far", seed=5))
+    # Converged, so the envelope gradient is exact; a fixed length scale, so epsilon is the
+    # same at x +- h v (by default it follows the diameter, which moves with x).
+    opts = dict(eps_start=1.0, eps_end=0.05, sweeps=20, final_sweeps=400, scale=2.0)
+    with jax.enable_x64(True):
+        xj, yj = jnp.asarray(x, jnp.float64), jnp.asarray(y, jnp.float64)
+        f = lambda a: emd(a, yj, mode="train", **opts).sum()
+        grad = np.asarray(jax.grad(f)(xj))
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            v = rng.normal(size=xj.shape)
+            h = 1e-5
+            fd = (float(f(xj + h * v)) - float(f(xj - h * v))) / (2 * h)
+            np.testing.assert_allclose(np.sum(grad * v), fd, rtol=1e-4, atol=1e-8)
+    assert grad.dtype == np.float64
+
+
+def test_gradient_points_along_exact_matching():
+    # The training gradient should pull each point toward its exact match.
+    x, y = surface_pair("torus", 256, "far", seed=2)
+    g = np.asarray(jax.grad(lambda a: emd(a, y[None], mode="train").sum())(jnp.asarray(x[None])))[0]
+    _, col = linear_sum_assignment(cdist(x.astype(np.float64), y.astype(np.float64)))
+    d = x - y[col]
+    ref = d / np.linalg.norm(d, axis=1, keepdims=True)
+    cos = np.sum(g * ref) / np.linalg.norm(g) / np.linalg.norm(ref)
+    assert cos > 0.7, cos
+
+
+def test_tiled_and_dense_paths_agree():
+    x, y = batch(300, kinds=("far",), shapes=("box", "sphere"))  # 300: not a multiple of the tiles
+    opts = dict(method="sinkhorn", eps_end=0.01, sweeps=5, final_sweeps=20)
+    tiled = dict(opts, tile_threshold=64, tile_rows=64, tile_cols=128)
+    for readout in ("lower", "entropic"):
+        dense_v = np.asarray(emd(x, y, readout=readout, **opts))
+        tiled_v = np.asarray(emd(x, y, readout=readout, **tiled))
+        np.testing.assert_allclose(tiled_v, dense_v, rtol=1e-4)
+    grad = lambda o: np.asarray(jax.grad(lambda a: emd(a, y, mode="train", **o).sum())(jnp.asarray(x)))
+    train = dict(eps_end=0.05)
+    np.testing.assert_allclose(grad(dict(train, tile_threshold=64, tile_rows=64, tile_cols=128)), grad(train), rtol=1e-3, atol=1e-7)
+    _, lo_d, up_d = emd(x, y, return_bounds=True, **opts)
+    _, lo_t, up_t = emd(x, y, return_bounds=True, **tiled)
+    np.testing.assert_allclose(np.asarray(up_t), np.asarray(up_d), rtol=1e-4)
+
+
+def test_one_compile_for_repeated_calls():
+    x, y = batch(128, kinds=("near",), shapes=("sphere",))
+    step = jax.jit(jax.value_and_grad(lambda a, b: emd(a, b, mode="train").sum()))
+    step(x, y)
+    before = step._cache_size()
+    for seed in range(3):
+        step(x + 1e-3 * seed, y)
+    assert step._cache_size() == before == 1
+    emd(x, y, method="sinkhorn")
+    size = E.sinkhorn_emd._cache_size()
+    emd(x + 0.01, y, method="sinkhorn")
+    assert E.sinkhorn_emd._cache_size() == size
+
+
+def test_exact_method_under_jit():
+    x, y = batch(64, kinds=("far",), shapes=("torus",))
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda a, b: emd(a, b, method="exact"))(x, y)), exact(x, y), rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "x_shape, y_shape, match",
+    [
+        ((16, 3), (16, 3), "rank 3"),
+        ((1, 16, 2), (1, 16, 2), "3 coordinates"),
+        ((1, 16, 3), (1, 17, 3), "equal-size"),
+        ((2, 16, 3), (1, 16, 3), "same batch size"),
+        ((1, 0, 3), (1, 0, 3), "empty"),
+    ],
+)
+def test_bad_shapes_raise(x_shape, y_shape, match):
+    with pytest.raises(ValueError, match=match):
+        emd(np.zeros(x_shape, np.float32), np.zeros(y_shape, np.float32))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_raises(bad):
+    x = np.zeros((1, 8, 3), np.float32)
+    x[0, 3, 1] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        emd(x, np.zeros((1, 8, 3), np.float32))
+
+
+def test_bad_options_raise():
+    x = np.random.default_rng(0).normal(size=(1, 8, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match="unknown EMD option"):
+        emd(x, x, eps=0.1)
+    with pytest.raises(ValueError, match="mode"):
+        emd(x, x, mode="fast")
+    with pytest.raises(ValueError, match="gradient"):
+        emd(x, x, mode="train", method="exact")
+    with pytest.raises(ValueError, match="eps_end"):
+        emd(x, x, eps_end=2.0)
+    with pytest.raises(ValueError, match="concrete"):
+        jax.jit(lambda a: emd(a, a, method="sparse"))(x)
+
+
+def test_options_presets():
+    assert E.options_for("eval") == E.EVAL and E.options_for("train") == E.TRAIN
+    assert E.options_for("train", eps_end=0.02).eps_end == 0.02
+    sched = E.eps_schedule(E.TRAIN)
+    assert sched[0] == pytest.approx(E.TRAIN.eps_start) and sched[-1] == pytest.approx(E.TRAIN.eps_end)
+    assert np.all(np.diff(sched) <= 0)
