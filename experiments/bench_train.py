@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, decode, encode
 from dpcgjax.models.autoencoder import AutoEncoder
+from dpcgjax.models.decoder import FoldMLP, LocalFeatures, grid_2d
 from dpcgjax.models.generator import Generator
 from dpcgjax.train.ed import create_train_state, make_train_step
 
@@ -140,11 +141,13 @@ def matmul_peak(n: int = 2048, reps: int = 8) -> float:
 class Peak:
     """The float32 matmul peak, re-measured on demand; the best sample so far is the peak."""
 
-    def __init__(self):
+    def __init__(self, quick: bool = False):
         self.samples: list[float] = []
+        self.quick = quick
 
     def measure(self) -> float:
-        self.samples.append(max(matmul_peak(2048), matmul_peak(4096, reps=3)))
+        best = matmul_peak(2048, reps=4 if self.quick else 8)
+        self.samples.append(best if self.quick else max(best, matmul_peak(4096, reps=3)))
         return self.value
 
     @property
@@ -280,41 +283,55 @@ def bench_inference(name: str, cfg: C.EDConfig, batch_size: int, reps: int, with
 
 
 def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
-    """Seconds of each part of the paper step (forward + backward each), as separate jitted pieces."""
+    """Seconds of each part of the ED step (forward + backward each), as separate jitted pieces.
+
+    Every input is an argument of its jit (a closed-over array would be a constant that the
+    losses' input checks cannot take). Returns name -> dict(time_s, flops_xla).
+    """
     from dpcgjax.losses import chamfer, emd
 
     cfg = dataclasses.replace(cfg, batch_size=batch_size)
     batch = jax.device_put(make_batch(batch_size, cfg.data.n_input, cfg.n_gt or 16384, seed=3))
-    state = create_train_state(cfg, jax.random.key(0))
-    params, model = state.params, cfg.model
+    params, model = create_train_state(cfg, jax.random.key(0)).params, cfg.model
     out = jax.jit(lambda p, x: AutoEncoder(model).apply({"params": p}, x))(params, batch["partial"])
-    gt_sub = batch["complete"][:, : model.n_coarse]
     rng = np.random.default_rng(0)
     ct = {k: jnp.asarray(rng.normal(size=v.shape).astype(np.float32)) for k, v in out.items()}
 
-    def enc_loss(p):
-        return jnp.vdot(encode(p, model, batch["partial"]), ct["gfv"])
+    def enc_loss(p, x, ct_gfv):
+        return jnp.vdot(encode(p, model, x), ct_gfv)
 
-    def dec_loss(p):
-        coarse, dense = decode(p, model, out["gfv"])
-        return jnp.vdot(coarse, ct["coarse"]) + jnp.vdot(dense, ct["dense"])
+    def dec_loss(p, gfv, ct_coarse, ct_dense):
+        coarse, dense = decode(p, model, gfv)
+        return jnp.vdot(coarse, ct_coarse) + jnp.vdot(dense, ct_dense)
 
+    def local_loss(p, coarse, ct_local):
+        return jnp.vdot(LocalFeatures(model).apply({"params": p["decoder"]["local"]}, coarse), ct_local)
+
+    def fold_loss(p, terms, ct_dense):
+        offsets = FoldMLP(tuple(model.fold_mlp)).apply({"params": p["decoder"]["fold"]}, *terms)
+        return jnp.vdot(offsets, ct_dense.reshape(offsets.shape))
+
+    local = LocalFeatures(model).apply({"params": params["decoder"]["local"]}, out["coarse"])
+    grid = grid_2d(model.grid_size, model.grid_size, model.grid_scale)[None, None]
+    terms = (grid, local[:, :, None], out["coarse"][:, :, None], out["gfv"][:, None, None])
     tx = optax.adam(1e-4)
-    opt_state = tx.init(params)
     pieces = {
-        "encoder": (jax.jit(jax.grad(enc_loss)), (params,)),
-        "decoder": (jax.jit(jax.grad(dec_loss)), (params,)),
-        "emd_coarse": (jax.jit(jax.grad(lambda c: emd(c, gt_sub, mode="train").mean())), (out["coarse"],)),
-        "chamfer_dense": (jax.jit(jax.grad(lambda d: chamfer(d, batch["complete"], "paper").mean())), (out["dense"],)),
-        "adam": (jax.jit(lambda g, s, p: optax.apply_updates(p, tx.update(g, s, p)[0])), (params, opt_state, params)),
+        "encoder": (jax.grad(enc_loss), (params, batch["partial"], ct["gfv"])),
+        "decoder": (jax.grad(dec_loss), (params, out["gfv"], ct["coarse"], ct["dense"])),
+        "  of it: local": (jax.grad(local_loss), (params, out["coarse"], jnp.ones_like(local))),
+        "  of it: fold": (jax.grad(fold_loss), (params, terms, ct["dense"])),
+        "emd_coarse": (jax.grad(lambda c, g: emd(c, g, mode="train").mean()),
+                       (out["coarse"], batch["complete"][:, : model.n_coarse])),
+        "chamfer_dense": (jax.grad(lambda d, g: chamfer(d, g, "paper").mean()), (out["dense"], batch["complete"])),
+        "adam": (lambda g, s, p: optax.apply_updates(p, tx.update(g, s, p)[0]), (params, tx.init(params), params)),
     }
     fns, flops = {}, {}
     for name, (fn, args) in pieces.items():
-        compiled = fn.lower(*args).compile()
+        compiled = jax.jit(fn).lower(*args).compile()
         flops[name] = xla_flops(compiled)
         fns[name] = (_bind(compiled, args), 1)
         fns[name][0]()  # warm-up
-    times = interleaved(fns, reps, desc="profile[paper]")
+    times = interleaved(fns, reps, desc=f"profile[{cfg.name}]")
     return {name: dict(time_s=statistics.median(t), flops_xla=flops[name]) for name, t in times.items()}
 
 
@@ -325,19 +342,42 @@ def _bind(compiled, args):
 # ----------------------------------------------------------------------------- report
 
 
-def run(quick: bool = False, skip_torch: bool = False) -> dict:
-    """Runs every section; returns the results (seconds, samples/s, FLOPs, ratios)."""
-    peak = Peak()
+NOTES = [
+    "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) and omits "
+    "custom calls (chamfer's cKDTree kNN is a pure_callback): a lower bound on the step's work",
+    "flops_model = 3 x the network's forward matmul FLOPs (forward_matmul_flops); losses not included",
+    "weights are random: times do not depend on them except through the kNN searches",
+]
+
+
+def run(quick: bool = False, skip_torch: bool = False, save: Callable[[dict], None] | None = None) -> dict:
+    """Runs every section; returns the results (seconds, samples/s, FLOPs, ratios).
+
+    Args:
+      quick: the cpu preset only, few steps, no torch.
+      skip_torch: leave out the PyTorch reference.
+      save: called with the results so far after each section, so a failure late in a long
+        run keeps what was measured.
+    """
+    peak = Peak(quick)
     peak.measure()
     cpu, _ = C.preset("cpu")
     paper, _ = C.preset("paper")
-    res = {"quick": quick, "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": [], "torch": [],
-           "inference": [], "profile": {}, "notes": []}
-    res["train"].append(bench_step("cpu", cpu, cpu.batch_size, 3 if quick else 7, peak))
+    res = {"quick": quick, "complete": False, "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": [],
+           "torch": [], "inference": [], "profile": {}, "notes": list(NOTES)}
+
+    def section_done():
+        res["peak_flops"], res["peak_samples"] = peak.value, peak.samples
+        res["checks"] = targets(res)
+        if save is not None:
+            save(res)
+
+    res["train"].append(bench_step("cpu", cpu, cpu.batch_size, 2 if quick else 7, peak))
     res["inference"].append(bench_inference("cpu", cpu, 8, 3 if quick else 7, with_g=False))
     if not quick:
         for with_g in (False, True):
             res["inference"].append(bench_inference("paper", paper, 1, 7, with_g=with_g))
+    section_done()
     torch_ok = not (quick or skip_torch)
     if torch_ok:
         try:
@@ -349,25 +389,17 @@ def run(quick: bool = False, skip_torch: bool = False) -> dict:
     if not quick:
         paper_b = dataclasses.replace(paper, batch_size=PAPER_BATCH)
         if torch_ok:
-            recs = bench_vs_torch("paper", paper_b, rounds=3, jax_per_round=2, peak=peak, issue=ISSUE_TORCH["paper_b4"])
-            res["train"].append(recs[0])
-            res["torch"].append(recs[1])
-            recs = bench_vs_torch("half", half_width(paper), rounds=5, jax_per_round=2, peak=peak,
-                                  issue=ISSUE_TORCH["half_b16"])
-            res["train"].append(recs[0])
-            res["torch"].append(recs[1])
+            for name, cfg, rounds, issue in (("paper", paper_b, 3, ISSUE_TORCH["paper_b4"]),
+                                             ("half", half_width(paper), 5, ISSUE_TORCH["half_b16"])):
+                jax_rec, torch_rec = bench_vs_torch(name, cfg, rounds=rounds, jax_per_round=2, peak=peak, issue=issue)
+                res["train"].append(jax_rec)
+                res["torch"].append(torch_rec)
+                section_done()
         else:
             res["train"].append(bench_step("paper", paper_b, PAPER_BATCH, 5, peak))
         res["profile"] = profile_step(paper, PAPER_BATCH, reps=3)
-    res["peak_flops"] = peak.value
-    res["peak_samples"] = peak.samples
-    res["checks"] = targets(res)
-    res["notes"] += [
-        "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) and omits "
-        "custom calls (chamfer's cKDTree kNN is a pure_callback): a lower bound on the step's work",
-        "flops_model = 3 x the network's forward matmul FLOPs (forward_matmul_flops); losses not included",
-        "weights are random: times do not depend on them except through the kNN searches",
-    ]
+    res["complete"] = True
+    section_done()
     return res
 
 
@@ -412,11 +444,11 @@ def format_report(res: dict) -> str:
                      f"{r['clouds_per_s']:>8.2f} {r['first_call_s']:>12.1f}")
     if res["profile"]:
         lines += ["", f"Paper step by part (batch {PAPER_BATCH}, forward + backward each, separate jits)"]
-        total = sum(p["time_s"] for p in res["profile"].values())
+        total = sum(p["time_s"] for name, p in res["profile"].items() if not name.startswith(" "))
         for name, p in res["profile"].items():
             lines.append(f"{name:>14} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
                          f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla)")
-        lines.append(f"{'sum':>14} {total:>8.3f} s")
+        lines.append(f"{'sum':>14} {total:>8.3f} s (parts not indented)")
     if res["checks"]:
         lines += ["", "Targets"]
         for name, c in res["checks"].items():
@@ -433,11 +465,10 @@ def main(argv=None) -> None:
     parser.add_argument("--json", default=None,
                         help="results file (default results/bench_train.json, or results/bench_train_quick.json)")
     args = parser.parse_args(argv)
-    res = run(quick=args.quick, skip_torch=args.skip_torch)
-    print(format_report(res))
     path = pathlib.Path(args.json or REPO / "results" / ("bench_train_quick.json" if args.quick else "bench_train.json"))
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(res, indent=2))
+    res = run(quick=args.quick, skip_torch=args.skip_torch, save=lambda r: path.write_text(json.dumps(r, indent=2)))
+    print(format_report(res))
     print(f"wrote {path}")
 
 

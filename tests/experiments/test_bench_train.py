@@ -74,3 +74,11 @@ def test_jax_step_runs_the_real_train_step():
     assert rec["samples_per_s"] == ed.batch_size / 0.5 and rec["flops_xla"] > 0
     assert rec["flops_model"] == 3 * B.forward_matmul_flops(ed.model, ed.batch_size, ed.data.n_input)
     assert rec["mfu_model"] == pytest.approx(rec["flops_model"] / 0.5 / 1e9)
+
+
+def test_profile_times_every_part_of_the_step():
+    ed, _ = C.preset("tiny")
+    prof = B.profile_step(ed, ed.batch_size, reps=1)
+    assert set(prof) == {"encoder", "decoder", "  of it: local", "  of it: fold", "emd_coarse", "chamfer_dense", "adam"}
+    assert all(p["time_s"] > 0 for p in prof.values())
+    assert prof["decoder"]["flops_xla"] > 0 and prof["encoder"]["flops_xla"] > 0
