@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dpcgjax import hostcall
+
 VARIANTS = ("paper", "l1", "l2")
 BACKENDS = ("auto", "kdtree", "brute")
 
@@ -133,7 +135,7 @@ def _tree_query(points: np.ndarray, valid: np.ndarray, queries: np.ndarray) -> n
 def _knn_kdtree(x, y, xm, ym):
     b, n, m = x.shape[0], x.shape[1], y.shape[1]
     out = (jax.ShapeDtypeStruct((b, n), jnp.int32), jax.ShapeDtypeStruct((b, m), jnp.int32))
-    return jax.pure_callback(_kdtree_host, out, x, y, xm, ym, vmap_method="broadcast_all")
+    return hostcall.pure_callback(_kdtree_host, out, x, y, xm, ym, vmap_method="broadcast_all")
 
 
 def _tile_shape(n: int, m: int) -> tuple[int, int]:
