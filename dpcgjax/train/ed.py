@@ -27,7 +27,7 @@ from dpcgjax.data.pipeline import batch_iterator, steps_per_epoch
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses import chamfer, emd
 from dpcgjax.models.autoencoder import AutoEncoder
-from dpcgjax.train import loop
+from dpcgjax.train import loop, sharding
 
 
 class TrainState(train_state.TrainState):
@@ -154,6 +154,8 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     val = load_packed(root, "val")
     val_items = validation_items(val, cfg.n_val, cfg.seed)
 
+    mesh = sharding.data_mesh()
+    sharding.check_batch_size(cfg.batch_size, mesh)
     state = create_train_state(cfg, jax.random.key(cfg.seed))
     ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
     start = 0
@@ -161,6 +163,7 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
         state, _ = ckpts.restore(state)
         start = int(state.step)
         print(f"[train-ed] resuming from step {start} in {workdir}")
+    state = sharding.replicate(state, mesh)
     log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
 
@@ -181,7 +184,8 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
         desc=f"train-ed[{cfg.name}]",
     )
     t0 = time.perf_counter()
-    state = loop.run_loop(spec, state, start, step_fn, batches_from(train, cfg, start), do_eval, ckpts, log)
+    batches = (sharding.shard_batch(b, mesh) for b in batches_from(train, cfg, start))
+    state = loop.run_loop(spec, state, start, step_fn, batches, do_eval, ckpts, log)
     wall = time.perf_counter() - t0
     final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
     ckpts.close()
@@ -235,7 +239,9 @@ def main(argv=None) -> None:
     p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
     p.add_argument("--decoder", default=None, choices=C.DECODERS, help="train a baseline decoder instead of N-DPC")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first")
     args = p.parse_args(argv)
+    sharding.initialize(args.distributed)
     cfg, _ = C.preset(args.config)
     if args.data:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.data))

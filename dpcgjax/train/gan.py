@@ -33,7 +33,7 @@ from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, generator_loss
 from dpcgjax.models.discriminator import Discriminator
 from dpcgjax.models.generator import Generator
-from dpcgjax.train import loop
+from dpcgjax.train import loop, sharding
 from dpcgjax.train.ed import load_ed, validation_items
 
 
@@ -200,6 +200,8 @@ def train_and_evaluate(
     vy = _encode_all(ed_params, ed_cfg.model, np.stack([c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)] for c in val_items[1]]).astype(np.float32), 16, "encode val gt")
 
     dim = x.shape[1]
+    mesh = sharding.data_mesh()
+    sharding.check_batch_size(cfg.batch_size, mesh)
     state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
     ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
     start = 0
@@ -207,6 +209,7 @@ def train_and_evaluate(
         state, _ = ckpts.restore(state)
         start = int(state.step)
         print(f"[train-gan] resuming from step {start} in {workdir}")
+    state = sharding.replicate(state, mesh)
     log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     num_steps = cfg.epochs * steps_per_epoch(len(x), cfg)
     ecfg = EvalConfig(n_input=n_input, eval_points=ed_cfg.eval_points, batch_size=ed_cfg.batch_size, seed=cfg.seed)
@@ -234,7 +237,8 @@ def train_and_evaluate(
         desc=f"train-gan[{cfg.name}]",
     )
     t1 = time.perf_counter()
-    state = loop.run_loop(spec, state, start, make_gan_step(cfg), gan_batches(x, y_of_pair, cfg, start), do_eval, ckpts, log)
+    batches = (sharding.shard_batch(b, mesh, axis=1) for b in gan_batches(x, y_of_pair, cfg, start))
+    state = loop.run_loop(spec, state, start, make_gan_step(cfg), batches, do_eval, ckpts, log)
     wall = time.perf_counter() - t1
     ckpts.close()
     loop.plot_curves(
@@ -286,7 +290,9 @@ def main(argv=None) -> None:
     p.add_argument("--feature-loss", default=None, choices=C.FEATURE_LOSSES)
     p.add_argument("--chunk", type=int, default=None, help="discriminator chunk size d")
     p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first")
     args = p.parse_args(argv)
+    sharding.initialize(args.distributed)
     ed_cfg, cfg = C.preset(args.config)
     overrides = {k: v for k, v in {"feature_loss": args.feature_loss, "chunk": args.chunk, "epochs": args.epochs}.items() if v is not None}
     cfg = dataclasses.replace(cfg, **overrides)
