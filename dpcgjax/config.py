@@ -120,12 +120,12 @@ def _cpu() -> tuple[EDConfig, GANConfig]:
         model=model,
         data=DataConfig(n_input=1024),
         batch_size=8,
-        num_steps=1_500,
+        num_steps=800,  # ~35 min at ~2.5 s/step on 2 cores: 6400 samples, under one epoch
         lr=3e-4,
-        lr_decay_steps=1_000,
-        alpha_boundaries=(250, 500, 1_000),
-        eval_every=250,
-        ckpt_every=100,
+        lr_decay_steps=600,
+        alpha_boundaries=(150, 300, 600),
+        eval_every=200,
+        ckpt_every=50,
         n_val=64,
     )
     gan = GANConfig(name="cpu", epochs=120, eval_every=1_000, ckpt_every=500, n_val=64)
