@@ -6,7 +6,8 @@ with noise 0.01; far pairs: scaled 0.9, shifted by 0.1 and noise 0.02) at n = 10
 same process; at 16384 on pair 0 only, about 1.5-4 minutes). The metric's default
 (`emd(x, y)`), the sparse and the dense Sinkhorn methods, the training loss
 (`mode="train"`, n=1024, batch 32, forward+grad) and ott-jax's Sinkhorn (Euclidean cost) are
-compared. Peak memory of the 16384 case is the ru_maxrss of a child process that runs only it.
+compared. Peak memory is that of a child process that runs only the case (VmHWM, the
+ru_maxrss of its own image; ru_maxrss itself is in the JSON too).
 The chamfer rows come from `experiments.bench_chamfer.run` when it is importable.
 
     python -m experiments.bench_losses [--quick] [--no-chamfer] [--out results/bench_losses.json]
@@ -155,7 +156,17 @@ def _emd_case(n: int, batch: int, options: dict, train: bool, queue) -> None:
     value, lower, upper = values()
     queue.put(dict(first_call_s=first, time_s=seconds, value=value.tolist(),
                    lower=None if lower is None else lower.tolist(), upper=None if upper is None else upper.tolist(),
-                   peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+                   peak_rss_mb=_peak_rss_mb(), ru_maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak RSS (VmHWM), MB. Unlike ru_maxrss, which a spawned child inherits
+    from its parent's size at fork time, VmHWM starts afresh at exec."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run_emd_case(n: int, batch: int, options: dict, train: bool = False) -> dict:
@@ -178,13 +189,23 @@ def _exact_values(n: int, batch: int, pairs: int, quick: bool) -> tuple[list[flo
     if n == 16384 and quick and EXACT_CACHE.exists():
         cached = json.loads(EXACT_CACHE.read_text())
         return cached["exact"][:pairs], cached["lsa_s"][:pairs]
-    x, y = bench_batch(n, batch)
-    out = [exact_lsa(x[b], y[b]) for b in range(pairs)]
+    if n > 4096:
+        # In a child: the 2 GB cost matrix would otherwise raise the ru_maxrss that every
+        # later child process inherits.
+        with mp.get_context("spawn").Pool(1) as pool:
+            out = pool.starmap(_exact_pair, [(n, batch, b) for b in range(pairs)])
+    else:
+        out = [_exact_pair(n, batch, b) for b in range(pairs)]
     if n == 16384:
         EXACT_CACHE.parent.mkdir(parents=True, exist_ok=True)
         EXACT_CACHE.write_text(json.dumps({"n": n, "pairs": pairs, "exact": [v for v, _ in out], "lsa_s": [t for _, t in out],
                                            "note": "scipy linear_sum_assignment, float64 cdist; pair b of bench_batch"}, indent=1))
     return [v for v, _ in out], [t for _, t in out]
+
+
+def _exact_pair(n: int, batch: int, b: int) -> tuple[float, float]:
+    x, y = bench_batch(n, batch)
+    return exact_lsa(x[b], y[b])
 
 
 def _row(name: str, n: int, batch: int, res: dict, exact: list[float], lsa_s: list[float], note: str = "") -> dict:

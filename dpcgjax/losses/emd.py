@@ -46,6 +46,7 @@ import numpy as np
 from jax import lax
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 MODES = ("eval", "train")
 METHODS = ("auto", "sinkhorn", "sparse", "exact")
@@ -452,8 +453,7 @@ def _lsa_host(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Exact eq. 7 per pair with scipy's LSA in float64: x, y [B, N, 3] -> [B] float32."""
     out = np.empty(x.shape[0], np.float32)
     for b in range(x.shape[0]):
-        xb, yb = np.asarray(x[b], np.float64), np.asarray(y[b], np.float64)
-        cost = np.linalg.norm(xb[:, None, :] - yb[None, :, :], axis=-1)
+        cost = cdist(np.asarray(x[b], np.float64), np.asarray(y[b], np.float64))
         rows, cols = linear_sum_assignment(cost)
         out[b] = cost[rows, cols].mean()
     return out
