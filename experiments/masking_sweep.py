@@ -85,13 +85,17 @@ def _figure(path, partials, completes, labels, rows_by_model, models, ratio):
     plot_clouds(rows, titles, path, row_labels=[CATEGORIES[int(labels[i])] for i in idx])
 
 
-def main(argv=None) -> None:
+def build_args(argv=None):
     p = common.base_parser(__doc__.splitlines()[0])
     p.add_argument("--ratios", default=",".join(str(r) for r in common.RATIOS))
     p.add_argument("--method", default="nearest", choices=("nearest", "viewpoint"))
     p.add_argument("--eval-points", type=int, default=2048)
     p.add_argument("--seed", type=int, default=0)
-    run(p.parse_args(argv))
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    run(build_args(argv))
 
 
 if __name__ == "__main__":
