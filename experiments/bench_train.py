@@ -46,6 +46,7 @@ from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, decode, encode
 from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.models.decoder import FoldMLP, LocalFeatures, grid_2d
+from dpcgjax.models.encoder import SelfAttention
 from dpcgjax.models.generator import Generator
 from dpcgjax.train.ed import create_train_state, make_train_step
 
@@ -208,15 +209,15 @@ def step_record(name: str, step: JaxStep, times: list[float], peak: float) -> di
         n_gt=step.batch["complete"].shape[1], n_dense=step.cfg.model.n_dense, steps=len(times),
         step_s=t, step_min_s=min(times), samples_per_s=b / t, compile_s=step.compile_s,
         flops_xla=step.flops_xla, flops_model=step.flops_model, peak_flops=peak,
-        mfu_xla=step.flops_xla / t / peak, mfu_model=step.flops_model / t / peak,
+        mfu_xla=step.flops_xla / t / peak, mfu_model=step.flops_model / t / peak, times_s=times,
     )
 
 
-def torch_record(name: str, trainer, batch: dict, times: list[float], issue: float | None) -> dict:
+def torch_record(name: str, threads: int, batch: dict, times: list[float], issue: float | None) -> dict:
     t = statistics.median(times)
     b = batch["partial"].shape[0]
-    return dict(case=name, framework="torch", batch=b, steps=len(times), step_s=t, step_min_s=min(times),
-                samples_per_s=b / t, issue_samples_per_s=issue, threads=trainer.threads)
+    return dict(case=name, framework="torch", threads=threads, batch=b, steps=len(times), step_s=t,
+                step_min_s=min(times), samples_per_s=b / t, issue_samples_per_s=issue, times_s=times)
 
 
 # ----------------------------------------------------------------------------- sections
@@ -233,32 +234,40 @@ def bench_step(name: str, cfg: C.EDConfig, batch_size: int, steps: int, peak: Pe
 
 
 def bench_vs_torch(name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, peak: Peak, issue: float) -> list[dict]:
-    """The JAX step and the torch reference on the same batch, interleaved; returns both records."""
+    """The JAX step and the torch reference on the same batch, interleaved; returns their records.
+
+    Torch runs with 1 thread and with one per core, alternately: its OpenMP threads lose
+    badly when other processes hold the cores (on this shared machine 2 threads were 2x
+    slower than 1 at times, and 4x faster when it was quiet), so the faster of the two is
+    the reference.
+    """
     from experiments import torch_reference
 
     n_gt = cfg.n_gt or 16384
     batch = make_batch(cfg.batch_size, cfg.data.n_input, n_gt, seed=1)
     step = JaxStep(cfg, batch)
     trainer = TorchTrainer(torch_reference, cfg)
-    trainer.step(batch)  # warm-up
+    counts = sorted({1, os.cpu_count() or 1})
+    trainer.step(batch, counts[-1])  # warm-up
     peak.measure()
-    times = interleaved({"jax": (step, jax_per_round), "torch": (lambda: trainer.step(batch), 1)},
-                        rounds, desc=f"vs-torch[{name}]")
+    cases = {"jax": (step, jax_per_round)}
+    for n in counts:
+        cases[f"torch_{n}"] = (lambda n=n: trainer.step(batch, n), 1)
+    times = interleaved(cases, rounds, desc=f"vs-torch[{name}]")
     return [step_record(name, step, times["jax"], peak.value),
-            torch_record(name, trainer, batch, times["torch"], issue)]
+            *(torch_record(name, n, batch, times[f"torch_{n}"], issue) for n in counts)]
 
 
 class TorchTrainer:
-    """The torch reference `Trainer`, using every core as XLA does."""
+    """The torch reference `Trainer`; each step sets torch's thread count first."""
 
     def __init__(self, module, cfg: C.EDConfig):
-        import torch
-
-        torch.set_num_threads(os.cpu_count() or 1)
-        self.threads = torch.get_num_threads()
         self.trainer = module.Trainer(cfg.model, lr=cfg.lr, alpha=float(cfg.alpha_values[0]), seed=cfg.seed)
 
-    def step(self, batch: dict) -> float:
+    def step(self, batch: dict, threads: int) -> float:
+        import torch
+
+        torch.set_num_threads(threads)
         return self.trainer.step(batch["partial"], batch["complete"])
 
 
@@ -304,6 +313,9 @@ def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
         coarse, dense = decode(p, model, gfv)
         return jnp.vdot(coarse, ct_coarse) + jnp.vdot(dense, ct_dense)
 
+    def attention_loss(p, feats, ct_feats):
+        return jnp.vdot(SelfAttention().apply({"params": p["encoder"]["attention"]}, feats), ct_feats)
+
     def local_loss(p, coarse, ct_local):
         return jnp.vdot(LocalFeatures(model).apply({"params": p["decoder"]["local"]}, coarse), ct_local)
 
@@ -311,12 +323,14 @@ def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
         offsets = FoldMLP(tuple(model.fold_mlp)).apply({"params": p["decoder"]["fold"]}, *terms)
         return jnp.vdot(offsets, ct_dense.reshape(offsets.shape))
 
+    feats = jnp.asarray(rng.normal(size=(batch_size, cfg.data.n_input, 2 * model.enc_mlp1[-1])).astype(np.float32))
     local = LocalFeatures(model).apply({"params": params["decoder"]["local"]}, out["coarse"])
     grid = grid_2d(model.grid_size, model.grid_size, model.grid_scale)[None, None]
     terms = (grid, local[:, :, None], out["coarse"][:, :, None], out["gfv"][:, None, None])
     tx = optax.adam(1e-4)
     pieces = {
         "encoder": (jax.grad(enc_loss), (params, batch["partial"], ct["gfv"])),
+        "  of it: attention": (jax.grad(attention_loss, argnums=(0, 1)), (params, feats, feats)),
         "decoder": (jax.grad(dec_loss), (params, out["gfv"], ct["coarse"], ct["dense"])),
         "  of it: local": (jax.grad(local_loss), (params, out["coarse"], jnp.ones_like(local))),
         "  of it: fold": (jax.grad(fold_loss), (params, terms, ct["dense"])),
@@ -391,13 +405,17 @@ def run(quick: bool = False, skip_torch: bool = False, save: Callable[[dict], No
         if torch_ok:
             for name, cfg, rounds, issue in (("paper", paper_b, 3, ISSUE_TORCH["paper_b4"]),
                                              ("half", half_width(paper), 5, ISSUE_TORCH["half_b16"])):
-                jax_rec, torch_rec = bench_vs_torch(name, cfg, rounds=rounds, jax_per_round=2, peak=peak, issue=issue)
+                jax_rec, *torch_recs = bench_vs_torch(name, cfg, rounds=rounds, jax_per_round=2, peak=peak,
+                                                      issue=issue)
                 res["train"].append(jax_rec)
-                res["torch"].append(torch_rec)
+                res["torch"] += torch_recs
                 section_done()
         else:
             res["train"].append(bench_step("paper", paper_b, PAPER_BATCH, 5, peak))
-        res["profile"] = profile_step(paper, PAPER_BATCH, reps=3)
+        for name, cfg in (("paper", paper_b), ("half", half_width(paper))):
+            res["profile"][name] = dict(batch=cfg.batch_size, peak_flops=peak.measure(),
+                                        parts=profile_step(cfg, cfg.batch_size, reps=3))
+            section_done()
     res["complete"] = True
     section_done()
     return res
@@ -406,15 +424,19 @@ def run(quick: bool = False, skip_torch: bool = False, save: Callable[[dict], No
 def targets(res: dict) -> dict:
     """The issue's targets against what was measured (None where a number was not measured)."""
     train = {r["case"]: r for r in res["train"]}
-    torch = {r["case"]: r for r in res["torch"]}
+    torch = {}
+    for r in res["torch"]:
+        torch.setdefault(r["case"], []).append(r)
     infer = [r for r in res["inference"] if r["case"] == "paper" and r["batch"] == 1]
     out = {}
     if "paper" in train:
         out["paper_mfu_xla"] = dict(value=train["paper"]["mfu_xla"], target=TARGETS["paper_mfu"])
         out["paper_mfu_model"] = dict(value=train["paper"]["mfu_model"], target=TARGETS["paper_mfu"])
-    for case in torch:
-        ratio = train[case]["samples_per_s"] / torch[case]["samples_per_s"]
-        out[f"torch_speedup_{case}"] = dict(value=ratio, target=TARGETS["torch_speedup"])
+    for case, recs in torch.items():
+        best = max(recs, key=lambda r: r["samples_per_s"])
+        out[f"torch_speedup_{case}"] = dict(value=train[case]["samples_per_s"] / best["samples_per_s"],
+                                            target=TARGETS["torch_speedup"], torch_threads=best["threads"],
+                                            by_fastest_steps=min(r["step_min_s"] for r in recs) / train[case]["step_min_s"])
     for r in infer:
         out[f"completion_16384_{r['model']}_s"] = dict(value=r["time_s"], target=TARGETS["completion_16384_s"],
                                                         lower_is_better=True)
@@ -436,24 +458,28 @@ def format_report(res: dict) -> str:
                      f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f}")
     for r in res["torch"]:
         lines.append(f"{r['case']:>6} {'torch':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f}"
-                     f"   (issue's figure {r['issue_samples_per_s']} samples/s, {r['threads']} threads)")
+                     f"   ({r['threads']} thread(s); issue's figure {r['issue_samples_per_s']} samples/s)")
     lines += ["", "Inference (complete_batch, random weights)",
               f"{'case':>6} {'model':>5} {'B':>3} {'dense':>6} {'time s':>8} {'clouds/s':>8} {'first call s':>12}"]
     for r in res["inference"]:
         lines.append(f"{r['case']:>6} {r['model']:>5} {r['batch']:>3} {r['n_dense']:>6} {r['time_s']:>8.3f} "
                      f"{r['clouds_per_s']:>8.2f} {r['first_call_s']:>12.1f}")
-    if res["profile"]:
-        lines += ["", f"Paper step by part (batch {PAPER_BATCH}, forward + backward each, separate jits)"]
-        total = sum(p["time_s"] for name, p in res["profile"].items() if not name.startswith(" "))
-        for name, p in res["profile"].items():
-            lines.append(f"{name:>14} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
-                         f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla)")
-        lines.append(f"{'sum':>14} {total:>8.3f} s (parts not indented)")
+    for case, prof in res["profile"].items():
+        lines += ["", f"{case} step by part (batch {prof['batch']}, forward + backward each, separate jits; "
+                      f"% of peak against {prof['peak_flops'] / gf:.0f} GFLOP/s)"]
+        parts = prof["parts"]
+        total = sum(p["time_s"] for name, p in parts.items() if not name.startswith(" "))
+        for name, p in parts.items():
+            lines.append(f"{name:>20} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
+                         f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla) {p['flops_xla'] / p['time_s'] / prof['peak_flops']:>6.1%}")
+        lines.append(f"{'sum':>20} {total:>8.3f} s (parts not indented)")
     if res["checks"]:
         lines += ["", "Targets"]
         for name, c in res["checks"].items():
             op = "<=" if c.get("lower_is_better") else ">="
-            lines.append(f"{name:>28} {c['value']:>9.3f} (target {op} {c['target']}) {'met' if c['met'] else 'MISSED'}")
+            extra = f"  (fastest steps: {c['by_fastest_steps']:.2f}x)" if "by_fastest_steps" in c else ""
+            lines.append(f"{name:>28} {c['value']:>9.3f} (target {op} {c['target']}) "
+                         f"{'met' if c['met'] else 'MISSED'}{extra}")
     lines += ["", *(f"note: {n}" for n in res["notes"])]
     return "\n".join(lines)
 

@@ -51,13 +51,16 @@ def test_make_batch_partials_lie_on_their_complete_cloud():
 
 def test_targets_met_and_missed():
     res = {
-        "train": [dict(case="paper", mfu_xla=0.1, mfu_model=0.5, samples_per_s=2.0)],
-        "torch": [dict(case="paper", samples_per_s=0.5)],
+        "train": [dict(case="paper", mfu_xla=0.1, mfu_model=0.5, samples_per_s=2.0, step_min_s=1.0)],
+        "torch": [dict(case="paper", threads=1, samples_per_s=0.5, step_min_s=6.0),
+                  dict(case="paper", threads=2, samples_per_s=0.25, step_min_s=5.0)],
         "inference": [dict(case="paper", batch=1, model="ED", time_s=0.4), dict(case="cpu", batch=8, model="ED", time_s=9)],
     }
     checks = B.targets(res)
     assert not checks["paper_mfu_xla"]["met"] and checks["paper_mfu_model"]["met"]
-    assert checks["torch_speedup_paper"]["value"] == 4.0 and not checks["torch_speedup_paper"]["met"]
+    speedup = checks["torch_speedup_paper"]  # against the faster torch thread count
+    assert (speedup["value"], speedup["torch_threads"], speedup["by_fastest_steps"]) == (4.0, 1, 5.0)
+    assert not speedup["met"]
     assert checks["completion_16384_ED_s"]["met"] and len(checks) == 4
 
 
@@ -79,6 +82,21 @@ def test_jax_step_runs_the_real_train_step():
 def test_profile_times_every_part_of_the_step():
     ed, _ = C.preset("tiny")
     prof = B.profile_step(ed, ed.batch_size, reps=1)
-    assert set(prof) == {"encoder", "decoder", "  of it: local", "  of it: fold", "emd_coarse", "chamfer_dense", "adam"}
+    assert set(prof) == {"encoder", "  of it: attention", "decoder", "  of it: local", "  of it: fold", "emd_coarse", "chamfer_dense", "adam"}
     assert all(p["time_s"] > 0 for p in prof.values())
     assert prof["decoder"]["flops_xla"] > 0 and prof["encoder"]["flops_xla"] > 0
+
+
+def test_vs_torch_records_and_report():
+    pytest.importorskip("torch")
+    ed, _ = C.preset("tiny")
+    peak = B.Peak(quick=True)
+    recs = B.bench_vs_torch("tiny", ed, rounds=1, jax_per_round=1, peak=peak, issue=None)
+    assert [r["framework"] for r in recs] == ["jax"] + ["torch"] * (len(recs) - 1)
+    assert {r["threads"] for r in recs[1:]} == {1, max(1, __import__("os").cpu_count())}
+    res = dict(train=[recs[0]], torch=recs[1:], inference=[], notes=["n"], peak_flops=peak.value,
+               peak_samples=peak.samples, profile={})
+    res["checks"] = B.targets(res)
+    assert "torch_speedup_tiny" in res["checks"]
+    report = B.format_report(res)
+    assert "torch_speedup_tiny" in report and "tiny" in report
