@@ -120,10 +120,10 @@ def _cpu() -> tuple[EDConfig, GANConfig]:
         model=model,
         data=DataConfig(n_input=1024),
         batch_size=8,
-        num_steps=800,  # ~35 min at ~2.5 s/step on 2 cores: 6400 samples, under one epoch
+        num_steps=500,  # measured 2.5-5.5 s/step on 2 shared cores: 4000 samples, under one epoch
         lr=3e-4,
-        lr_decay_steps=600,
-        alpha_boundaries=(150, 300, 600),
+        lr_decay_steps=450,
+        alpha_boundaries=(150, 300, 450),
         eval_every=200,
         ckpt_every=50,
         n_val=64,

@@ -12,6 +12,8 @@ import contextlib
 import json
 import logging
 import pathlib
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
@@ -230,6 +232,7 @@ def run_loop(
     """
     step = start_step
     bar = tqdm(total=spec.num_steps, initial=step, desc=spec.desc, dynamic_ncols=True)
+    restore_sigterm = _sigterm_as_interrupt()
     t_last, n_last = time.perf_counter(), step
     try:
         while step < spec.num_steps:
@@ -258,7 +261,20 @@ def run_loop(
         raise
     finally:
         bar.close()
+        restore_sigterm()
     return state
+
+
+def _sigterm_as_interrupt() -> Callable[[], None]:
+    """SIGTERM (a `kill`, a scheduler's preemption) saves and exits like Ctrl-C does."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 def _fmt(v: Any) -> str:
