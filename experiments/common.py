@@ -38,11 +38,14 @@ class Runs:
     def ed_dir(self, decoder: str = "ndpc") -> pathlib.Path:
         return self.root / (f"ed-{self.preset}" if decoder == "ndpc" else f"ed-{self.preset}-{decoder}")
 
-    def gan_dir(self, feature_loss: str = "l1", chunk: int | None = None) -> pathlib.Path:
-        default_chunk = C.preset(self.preset)[1].chunk
-        if feature_loss == "l1" and chunk in (None, default_chunk):
+    def gan_dir(self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None) -> pathlib.Path:
+        _, gan_cfg = C.preset(self.preset)
+        default_chunk = gan_cfg.chunk
+        # a shortened (or lengthened) retrain never shares a folder with the preset's run
+        suffix = "" if epochs in (None, gan_cfg.epochs) else f"-e{epochs}"
+        if feature_loss == "l1" and chunk in (None, default_chunk) and not suffix:
             return self.root / f"gan-{self.preset}"
-        return self.root / f"gan-{self.preset}-{feature_loss}-d{chunk or default_chunk}"
+        return self.root / f"gan-{self.preset}-{feature_loss}-d{chunk or default_chunk}{suffix}"
 
     def ed_config(self, decoder: str = "ndpc") -> C.EDConfig:
         from dpcgjax.models.baselines import with_decoder
@@ -70,17 +73,20 @@ def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> 
     return workdir
 
 
-def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, train_missing: bool = True) -> pathlib.Path:
+def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, train_missing: bool = True,
+               epochs: int | None = None) -> pathlib.Path:
+    """The workdir of a finished GAN run (feature loss, chunk d, epochs; None = the preset's),
+    training it (and the N-DPC encoder-decoder it freezes) if needed."""
     from dpcgjax.train import gan
 
-    workdir = runs.gan_dir(feature_loss, chunk)
+    workdir = runs.gan_dir(feature_loss, chunk, epochs)
     if not (workdir / "summary.json").exists():
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         if not train_missing:
             raise FileNotFoundError(f"no finished GAN run in {workdir}; train it with `make train-gan CONFIG={runs.preset}`")
         _, cfg = C.preset(runs.preset)
-        cfg = dataclasses.replace(cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk)
-        print(f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}) in {workdir}")
+        cfg = dataclasses.replace(cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs)
+        print(f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) in {workdir}")
         gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
     return workdir
 
@@ -102,8 +108,35 @@ def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathl
     return predict, ed_cfg.data.n_input
 
 
+def parse_models(text: str) -> list[str]:
+    """`"ned,dpcg"` -> `["ned", "dpcg"]`, checked against LABELS (ValueError names the bad ones)."""
+    models = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in models if m not in LABELS]
+    if bad or not models:
+        raise ValueError(f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of {','.join(LABELS)}")
+    return models
+
+
+def complete_all(predict: Callable, clouds: Sequence[np.ndarray], n_input: int, batch_size: int = 8, seed: int = 0) -> np.ndarray:
+    """Completes variable-size clouds [K_i, 3] -> dense [K, N, 3] through `predict` (from
+    `predictor`), resampled to `n_input` and in fixed-size batches (the last padded by
+    repetition) so it compiles once."""
+    from dpcgjax.data.pipeline import resample
+
+    if len(clouds) == 0:
+        raise ValueError("complete_all: no clouds to complete; expected at least one [N, 3] array")
+    rng = np.random.default_rng(seed)
+    inputs = np.stack([resample(np.asarray(c, np.float32), n_input, rng) for c in clouds]).astype(np.float32)
+    out = []
+    for start in range(0, len(inputs), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(inputs)))
+        padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
+        out.append(np.asarray(predict(inputs[padded]))[: len(idx)])
+    return np.concatenate(out)
+
+
 def test_items(runs: Runs, n_per_category: int | None = None):
-    """(completes [M, G, 3], depth partials (view 0), labels) of the test split."""
+    """(depth partials (view 0) [K_i, 3] each, completes [M, G, 3], labels [M]) of the test split."""
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.train.ed import resolve_data, validation_items
 
@@ -163,6 +196,14 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--per-category", type=int, default=None, help="test shapes per category (default: all)")
     p.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
     p.add_argument("--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders")
+    return p
+
+
+def add_scoring_args(p: argparse.ArgumentParser, eval_points: bool = True) -> argparse.ArgumentParser:
+    """`--eval-points` (EMD subset size) and `--seed` (resampling, subsets, masks), shared by the experiments."""
+    if eval_points:
+        p.add_argument("--eval-points", type=int, default=2048, help="EMD on random subsets of this size")
+    p.add_argument("--seed", type=int, default=0, help="seed of the input resampling, EMD subsets and masks")
     return p
 
 

@@ -1,0 +1,187 @@
+"""The paper's experiments end to end on the `tiny` preset: a real tiny synthetic build (3 models
+in each of airplane, car, chair: one test model each), a real tiny KITTI-format set, and tiny
+ED/GAN runs trained once per session and shared by every experiment."""
+
+import json
+import pathlib
+import shutil
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from dpcgjax.evaluation import EvalConfig, evaluate
+from experiments import ablation, categories, classification, common, kitti_registration, reproduce
+
+EVAL_POINTS = 128  # the tiny model outputs 32 x 4 = 128 points
+
+
+@pytest.fixture(scope="session")
+def env(tmp_path_factory):
+    from dpcgjax.data.build import build
+    from dpcgjax.data.kitti import build_kitti
+
+    tmp = tmp_path_factory.mktemp("experiments")
+    root = build(tmp / "data", per_category=3, seed=0, workers=1, categories=("airplane", "car", "chair"), progress=False)
+    kitti_root = tmp / "kitti"
+    build_kitti(kitti_root, 2, 3, seed=0, progress=False)
+    runs = common.Runs(preset="tiny", root=tmp / "runs", data=str(root))
+    common.ensure_gan(runs)  # trains the tiny N-DPC and its GAN once for every test below
+
+    def argv(out: str, eval_points: bool = True) -> list[str]:
+        return ["--config", "tiny", "--runs", str(runs.root), "--data", str(root), "--out", str(tmp / out),
+                "--models", "ned,dpcg"] + (["--eval-points", str(EVAL_POINTS)] if eval_points else [])
+
+    return SimpleNamespace(tmp=tmp, root=root, kitti=kitti_root, runs=runs, argv=argv)
+
+
+def _outputs(path: pathlib.Path, *names: str) -> None:
+    for name in ("table.md", "results.json", *names):
+        assert (path / name).is_file() and (path / name).stat().st_size > 0, name
+
+
+def test_categories_table_i(env):
+    args = categories.build_args(env.argv("results"))
+    results = categories.run(args)
+    out = env.tmp / "results" / "categories"
+    _outputs(out, "depth_grid.png")
+    table = (out / "table.md").read_text()
+    header = next(line for line in table.splitlines() if line.startswith("| Category"))
+    assert header.split(" | ")[1:4] == ["chair", "car", "airplane"]  # the paper's column order
+    assert set(results) == {"ned", "dpcg"}
+    for r in results.values():
+        assert set(r["per_category"]) == {"airplane", "car", "chair"}
+        assert all(v["n"] == 1 and v["emd_x10"] > 0 for v in r["per_category"].values())
+        assert r["emd_x10"] == pytest.approx(np.mean([v["emd_x10"] for v in r["per_category"].values()]))
+    assert results["ned"]["emd_x10"] != results["dpcg"]["emd_x10"]  # G changes the completion
+    # the same figure, scored directly on depth view 0 of the test split, for N-DPC
+    partials, completes, labels = common.test_items(env.runs)
+    predict, n_input = common.predictor(env.runs, "ned", train_missing=False)
+    direct = evaluate(predict, partials, completes, labels, EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8))
+    assert direct["emd_x10"] == pytest.approx(results["ned"]["emd_x10"])
+    assert json.loads((out / "results.json").read_text())["categories"] == ["chair", "car", "airplane"]
+
+
+def test_kitti_poses_from_boxes_match_pose_files(env, tmp_path):
+    """A real PCN KITTI folder has no poses/: the motion read off the boxes is the same."""
+    with_poses = kitti_registration.load_tracklets(env.kitti)
+    bare = tmp_path / "kitti"
+    shutil.copytree(env.kitti, bare, ignore=shutil.ignore_patterns("poses", "complete"))
+    from_boxes = kitti_registration.load_tracklets(bare)
+    assert [t["k"] for t in from_boxes] == [t["k"] for t in with_poses]
+    for a, b in zip(with_poses, from_boxes):
+        assert b["complete"] is None
+        np.testing.assert_allclose(np.stack(b["poses"]), np.stack(a["poses"]), atol=1e-6)
+
+
+def test_kitti_registration_table_iv(env):
+    data = kitti_registration.run(kitti_registration.build_args(env.argv("results") + ["--kitti", str(env.kitti)]))
+    out = env.tmp / "results" / "kitti_registration"
+    _outputs(out, "fig7a_completion.png", "fig7b_registration.png")
+    tracklets = kitti_registration.load_tracklets(env.kitti)
+    n_pairs = sum(len(t["cars"]) - 1 for t in tracklets)
+    assert set(data["results"]) == {"partial", "ned", "dpcg"}
+    for row in data["results"].values():
+        assert row["pairs"] == n_pairs and row["rotation_error_deg"] >= 0 and row["translation_error"] >= 0
+    # the cars really move between frames, so zero error would be a bug, not a result
+    assert all(p["gt_translation"] > 0.1 for p in data["pairs"]["partial"])
+    assert "Partial input" in (out / "table.md").read_text()
+    assert set(data["fidelity"]) == {"ned", "dpcg"}  # the synthetic set has ground truths
+    # the completions went back into the sensor frame: near their car's box, not at the origin
+    car = tracklets[0]["cars"][0]
+    predict, n_input = common.predictor(env.runs, "dpcg", train_missing=False)
+    from dpcgjax.data import kitti
+
+    pts_n, transform = kitti.normalize(car.points, car.corners)
+    dense = kitti.denormalize(common.complete_all(predict, [pts_n], n_input)[0], transform)
+    centre = car.corners.mean(0)
+    assert np.linalg.norm(dense.mean(0) - centre) < 0.5 * transform.scale < np.linalg.norm(centre)
+
+
+def test_kitti_bad_folder_raises(env, tmp_path):
+    with pytest.raises(FileNotFoundError, match="tracklets"):
+        kitti_registration.build_args(env.argv("results") + ["--kitti", str(tmp_path)])
+
+
+def test_classification_table_vii(env):
+    args = classification.build_args(env.argv("results", eval_points=False) + ["--ratios", "0.5,0.8"])
+    data = classification.run(args)
+    out = env.tmp / "results" / "classification"
+    _outputs(out, "fig8_confusion.png")
+    acc = data["accuracy"]
+    assert set(acc) == {"ground_truth", "input", "ned", "dpcg"}
+    assert set(acc["input"]) == {"0.5", "0.8"}
+    assert all(0 <= v <= 1 for row in acc.values() for v in row.values())
+    cm = np.array(data["confusion"]["matrix"])
+    assert cm.shape == (8, 8) and cm.sum() == 3 and data["confusion"]["model"] == "dpcg"
+    assert (env.runs.root / "classifier-tiny" / "summary.json").exists()
+    # the input row, recomputed from the saved classifier on the same masked inputs
+    from dpcgjax.train.classifier import load_classifier, predict_labels
+
+    params, ccfg = load_classifier(env.runs.root / "classifier-tiny")
+    _, completes, labels = common.test_items(env.runs)
+    pred = predict_labels(params, common.masked(completes, 0.8), n_points=ccfg.n_points, batch_size=ccfg.batch_size)
+    assert acc["input"]["0.8"] == pytest.approx(np.mean(pred == labels))
+    assert "| Input |" in (out / "table.md").read_text()
+
+
+def test_ablation_tables_v_vi(env):
+    args = ablation.build_args(env.argv("results") + ["--losses", "none,l1", "--chunks", "32,64"])
+    data = ablation.run(args)
+    out = env.tmp / "results" / "ablation"
+    _outputs(out)
+    res = data["results"]
+    assert set(res) == {"none-d32", "l1-d32", "l1-d64"}
+    assert res["l1-d32"]["workdir"] == str(env.runs.gan_dir())  # the default DPCG-Net run, reused
+    assert all(v["depth"] > 0 and v["mask80"] > 0 for v in res.values())
+    assert res["none-d32"]["depth"] != res["l1-d32"]["depth"]
+    table = (out / "table.md").read_text()
+    assert "Table V" in table and "Table VI" in table and "With-L1" in table and "d=64" in table
+
+
+def test_ablation_checks_inputs(env):
+    with pytest.raises(ValueError, match="divide the GFV size 128"):
+        ablation.run(ablation.build_args(env.argv("results") + ["--chunks", "48"]))
+    with pytest.raises(ValueError, match="--losses"):
+        ablation.run(ablation.build_args(env.argv("results") + ["--losses", "l3"]))
+    assert env.runs.gan_dir("l1", None, epochs=1) != env.runs.gan_dir()  # a shortened retrain never reuses the full run
+
+
+def test_paper_tables_satisfy_paper_claims():
+    verdicts = reproduce.claims(reproduce.PAPER)
+    assert set(verdicts) == set(reproduce.HEADINGS)
+    assert {v for v, _ in verdicts.values()} == {reproduce.HOLDS}, verdicts
+    assert "50%: +2.0%" in verdicts["II"][1]  # the paper: DPCG-Net leads N-DPC by 2 % at 50 %
+
+
+def test_claims_can_fail():
+    assert reproduce.claim_gain_grows({0.3: 1.0, 0.8: 1.0}, {0.3: 0.9, 0.8: 1.0})[0] == reproduce.FAILS
+    assert reproduce.claim_gain_grows({0.3: 1.0, 0.5: 1.0, 0.8: 1.0}, {0.3: 1.0, 0.5: 0.8, 0.8: 0.9})[0] == reproduce.PARTLY
+    assert reproduce.claim_cuts_error({"rotation": 5, "translation": 1}, {"rotation": 6, "translation": 0.5})[0] == reproduce.PARTLY
+    assert reproduce.claim_beats_input({0.8: 50.0}, {0.8: 40.0})[0] == reproduce.FAILS
+    assert reproduce.claim_best({"depth": {"none": 0.5, "l1": 0.6}}, "l1")[0] == reproduce.FAILS
+    assert reproduce.claim_comparable(0.6, 0.7)[0] == reproduce.FAILS
+    assert reproduce.claim_lowest({"ned": 0.8, "pcn": 0.7, "dpcg": 0.75})[0] == reproduce.PARTLY
+    assert reproduce.claims({})["IV"][0] == reproduce.MISSING
+
+
+def test_reproduce_writes_report(env):
+    argv = env.argv("repro") + ["--kitti", str(env.kitti), "--losses", "none,l1", "--chunks", "32,64", "--ratios", "0.3,0.8"]
+    result = reproduce.run(reproduce.build_args(argv))
+    out = env.tmp / "repro"
+    text = (out / "REPORT.md").read_text()
+    for heading in reproduce.HEADINGS.values():
+        assert f"## {heading}" in text
+    assert "Not run yet" not in text
+    for name in reproduce.EXPERIMENTS:
+        assert (out / name / "results.json").exists()
+    # every linked figure exists
+    links = [line.split("](")[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
+    assert len(links) == 5 and all((out / link).is_file() for link in links)
+    # the claims in the report are the ones computed from the written numbers
+    assert set(result["claims"]) == set(reproduce.HEADINGS)
+    for key, (verdict, _) in result["claims"].items():
+        assert verdict in (reproduce.HOLDS, reproduce.PARTLY, reproduce.FAILS)
+        assert f"Claim: {reproduce.CLAIM_TEXT[key]}: **{verdict}**" in text
+    # ours / paper: the paper's 80 % DPCG-Net EMD sits beside ours
+    assert " / 0.845 |" in text
