@@ -30,6 +30,7 @@ from experiments import common
 
 DEFAULT_KITTI = pathlib.Path("data/kitti-synthetic")
 ROW = {"partial": "Partial input"}
+MIN_POINTS = 3  # fewest points of a scan that ICP can register
 
 
 def synthetic_root(n_tracklets: int, n_frames: int, seed: int) -> pathlib.Path:
@@ -50,10 +51,13 @@ def ensure_kitti(root: pathlib.Path, n_tracklets: int, n_frames: int, seed: int)
 def load_tracklets(root: pathlib.Path) -> list[dict]:
     """Tracklets of >= 2 frames: `{"k", "cars" [KittiCar], "poses" [[4, 4]], "complete" [G, 3] | None}`.
 
+    Scans of fewer than `MIN_POINTS` points are left out (their tracklet skips that frame).
+
     Poses come from `root/poses/` when present (the synthetic set), else from the boxes.
     """
     out = []
     for k, cars in kitti.iter_tracklets(root):
+        cars = [c for c in cars if len(c.points) >= MIN_POINTS]  # ICP needs 3 points a frame
         if len(cars) < 2:
             continue
         names = [c.name for c in cars]
