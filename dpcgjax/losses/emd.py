@@ -48,6 +48,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
+from dpcgjax import hostcall
+
 MODES = ("eval", "train")
 METHODS = ("auto", "sinkhorn", "sparse", "exact")
 READOUTS = ("lower", "entropic")
@@ -464,7 +466,7 @@ def exact_emd(x, y) -> jnp.ndarray:
     jit; no gradient). O(N^3) on the host: ~0.1 s at 1024, ~0.7 s at 2048, minutes at 16384.
     x, y: [B, N, 3] -> [B]."""
     out = jax.ShapeDtypeStruct((x.shape[0],), jnp.float32)
-    return jax.pure_callback(_lsa_host, out, lax.stop_gradient(x), lax.stop_gradient(y), vmap_method="sequential")
+    return hostcall.pure_callback(_lsa_host, out, lax.stop_gradient(x), lax.stop_gradient(y), vmap_method="sequential")
 
 
 # ----------------------------------------------------------------------------- sparse (multiscale)
