@@ -95,6 +95,7 @@ class GANConfig:
     d_steps: int = 5  # D updates per G update
     batch_size: int = 32
     epochs: int = 120
+    max_pairs: int | None = None  # train on a seeded subset of the partial views (None: all)
     eval_every: int = 500
     ckpt_every: int = 500
     keep: int = 3
@@ -128,7 +129,9 @@ def _cpu() -> tuple[EDConfig, GANConfig]:
         ckpt_every=50,
         n_val=64,
     )
-    gan = GANConfig(name="cpu", epochs=120, eval_every=1_000, ckpt_every=500, n_val=64)
+    # Encoding the frozen features dominates the GAN's cost here (~0.08 s a cloud), so the cpu
+    # preset trains on 4096 of the 10240 training views; G and D steps themselves take ms.
+    gan = GANConfig(name="cpu", epochs=120, max_pairs=4096, eval_every=1_000, ckpt_every=500, n_val=64)
     return ed, gan
 
 

@@ -122,11 +122,21 @@ def _encode_all(ed_params, model_cfg, clouds: np.ndarray, batch_size: int, desc:
     return np.concatenate(out)
 
 
-def features(ed_params, model_cfg: C.ModelConfig, packed: PackedSplit, n_input: int, seed: int, batch_size: int = 16):
-    """x [V, D] for every partial view (resampled once, from `seed`) and y [M, D] for every
-    complete cloud (a fixed random n_input-subset: the encoder was trained on n_input points)."""
+def pair_views(packed: PackedSplit, max_pairs: int | None, seed: int) -> np.ndarray:
+    """The partial views the GAN trains on: all of them, or a seeded subset of max_pairs."""
+    views = np.arange(len(packed))
+    if max_pairs is None or max_pairs >= len(views):
+        return views
+    return np.sort(np.random.default_rng([seed, 7]).choice(views, max_pairs, replace=False))
+
+
+def features(ed_params, model_cfg: C.ModelConfig, packed: PackedSplit, n_input: int, seed: int, batch_size: int = 16, views=None):
+    """x [V, D] for the partial views `views` (default all; resampled once, from `seed`) and
+    y [M, D] for every complete cloud (a fixed random n_input-subset: the encoder was trained on
+    n_input points)."""
     rng = np.random.default_rng(seed)
-    partials = np.stack([resample(packed.partial(v), n_input, rng) for v in range(len(packed))]).astype(np.float32)
+    views = np.arange(len(packed)) if views is None else views
+    partials = np.stack([resample(packed.partial(v), n_input, rng) for v in views]).astype(np.float32)
     completes = np.stack([c[rng.choice(len(c), n_input, replace=False)] for c in packed.complete]).astype(np.float32)
     x = _encode_all(ed_params, model_cfg, partials, batch_size, "encode partials")
     y = _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes")
@@ -192,9 +202,10 @@ def train_and_evaluate(
     train = load_packed(root, "train")
     val = load_packed(root, "val")
     t0 = time.perf_counter()
-    x, y = features(ed_params, ed_cfg.model, train, n_input, cfg.seed)
+    views = pair_views(train, cfg.max_pairs, cfg.seed)
+    x, y = features(ed_params, ed_cfg.model, train, n_input, cfg.seed, views=views)
     t_feat = time.perf_counter() - t0
-    y_of_pair = y[train.partial_model]
+    y_of_pair = y[train.partial_model[views]]
     val_items = validation_items(val, cfg.n_val, cfg.seed)
     vx = _encode_all(ed_params, ed_cfg.model, np.stack([resample(p, n_input, np.random.default_rng(cfg.seed)) for p in val_items[0]]).astype(np.float32), 16, "encode val")
     vy = _encode_all(ed_params, ed_cfg.model, np.stack([c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)] for c in val_items[1]]).astype(np.float32), 16, "encode val gt")
