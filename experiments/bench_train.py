@@ -237,9 +237,9 @@ def bench_vs_torch(name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, 
     """The JAX step and the torch reference on the same batch, interleaved; returns their records.
 
     Torch runs with 1 thread and with one per core, alternately: its OpenMP threads lose
-    badly when other processes hold the cores (on this shared machine 2 threads were 2x
-    slower than 1 at times, and 4x faster when it was quiet), so the faster of the two is
-    the reference.
+    badly when other processes hold the cores (a half-width step with 2 threads took 2.8 s
+    here on a quiet machine, and 9 to 17 s under load, when 1 thread took 4 to 9 s), so the
+    faster of the two is the reference.
     """
     from experiments import torch_reference
 

@@ -19,6 +19,15 @@ from dpcgjax.models.autoencoder import AutoEncoder, init_autoencoder  # noqa: E4
 from experiments import torch_reference as T  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # Small ops: OpenMP threads only add barriers, and stall when other processes hold the cores.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def tiny():
     ed, _ = C.preset("tiny")
@@ -87,7 +96,7 @@ def test_chamfer_gradient_paths_agree_with_finite_differences(monkeypatch):
 def test_sinkhorn_emd_converges_to_exact_assignment():
     x, y = _clouds((2, 48, 3), 5), _clouds((2, 48, 3), 6)
     exact = [cdist(a, b)[linear_sum_assignment(cdist(a, b))].mean() for a, b in zip(x, y)]
-    got = T.sinkhorn_emd(torch.from_numpy(x), torch.from_numpy(y), iters=2000, eps=0.003).numpy()
+    got = T.sinkhorn_emd(torch.from_numpy(x), torch.from_numpy(y), iters=500, eps=0.005).numpy()
     np.testing.assert_allclose(got, exact, rtol=5e-3)
     # The benchmark's 20 iterations at eps 0.05: an entropic overestimate, within 25 %.
     short = T.sinkhorn_emd(torch.from_numpy(x), torch.from_numpy(y)).numpy()
