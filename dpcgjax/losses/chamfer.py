@@ -44,7 +44,8 @@ def _is_concrete(a) -> bool:
 
 def _check_cloud(name: str, a) -> jnp.ndarray:
     """Static checks of one cloud: rank 3, last dim 3, at least one point, float dtype."""
-    a = jnp.asarray(a)
+    concrete = _is_concrete(a)  # before jnp.asarray: inside jit it would stage a constant
+    a = np.asarray(a) if concrete else a
     if a.ndim != 3:
         raise ValueError(f"{name} must have shape [B, N, 3] (rank 3), got shape {tuple(a.shape)}")
     if a.shape[-1] != 3:
@@ -53,22 +54,23 @@ def _check_cloud(name: str, a) -> jnp.ndarray:
         raise ValueError(f"{name} is an empty cloud (shape {tuple(a.shape)}); need at least one point")
     if not jnp.issubdtype(a.dtype, jnp.floating):
         a = a.astype(jnp.float32)
-    if _is_concrete(a) and not bool(jnp.isfinite(a).all()):
+    if concrete and not bool(np.isfinite(a).all()):
         raise ValueError(f"{name} contains NaN or inf coordinates; clean the cloud first")
-    return a
+    return jnp.asarray(a)
 
 
 def _check_mask(name: str, mask, cloud: jnp.ndarray) -> jnp.ndarray | None:
     if mask is None:
         return None
-    mask = jnp.asarray(mask)
+    concrete = _is_concrete(mask)
+    mask = np.asarray(mask) if concrete else mask
     if mask.shape != cloud.shape[:2]:
         raise ValueError(f"{name} must have shape {tuple(cloud.shape[:2])} ([B, N] of its cloud), "
                          f"got {tuple(mask.shape)}")
     mask = mask.astype(bool)
-    if _is_concrete(mask) and not bool(mask.any(axis=1).all()):
+    if concrete and not bool(mask.any(axis=1).all()):
         raise ValueError(f"{name} leaves a cloud with no valid points; every cloud needs at least one")
-    return mask
+    return jnp.asarray(mask)
 
 
 def validate_pair(x, y, x_mask=None, y_mask=None):
