@@ -6,6 +6,8 @@ WORKDIR ?= runs/ed-$(CONFIG)
 GAN_WORKDIR ?= runs/gan-$(CONFIG)
 ED_WORKDIR ?= runs/ed-$(CONFIG)
 DATA_ARG = $(if $(DATA),--data $(DATA),)
+# train-gan's WORKDIR is the GAN run's when given on the command line, else runs/gan-<config>.
+GAN_DIR = $(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR))
 
 .PHONY: setup test bench data train-ed train-gan sweep demo reproduce
 
@@ -28,7 +30,7 @@ train-ed:
 	$(PY) -m dpcgjax.train.ed --config $(CONFIG) --workdir $(WORKDIR) $(DATA_ARG)
 
 train-gan:
-	$(PY) -m dpcgjax.train.gan --config $(CONFIG) --ed-workdir $(ED_WORKDIR) --workdir $(if $(filter train-gan,$(MAKECMDGOALS)),$(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR)),$(GAN_WORKDIR)) $(DATA_ARG)
+	$(PY) -m dpcgjax.train.gan --config $(CONFIG) --ed-workdir $(ED_WORKDIR) --workdir $(GAN_DIR) $(DATA_ARG)
 
 sweep:
 	$(PY) -m experiments.masking_sweep
