@@ -135,11 +135,11 @@ class Completer:
         self, items: Sequence, *, normalization: str = "auto", seed: int = 0, progress: bool = False
     ) -> tuple[list[np.ndarray], list[Frame]]:
         """Like `complete` for a list, also returning the normalisation applied to each cloud."""
-        rng = np.random.default_rng(seed)
         inputs, frames = [], []
         for i, c in enumerate(items):
             pts, frame = normalize(check_cloud(c, name=f"cloud {i}"), normalization)
-            inputs.append(resample(pts, self.n_input, rng))
+            # A fresh rng per cloud: a cloud completes the same alone or inside a list.
+            inputs.append(resample(pts, self.n_input, np.random.default_rng(seed)))
             frames.append(frame)
         outs = []
         bs = self.batch_size

@@ -1,0 +1,105 @@
+"""The user-facing API and CLI: Completer, normalisation, shipped weights, one-line errors."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dpcgjax.api import WEIGHTS_DIR, Completer, check_cloud, denormalize, load_weights, normalize, save_weights
+
+SHIPPED = WEIGHTS_DIR / "cpu.npz"
+
+
+def test_normalize_round_trip_and_modes():
+    rng = np.random.default_rng(0)
+    inside = rng.uniform(-0.4, 0.4, (100, 3)).astype(np.float32)
+    pts, frame = normalize(inside)
+    assert frame.mode == "none" and np.array_equal(pts, inside)
+    far = inside * 7 + np.array([100.0, -3.0, 20.0], np.float32)
+    pts, frame = normalize(far)
+    assert frame.mode == "bbox"
+    assert np.allclose((pts.max(0) - pts.min(0)).max(), 0.8, atol=1e-5)
+    assert np.allclose(pts.max(0) + pts.min(0), 0, atol=1e-5)
+    np.testing.assert_allclose(denormalize(pts, frame), far, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "cloud, message",
+    [
+        (np.zeros((10, 3)), "at least 32"),
+        (np.zeros((100, 2)), r"\[N, 3\]"),
+        (np.full((100, 3), np.nan), "NaN"),
+        (np.zeros((100, 3)), "coincide"),
+        (np.random.default_rng(0).uniform(0, 1e7, (100, 3)), "plausible"),
+    ],
+)
+def test_bad_clouds_are_named(cloud, message):
+    with pytest.raises(ValueError, match=message):
+        check_cloud(cloud)
+
+
+def test_weights_round_trip_and_completer(tmp_path, tiny_weights):
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    path = save_weights(tmp_path / "w.npz", ed_params, ed_cfg, g_params, gan_cfg, dtype=np.float32)
+    e2, c2, g2, gc2 = load_weights(path)
+    assert c2 == ed_cfg and gc2 == gan_cfg
+    completer = Completer.from_checkpoint(path, batch_size=2)
+    rng = np.random.default_rng(0)
+    clouds = [rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32) for n in (50, 300, 1000)]
+    out = completer.complete(clouds)
+    assert [o.shape for o in out] == [(ed_cfg.model.n_dense, 3)] * 3
+    one = completer.complete(clouds[1])
+    np.testing.assert_allclose(one, out[1], atol=1e-5)
+    shifted = completer.complete(clouds[1] * 10 + 50)  # completed in the normalised frame, mapped back
+    assert np.abs(shifted.mean(0) - (clouds[1] * 10 + 50).mean(0)).max() < 5
+    with pytest.raises(ValueError, match="generator"):
+        Completer(ed_params, ed_cfg, None, None, model="dpcg")
+
+
+@pytest.fixture(scope="module")
+def tiny_weights():
+    import jax
+
+    from dpcgjax import config as C
+    from dpcgjax.train.ed import create_train_state
+    from dpcgjax.train.gan import create_gan_state
+
+    ed_cfg, gan_cfg = C.preset("tiny")
+    ed_params = create_train_state(ed_cfg, jax.random.key(0)).params
+    g_params = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(1)).g.params
+    return ed_params, ed_cfg, g_params, gan_cfg
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "dpcgjax", *args], capture_output=True, text=True, timeout=600, cwd=cwd)
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    out = _cli("complete", str(tmp_path / "missing.pcd"), "-o", str(tmp_path / "x.ply"))
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "missing.pcd" in out.stderr
+    bad = tmp_path / "scan.foo"
+    bad.write_text("1 2 3\n")
+    out = _cli("complete", str(bad), "-o", str(tmp_path / "x.ply"))
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+
+
+def test_shipped_weights_complete_a_real_scan(tmp_path, shared_data):
+    """`python -m dpcgjax complete ../shared/data/pcn_demo/car.pcd -o car_completed.ply` works."""
+    assert SHIPPED.exists(), "shipped weights dpcgjax/weights/cpu.npz are missing"
+    assert SHIPPED.stat().st_size < 25 * 2**20
+    dst = tmp_path / "car_completed.ply"
+    out = _cli("complete", str(shared_data / "pcn_demo" / "car.pcd"), "-o", str(dst), "--render", str(tmp_path / "car.png"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    from dpcgjax.io import read_points
+
+    dense = read_points(dst)
+    scan = read_points(shared_data / "pcn_demo" / "car.pcd")
+    assert dense.shape == (16384, 3) and np.isfinite(dense).all()
+    # The completion overlays the scan: the scan's points lie near the completed surface.
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(dense).query(scan)
+    assert np.median(d) < 0.1
+    assert (tmp_path / "car.png").exists()
