@@ -31,6 +31,12 @@ def demo_scans(categories=DEMO_CATEGORIES, seed: int = DEMO_SEED):
     return out
 
 
+def _subsets(a: np.ndarray, b: np.ndarray, n: int = 2048, seed: int = 0):
+    """Random n-point subsets of both clouds, batched: EMD on them is exact (see losses.emd)."""
+    rng = np.random.default_rng(seed)
+    return a[None, rng.choice(len(a), n, replace=False)], b[None, rng.choice(len(b), n, replace=False)]
+
+
 def run_demo(out_dir: pathlib.Path = pathlib.Path("results/demo"), weights: str = "cpu") -> list[dict]:
     from dpcgjax.viz import plot_clouds
 
@@ -41,7 +47,7 @@ def run_demo(out_dir: pathlib.Path = pathlib.Path("results/demo"), weights: str 
         completer = load(weights, model=model)
         dense = completer.complete([p for _, p, _ in scans])
         for (cat, partial, complete), d in zip(scans, dense):
-            e = float(emd(d[None], complete[None])[0])
+            e = float(emd(*_subsets(d, complete))[0])
             cd = float(chamfer(d[None], complete[None], variant="l1")[0])
             f = float(fscore(d[None], complete[None], threshold=0.01)[0])
             report.append({"category": cat, "model": model, "n_partial": len(partial), "emd_x10": 10 * e, "cd_l1_x1e3": 1e3 * cd, "fscore@0.01": f})
@@ -60,5 +66,5 @@ def run_demo(out_dir: pathlib.Path = pathlib.Path("results/demo"), weights: str 
     print(f"{'category':<10} {'model':<5} {'partial':>7} {'EMDx10':>8} {'CD-L1x1e3':>10} {'F@0.01':>7}")
     for r in report:
         print(f"{r['category']:<10} {r['model']:<5} {r['n_partial']:>7} {r['emd_x10']:>8.4f} {r['cd_l1_x1e3']:>10.3f} {r['fscore@0.01']:>7.3f}")
-    print(f"clouds in {out_dir}/, figure {fig} (EMD on the full 16384 vs 16384 points)")
+    print(f"clouds in {out_dir}/, figure {fig} (EMD x10 exact on random 2048-point subsets; CD and F-score on the full clouds)")
     return report

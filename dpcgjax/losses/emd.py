@@ -811,10 +811,33 @@ def emd(x, y, *, mode: str = "eval", return_bounds: bool = False, **options):
         value = exact_emd(x, y)
         out = (value, value, value)
     elif method == "sparse":
-        out = _sparse_batch(x, y, opts, return_bounds)
+        # Always bracket the sparse value: its lower bound is certified but can be loose where
+        # the candidate sets miss the optimal matching (seen on completions at 16384 points:
+        # [0.0064, 0.0559] for a car whose 2048-point exact EMD is 0.050), so a wide bracket
+        # must not pass silently.
+        out = _sparse_batch(x, y, opts, True)
+        _warn_if_loose(np.asarray(out[1]), np.asarray(out[2]))
     else:
         out = sinkhorn_emd(x, y, opts, return_bounds)
     return out if return_bounds else out[0]
+
+
+GAP_WARN = 0.05  # relative (upper - lower) / upper above which the sparse value is flagged
+
+
+def _warn_if_loose(lower: np.ndarray, upper: np.ndarray) -> None:
+    gap = (upper - lower) / np.maximum(upper, 1e-12)
+    if np.any(gap > GAP_WARN):
+        import warnings
+
+        worst = int(np.argmax(gap))
+        warnings.warn(
+            f"emd: the sparse solver's bracket is loose for {int((gap > GAP_WARN).sum())} of {len(gap)} pairs "
+            f"(worst: pair {worst}, lower {lower[worst]:.4g}, upper {upper[worst]:.4g}); the value returned is the "
+            "lower bound. Use return_bounds=True, or EMD on random subsets of <= 2048 points (exact).",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def _sparse_batch(x, y, opts: EMDOptions, with_upper: bool):
