@@ -333,12 +333,7 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
         if old != json.loads(_dumps(cfg)):
             raise ValueError(f"{workdir} holds a classifier run of another config ({old.get('name')}); "
                              "pick another workdir or delete it")
-    state = create_train_state(cfg, jax.random.key(cfg.seed))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    start = 0
-    if ckpts.latest_step() is not None:
-        state, _ = ckpts.restore(state)
-        start = int(state.step)
+    ckpts, state, start = loop.resume(workdir, create_train_state(cfg, jax.random.key(cfg.seed)), cfg.keep)
     if start >= cfg.steps and summary_path.exists():
         ckpts.close()
         return state.params, dict(json.loads(summary_path.read_text()), reloaded=True)

@@ -156,13 +156,7 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
 
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
-    state = create_train_state(cfg, jax.random.key(cfg.seed))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    start = 0
-    if ckpts.latest_step() is not None:
-        state, _ = ckpts.restore(state)
-        start = int(state.step)
-        print(f"[train-ed] resuming from step {start} in {workdir}")
+    ckpts, state, start = loop.resume(workdir, create_train_state(cfg, jax.random.key(cfg.seed)), cfg.keep, "train-ed")
     state = sharding.replicate(state, mesh)
     log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}

@@ -213,13 +213,7 @@ def train_and_evaluate(
     dim = x.shape[1]
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
-    state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    start = 0
-    if ckpts.latest_step() is not None:
-        state, _ = ckpts.restore(state)
-        start = int(state.step)
-        print(f"[train-gan] resuming from step {start} in {workdir}")
+    ckpts, state, start = loop.resume(workdir, create_gan_state(cfg, dim, jax.random.key(cfg.seed)), cfg.keep, "train-gan")
     state = sharding.replicate(state, mesh)
     log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     num_steps = cfg.epochs * steps_per_epoch(len(x), cfg)

@@ -131,6 +131,21 @@ class Checkpoints:
         self.best.close()
 
 
+def resume(workdir: str | pathlib.Path, state: PyTree, keep: int, desc: str = "") -> tuple["Checkpoints", PyTree, int]:
+    """Opens `workdir`'s checkpoints and restores the latest one into `state`'s structure.
+
+    Returns (checkpoints, state, start step); a fresh run returns `state` itself and step 0.
+    """
+    ckpts = Checkpoints(workdir, keep=keep)
+    if ckpts.latest_step() is None:
+        return ckpts, state, 0
+    state, _ = ckpts.restore(state)
+    start = int(state.step)
+    if desc:
+        print(f"[{desc}] resuming from step {start} in {workdir}")
+    return ckpts, state, start
+
+
 def has_checkpoint(workdir: str | pathlib.Path) -> bool:
     path = pathlib.Path(workdir) / "checkpoints"
     return path.exists() and any(p.name.isdigit() for p in path.iterdir())
