@@ -130,7 +130,7 @@ def build_args(argv=None):
 
 
 def main(argv=None) -> None:
-    run(build_args(argv))
+    common.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -213,3 +213,14 @@ def runs_from(args) -> Runs:
 
 def finished(workdir: pathlib.Path) -> bool:
     return loop.has_checkpoint(workdir) and (workdir / "summary.json").exists()
+
+
+def cli(run: Callable, build_args: Callable, argv=None):
+    """An experiment's `main`: a user's mistake (a missing run, a bad option) is one line."""
+    import sys
+
+    try:
+        return run(build_args(argv))
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
