@@ -189,3 +189,52 @@ def load_weights(path: str | pathlib.Path):
     ed_cfg = C.from_dict(C.EDConfig, meta["ed"])
     gan_cfg = C.from_dict(C.GANConfig, meta["gan"]) if meta["gan"] else None
     return ed_params, ed_cfg, g_params, gan_cfg
+
+
+def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_dir: str | pathlib.Path | None = None) -> dict:
+    """Writes a weights file back as finished training runs (the inverse of `save_weights`), so
+    that what reads runs (the experiments, a GAN on this encoder) can use the shipped models.
+
+    The runs hold the (float16-rounded) parameters with fresh optimiser moments, at the step
+    where the preset's training ends; `summary.json` says they were imported, not trained here.
+    """
+    from dpcgjax.train import loop
+    from dpcgjax.train.ed import create_train_state
+    from dpcgjax.train.gan import create_gan_state, steps_per_epoch
+
+    path = pathlib.Path(path)
+    if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
+        path = WEIGHTS_DIR / f"{path}.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"no weights file at {path} (shipped weights: {sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})")
+    ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
+    note = {"imported_from": str(path.absolute()), "note": "parameters from a weights file (float16); not trained in this workdir"}
+    written = {}
+
+    def write(workdir, state, cfg, meta):
+        workdir = pathlib.Path(workdir)
+        if loop.has_checkpoint(workdir):
+            raise FileExistsError(f"{workdir} already holds a run; pick another folder or delete it")
+        ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
+        ckpts.save(int(state.step), state, meta, force=True)
+        ckpts.close()
+        (workdir / "config.json").write_text(C.dumps(cfg))
+        (workdir / "summary.json").write_text(json.dumps({"step": int(state.step), **note}, indent=2))
+        written[meta["kind"]] = workdir
+
+    to_f32 = lambda tree: jax.tree.map(lambda v: np.asarray(v, np.float32), tree)  # noqa: E731
+    state = create_train_state(ed_cfg, jax.random.key(0))
+    state = state.replace(params=to_f32(ed_params), step=ed_cfg.num_steps)
+    write(ed_dir, state, ed_cfg, {"kind": "ed", "config": C.to_dict(ed_cfg), **note})
+    if gan_dir is not None:
+        if g_params is None:
+            raise ValueError(f"{path} holds no generator; import it without a GAN folder")
+        gstate = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(gan_cfg.seed))
+        # The step where the preset ends: known when the pairs are capped (max_pairs), else 0.
+        steps = gan_cfg.epochs * steps_per_epoch(gan_cfg.max_pairs, gan_cfg) if gan_cfg.max_pairs else 0
+        gstate = gstate.replace(g=gstate.g.replace(params=to_f32(g_params), step=steps), step=jax.numpy.asarray(steps, jax.numpy.int32))
+        write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
+        (pathlib.Path(gan_dir) / "ed.json").write_text(
+            json.dumps({"ed_workdir": str(pathlib.Path(ed_dir).absolute()), "data_root": ed_cfg.data.root or "embedded synthetic set"})
+        )
+    return written

@@ -60,11 +60,31 @@ class Runs:
         return cfg
 
 
+def import_shipped(runs: Runs) -> bool:
+    """Where the preset has shipped weights and neither of its N-DPC / DPCG-Net runs exists (and
+    the data is the embedded set they were trained on), writes them as those runs instead of
+    training ~45 minutes. True when the runs now hold the shipped weights."""
+    from dpcgjax.api import WEIGHTS_DIR, weights_to_runs
+
+    weights = WEIGHTS_DIR / f"{runs.preset}.npz"
+    ed_dir, gan_dir = runs.ed_dir(), runs.gan_dir()
+    if (ed_dir / "summary.json").exists() and (gan_dir / "summary.json").exists():
+        return "imported_from" in json.loads((ed_dir / "summary.json").read_text())
+    if runs.data or not weights.exists() or loop.has_checkpoint(ed_dir) or loop.has_checkpoint(gan_dir):
+        return False
+    print(f"[experiments] using the shipped weights {weights} as {ed_dir} and {gan_dir} "
+          f"(delete both folders and run `make train-gan CONFIG={runs.preset}` to train your own)")
+    weights_to_runs(weights, ed_dir, gan_dir)
+    return True
+
+
 def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> pathlib.Path:
     """The workdir of a finished ED run of `decoder`, training (or resuming) it if needed."""
     from dpcgjax.train import ed
 
     workdir = runs.ed_dir(decoder)
+    if decoder == "ndpc" and import_shipped(runs):
+        return workdir
     if not (workdir / "summary.json").exists():
         if not train_missing:
             raise FileNotFoundError(f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config {runs.preset}" + (f" --decoder {decoder}" if decoder != "ndpc" else "") + f" --workdir {workdir}`")
@@ -80,6 +100,8 @@ def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, t
     from dpcgjax.train import gan
 
     workdir = runs.gan_dir(feature_loss, chunk, epochs)
+    if workdir == runs.gan_dir() and import_shipped(runs):
+        return workdir
     if not (workdir / "summary.json").exists():
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         if not train_missing:

@@ -103,3 +103,44 @@ def test_shipped_weights_complete_a_real_scan(tmp_path, shared_data):
     d, _ = cKDTree(dense).query(scan)
     assert np.median(d) < 0.1
     assert (tmp_path / "car.png").exists()
+
+
+def test_weights_back_to_runs(tmp_path, tiny_weights):
+    """A weights file written back as runs restores the same parameters and completes alike."""
+    import jax
+
+    from dpcgjax.api import weights_to_runs
+    from dpcgjax.train.ed import load_ed
+    from dpcgjax.train.gan import load_gan
+
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    path = save_weights(tmp_path / "w.npz", ed_params, ed_cfg, g_params, gan_cfg, dtype=np.float32)
+    weights_to_runs(path, tmp_path / "ed", tmp_path / "gan")
+    e2, c2 = load_ed(tmp_path / "ed")
+    g2, gc2 = load_gan(tmp_path / "gan", ed_cfg.model.gfv_dim)
+    assert c2 == ed_cfg and gc2 == gan_cfg
+    for a, b in ((ed_params, e2), (g_params, g2)):
+        assert jax.tree.all(jax.tree.map(lambda u, v: bool(np.array_equal(np.asarray(u), np.asarray(v))), a, b))
+    cloud = np.random.default_rng(1).uniform(-0.3, 0.3, (400, 3)).astype(np.float32)
+    from_file = Completer.from_checkpoint(path, batch_size=1).complete(cloud)
+    from_runs = Completer.from_checkpoint(tmp_path / "gan", batch_size=1).complete(cloud)
+    np.testing.assert_array_equal(from_file, from_runs)
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        weights_to_runs(path, tmp_path / "ed")
+
+
+def test_experiments_use_the_shipped_weights(tmp_path):
+    """With no runs, the experiments' N-DPC and DPCG-Net are the shipped weights, not a 45-min training."""
+    import json
+
+    from experiments import common
+
+    runs = common.Runs(preset="cpu", root=tmp_path)
+    assert common.ensure_gan(runs, train_missing=False) == runs.gan_dir()
+    assert common.ensure_ed(runs, train_missing=False) == runs.ed_dir()
+    assert "imported_from" in json.loads((runs.ed_dir() / "summary.json").read_text())
+    # another dataset, or a variant, is never served by the shipped weights
+    with pytest.raises(FileNotFoundError):
+        common.ensure_gan(runs, feature_loss="l2", train_missing=False)
+    other = common.Runs(preset="cpu", root=tmp_path / "other", data=str(tmp_path))
+    assert not common.import_shipped(other)
