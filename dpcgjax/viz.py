@@ -80,7 +80,9 @@ def plot_clouds(
                 ax.set_title(titles[i][j], fontsize=8)
             if row_labels is not None and j == 0:
                 ax.text2D(-0.05, 0.5, row_labels[i], transform=ax.transAxes, rotation=90, va="center", fontsize=9)
-    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.01, top=0.96, wspace=0.0, hspace=0.08)
+    # margins in inches, so a single row keeps room for its titles
+    height = panel_size * len(rows)
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.05 / height, top=1 - 0.3 / height, wspace=0.0, hspace=0.08)
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
