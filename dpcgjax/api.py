@@ -97,11 +97,7 @@ class Completer:
     def from_checkpoint(cls, path: str | pathlib.Path = "cpu", *, model: str = "dpcg", batch_size: int = 8) -> "Completer":
         """Loads shipped weights by name (`"cpu"`), a weights `.npz`, a GAN run directory
         (its ED run is found through `ed.json`) or an ED run directory (`model="ned"`)."""
-        path = pathlib.Path(path)
-        if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
-            path = WEIGHTS_DIR / f"{path}.npz"
-        if not path.exists():
-            raise FileNotFoundError(f"no checkpoint at {path} (shipped weights: {sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})")
+        path = resolve_checkpoint(path)
         if path.suffix == ".npz":
             ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
             return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
@@ -148,6 +144,16 @@ class Completer:
             padded = np.stack(chunk + [chunk[-1]] * (bs - len(chunk))).astype(np.float32)  # one compile per batch size
             outs.extend(self._predict(padded)[: len(chunk)])
         return [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)], frames
+
+
+def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:
+    """A shipped weights name (`"cpu"`) -> its .npz; an existing path as it is; else FileNotFoundError."""
+    path = pathlib.Path(name_or_path)
+    if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
+        path = WEIGHTS_DIR / f"{path}.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path} (shipped weights: {sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})")
+    return path
 
 
 def load(name_or_path: str | pathlib.Path = "cpu", **kw) -> Completer:
@@ -202,11 +208,7 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
     from dpcgjax.train.ed import create_train_state
     from dpcgjax.train.gan import create_gan_state, steps_per_epoch
 
-    path = pathlib.Path(path)
-    if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
-        path = WEIGHTS_DIR / f"{path}.npz"
-    if not path.exists():
-        raise FileNotFoundError(f"no weights file at {path} (shipped weights: {sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})")
+    path = resolve_checkpoint(path)
     ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
     note = {"imported_from": str(path.absolute()), "note": "parameters from a weights file (float16); not trained in this workdir"}
     written = {}
