@@ -224,9 +224,8 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
         (workdir / "summary.json").write_text(json.dumps({"step": int(state.step), **note}, indent=2))
         written[meta["kind"]] = workdir
 
-    to_f32 = lambda tree: jax.tree.map(lambda v: np.asarray(v, np.float32), tree)  # noqa: E731
     state = create_train_state(ed_cfg, jax.random.key(0))
-    state = state.replace(params=to_f32(ed_params), step=ed_cfg.num_steps)
+    state = state.replace(params=ed_params, step=ed_cfg.num_steps)  # load_weights gives float32
     write(ed_dir, state, ed_cfg, {"kind": "ed", "config": C.to_dict(ed_cfg), **note})
     if gan_dir is not None:
         if g_params is None:
@@ -234,7 +233,7 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
         gstate = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(gan_cfg.seed))
         # The step where the preset ends: known when the pairs are capped (max_pairs), else 0.
         steps = gan_cfg.epochs * steps_per_epoch(gan_cfg.max_pairs, gan_cfg) if gan_cfg.max_pairs else 0
-        gstate = gstate.replace(g=gstate.g.replace(params=to_f32(g_params), step=steps), step=jax.numpy.asarray(steps, jax.numpy.int32))
+        gstate = gstate.replace(g=gstate.g.replace(params=g_params, step=steps), step=jax.numpy.asarray(steps, jax.numpy.int32))
         write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
         (pathlib.Path(gan_dir) / "ed.json").write_text(
             json.dumps({"ed_workdir": str(pathlib.Path(ed_dir).absolute()), "data_root": ed_cfg.data.root or "embedded synthetic set"})
