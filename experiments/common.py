@@ -20,8 +20,8 @@ from dpcgjax import config as C
 from dpcgjax.completion import complete_batch
 from dpcgjax.train import loop
 
-# The paper's rows, in its order (Tables I-III, VII). TopNet is trained only when asked for.
-MODELS = ("fc", "folding", "pcn", "ned", "dpcg")
+# The paper's rows, in its order (Tables I-III, VII).
+MODELS = ("fc", "folding", "topnet", "pcn", "ned", "dpcg")
 LABELS = {"fc": "FC", "folding": "Folding", "topnet": "TopNet", "pcn": "PCN", "ned": "N-DPC", "dpcg": "DPCG-Net (ours)"}
 RATIOS = (0.3, 0.5, 0.6, 0.8)
 
@@ -114,7 +114,7 @@ def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, t
 
 
 def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None) -> tuple[Callable, int]:
-    """(predict [B, n_input, 3] -> dense [B, K, 3], n_input) for one of MODELS (or "topnet")."""
+    """(predict [B, n_input, 3] -> dense [B, K, 3], n_input) for one of MODELS."""
     from dpcgjax.train.ed import load_ed
     from dpcgjax.train.gan import load_gan
 

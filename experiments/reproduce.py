@@ -249,7 +249,7 @@ def _grid(ours_t: dict, paper_t: dict, rows: Sequence, cols: Sequence, row_label
 
 def _model_rows(*tables: dict) -> list[str]:
     present = set().union(*(set(t) for t in tables))
-    return [m for m in (*common.MODELS[:2], "topnet", *common.MODELS[2:]) if m in present]
+    return [m for m in common.MODELS if m in present]
 
 
 def report(found: dict, preset: str) -> tuple[str, dict]:
