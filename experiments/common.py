@@ -36,7 +36,12 @@ class Runs:
     baseline_steps: int | None = None  # override the ED steps for baselines (None: same as N-DPC)
 
     def ed_dir(self, decoder: str = "ndpc") -> pathlib.Path:
-        return self.root / (f"ed-{self.preset}" if decoder == "ndpc" else f"ed-{self.preset}-{decoder}")
+        if decoder == "ndpc":
+            return self.root / f"ed-{self.preset}"
+        # a baseline trained for other than the preset's steps never shares a folder with its run
+        steps = C.preset(self.preset)[0].num_steps
+        suffix = "" if self.baseline_steps in (None, steps) else f"-s{self.baseline_steps}"
+        return self.root / f"ed-{self.preset}-{decoder}{suffix}"
 
     def gan_dir(self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None) -> pathlib.Path:
         _, gan_cfg = C.preset(self.preset)

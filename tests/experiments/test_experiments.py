@@ -2,6 +2,7 @@
 in each of airplane, car, chair: one test model each), a real tiny KITTI-format set, and tiny
 ED/GAN runs trained once per session and shared by every experiment."""
 
+import dataclasses
 import json
 import pathlib
 import shutil
@@ -145,6 +146,9 @@ def test_ablation_checks_inputs(env):
     with pytest.raises(ValueError, match="--losses"):
         ablation.run(ablation.build_args(env.argv("results") + ["--losses", "l3"]))
     assert env.runs.gan_dir("l1", None, epochs=1) != env.runs.gan_dir()  # a shortened retrain never reuses the full run
+    longer = dataclasses.replace(env.runs, baseline_steps=7)
+    assert longer.ed_dir("fc") != env.runs.ed_dir("fc")  # nor does a baseline trained for other steps
+    assert longer.ed_dir() == env.runs.ed_dir()  # N-DPC is not a baseline
 
 
 def test_paper_tables_satisfy_paper_claims():
