@@ -6,6 +6,9 @@ WORKDIR ?= runs/ed-$(CONFIG)
 GAN_WORKDIR ?= runs/gan-$(CONFIG)
 ED_WORKDIR ?= runs/ed-$(CONFIG)
 DATA_ARG = $(if $(DATA),--data $(DATA),)
+# The scoring budget of the committed results/: 8 test shapes per category, exact EMD on
+# 1024-point subsets. `make reproduce REPRO_ARGS=` scores every test shape on 2048 points.
+REPRO_ARGS ?= --per-category 8 --eval-points 1024
 # train-gan's WORKDIR is the GAN run's when given on the command line, else runs/gan-<config>.
 GAN_DIR = $(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR))
 
@@ -33,10 +36,10 @@ train-gan:
 	$(PY) -m dpcgjax.train.gan --config $(CONFIG) --ed-workdir $(ED_WORKDIR) --workdir $(GAN_DIR) $(DATA_ARG)
 
 sweep:
-	$(PY) -m experiments.masking_sweep
+	$(PY) -m experiments.masking_sweep --config $(CONFIG) $(DATA_ARG) $(REPRO_ARGS)
 
 demo:
 	$(PY) -m dpcgjax demo
 
 reproduce:
-	$(PY) -m experiments.reproduce
+	$(PY) -m experiments.reproduce --config $(CONFIG) $(DATA_ARG) $(REPRO_ARGS)
