@@ -111,6 +111,8 @@ def run(args) -> dict:
         f"Point-to-point ICP after centroid alignment, at most {args.icp_iters} iterations; preset `{args.config}`.",
         "Figures: `fig7a_completion.png` (a pair of frames of one car before and after completion), `fig7b_registration.png` (a registered pair).",
     ]
+    if fidelity:
+        notes.insert(-1, f"Completion fidelity: EMD x10 on random {args.eval_points}-point subsets, CD on the full clouds.")
     data = {"root": str(root), "synthetic": synthetic, "n_cars": len(cars), "points_mean": float(np.mean(n_pts)),
             "results": rows, "fidelity": fidelity,
             "pairs": {n: [{k: v for k, v in p.items() if k not in ("R", "t", "R_gt", "t_gt")} for p in ps] for n, ps in pairs.items()}}
