@@ -1,6 +1,6 @@
 """Table I: EMD x10 per category of every model on depth-view partials (test split, view 0).
 
-    python -m experiments.categories [--config cpu] [--models fc,folding,topnet,pcn,ned,dpcg]
+    python -m experiments.categories [--config cpu] [--models fc,pcn,...]  (default: every model of common.MODELS)
 
 The inputs are the back-projected depth views of the test split (one view per model, as
 PCN's test set has), scored against the 16384-point ground truth: per-category means, and the

@@ -1,6 +1,6 @@
 """Table VII, Fig. 8: PointNet accuracy on masked partial inputs and on their completions.
 
-    python -m experiments.classification [--config cpu] [--models fc,folding,topnet,pcn,ned,dpcg]
+    python -m experiments.classification [--config cpu] [--models fc,pcn,...]  (default: every model of common.MODELS)
 
 The classifier (paper IV-E: shared MLP [64, 128, 256, 1024], max-pool, FC [512, 256, 8]) is
 trained on the complete clouds of the train split (`dpcgjax.train.classifier`, the preset of

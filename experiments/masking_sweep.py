@@ -1,6 +1,6 @@
 """Tables II and III, Fig. 5: EMD x10 (and CD) of every model at 30/50/60/80 % missing.
 
-    python -m experiments.masking_sweep [--config cpu] [--models fc,folding,topnet,pcn,ned,dpcg]
+    python -m experiments.masking_sweep [--config cpu] [--models fc,pcn,...]  (default: every model of common.MODELS)
 
 Masked inputs: a random point of the 16384-point ground truth and the ratio x 16384 points
 nearest it are removed (paper IV-B); `--method viewpoint` crops nearest a random viewpoint
