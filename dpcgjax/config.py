@@ -13,6 +13,7 @@ from typing import Any
 
 DECODERS = ("ndpc", "pcn", "folding", "fc", "topnet")
 FEATURE_LOSSES = ("l1", "l2", "none")
+LR_KINDS = ("staircase", "cosine")
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,21 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation, applied alike to a view's partial and complete cloud (seeded).
+
+    Off by default, so presets without it train exactly as before.
+    """
+
+    enabled: bool = False
+    scale: tuple[float, float] = (0.85, 1.15)  # per-axis scale range
+    rotate_deg: float = 15.0  # rotation about the up (+y) axis, uniform in [-r, r]
+    mirror: bool = True  # reflect x -> -x with probability 1/2 (every category allows it)
+    keep: tuple[float, float] = (0.3, 1.0)  # fraction of the partial kept (density, size)
+    jitter: float = 0.002  # Gaussian noise on the partial only (std, in the unit box)
+
+
+@dataclass(frozen=True)
 class EDConfig:
     """Encoder-decoder training (eq. 1): EMD(coarse) + alpha(step) * CD(dense)."""
 
@@ -67,6 +83,9 @@ class EDConfig:
     lr: float = 1e-4
     lr_decay_steps: int = 50_000
     lr_decay_rate: float = 0.7
+    lr_kind: str = "staircase"  # "staircase" (PCN's) | "cosine" (warm-up, then cosine to lr_min)
+    warmup_steps: int = 0
+    lr_min: float = 1e-5
     alpha_boundaries: tuple[int, ...] = (10_000, 20_000, 50_000)
     alpha_values: tuple[float, ...] = (0.01, 0.1, 0.5, 1.0)
     eval_every: int = 2_000
@@ -75,7 +94,13 @@ class EDConfig:
     n_val: int | None = None  # None: the whole validation split
     n_gt: int | None = None  # GT points per sample for the dense CD (None: all 16384)
     eval_points: int | None = 2048  # validation EMD on subsets of this size (None: full)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    init_from: str | None = None  # start a new run from these weights (a name or a path)
     seed: int = 0
+
+    def __post_init__(self):
+        if self.lr_kind not in LR_KINDS:
+            raise ValueError(f"lr_kind must be one of {LR_KINDS}, got {self.lr_kind!r}")
 
 
 @dataclass(frozen=True)
@@ -176,7 +201,33 @@ def _tiny() -> tuple[EDConfig, GANConfig]:
     return ed, gan
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+def _cpu_long() -> tuple[EDConfig, GANConfig]:
+    # The cpu model trained much longer, continued from the shipped cpu weights: batch 16,
+    # warm-up then cosine decay, eq. 1's alpha at its final value (the shipped run already
+    # passed the schedule), augmentation on, cheaper validation so it does not eat the budget.
+    ed, gan = _cpu()
+    ed = dataclasses.replace(
+        ed,
+        name="cpu-long",
+        batch_size=16,
+        num_steps=4_000,
+        lr=1.5e-4,
+        lr_kind="cosine",
+        warmup_steps=100,
+        lr_decay_steps=4_000,
+        alpha_boundaries=(1,),
+        alpha_values=(1.0, 1.0),
+        eval_every=250,
+        ckpt_every=25,
+        n_val=32,
+        eval_points=1024,
+        augment=AugmentConfig(enabled=True),
+        init_from="cpu",
+    )
+    return ed, dataclasses.replace(gan, name="cpu-long")
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "cpu-long": _cpu_long, "tiny": _tiny}
 
 
 def preset(name: str) -> tuple[EDConfig, GANConfig]:
@@ -201,7 +252,7 @@ def from_dict(cls: type, d: dict) -> Any:
         if f.name not in d:
             continue
         value = d[f.name]
-        sub = {"model": ModelConfig, "data": DataConfig}.get(f.name)
+        sub = {"model": ModelConfig, "data": DataConfig, "augment": AugmentConfig}.get(f.name)
         kwargs[f.name] = from_dict(sub, value) if sub and isinstance(value, dict) else _tuples(value)
     return cls(**kwargs)
 

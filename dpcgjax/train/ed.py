@@ -22,6 +22,7 @@ from flax.training import train_state
 
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch
+from dpcgjax.data.augment import augment_batch
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import batch_iterator, steps_per_epoch
 from dpcgjax.evaluation import EvalConfig, evaluate
@@ -46,7 +47,12 @@ def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
 
 
 def lr_schedule(cfg: C.EDConfig) -> optax.Schedule:
-    """PCN's staircase decay: lr x decay_rate every lr_decay_steps."""
+    """PCN's staircase decay (lr x decay_rate every lr_decay_steps), or a linear warm-up then a
+    cosine decay to lr_min at lr_decay_steps."""
+    if cfg.lr_kind == "cosine":
+        return optax.warmup_cosine_decay_schedule(
+            0.0, cfg.lr, max(cfg.warmup_steps, 1), max(cfg.lr_decay_steps, cfg.warmup_steps + 1), cfg.lr_min
+        )
     return optax.exponential_decay(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate, staircase=True)
 
 
@@ -92,10 +98,13 @@ def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Itera
     step s sees exactly the batches an uninterrupted run sees from step s."""
     spe = steps_per_epoch(packed, cfg.batch_size)
     epoch, start = divmod(start_step, spe)
+    step = start_step
     while True:
         for b in batch_iterator(
             packed, cfg.batch_size, cfg.data.n_input, seed=cfg.seed, epoch=epoch, n_gt=cfg.n_gt, start=start
         ):
+            b = augment_batch(b, cfg.augment, np.random.default_rng([cfg.seed, 7, step]))
+            step += 1
             yield {"partial": b["partial"], "complete": b["complete"]}
         epoch, start = epoch + 1, 0
 
@@ -157,6 +166,9 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
     ckpts, state, start = loop.resume(workdir, create_train_state(cfg, jax.random.key(cfg.seed)), cfg.keep, "train-ed")
+    if start == 0 and cfg.init_from:
+        state = state.replace(params=init_params(cfg.init_from, state.params))
+        print(f"[train-ed] new run from the parameters of {cfg.init_from} (fresh optimiser)")
     state = sharding.replicate(state, mesh)
     log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
@@ -191,6 +203,23 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     summary = {"step": int(state.step), "wall_s": wall, "val": final}
     (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def init_params(name_or_path: str, like):
+    """Parameters to start a new run from: a shipped weights name or .npz file, or a run folder
+    (its best checkpoint). They must have the structure and shapes of `like`."""
+    path = pathlib.Path(name_or_path)
+    if path.is_dir():
+        params, _ = load_ed(path)
+    else:
+        from dpcgjax.api import load_weights, resolve_checkpoint
+
+        params = load_weights(resolve_checkpoint(name_or_path))[0]
+    want = jax.tree.map(lambda a: a.shape, like)
+    got = jax.tree.map(lambda a: a.shape, params)
+    if want != got:
+        raise ValueError(f"--init-from {name_or_path}: its parameters are of another model than this config's")
+    return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), params, like)
 
 
 def _predictor(params, model_cfg: C.ModelConfig):
@@ -233,6 +262,9 @@ def main(argv=None) -> None:
     p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
     p.add_argument("--decoder", default=None, choices=C.DECODERS, help="train a baseline decoder instead of N-DPC")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument("--init-from", default=None, metavar="NAME_OR_PATH",
+                   help="start a new run from saved parameters (shipped weights name, .npz, or a run folder), "
+                   "with a fresh optimiser; ignored when the workdir resumes")
     p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first")
     args = p.parse_args(argv)
     sharding.initialize(args.distributed)
@@ -245,6 +277,8 @@ def main(argv=None) -> None:
         cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
     if args.steps:
         cfg = dataclasses.replace(cfg, num_steps=args.steps)
+    if args.init_from:
+        cfg = dataclasses.replace(cfg, init_from=args.init_from)
     workdir = args.workdir or f"runs/ed-{args.config}"
     try:
         summary = train_and_evaluate(cfg, workdir)

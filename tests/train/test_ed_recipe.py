@@ -1,0 +1,81 @@
+"""The long-training recipe: warm-up + cosine schedule, --init-from, augmentation in the stream."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from dpcgjax import config as C
+from dpcgjax.data.pcn import load_packed
+from dpcgjax.train import ed
+
+
+def test_cosine_schedule_warms_up_then_decays():
+    cfg = dataclasses.replace(C.preset("cpu")[0], lr=1e-3, lr_kind="cosine", warmup_steps=10,
+                              lr_decay_steps=110, lr_min=1e-5)
+    sched = ed.lr_schedule(cfg)
+    assert float(sched(0)) == pytest.approx(0.0)
+    assert float(sched(5)) == pytest.approx(5e-4)
+    assert float(sched(10)) == pytest.approx(1e-3)
+    assert float(sched(60)) == pytest.approx(1e-5 + (1e-3 - 1e-5) / 2, rel=1e-4)  # half way
+    assert float(sched(110)) == pytest.approx(1e-5)
+
+
+def test_default_schedule_is_unchanged():
+    cfg = C.preset("cpu")[0]
+    sched = ed.lr_schedule(cfg)
+    assert float(sched(449)) == pytest.approx(3e-4)
+    assert float(sched(450)) == pytest.approx(3e-4 * 0.7)
+
+
+def test_unknown_lr_kind_is_refused():
+    with pytest.raises(ValueError, match="lr_kind"):
+        dataclasses.replace(C.preset("cpu")[0], lr_kind="linear")
+
+
+def test_config_round_trip_keeps_augment():
+    cfg = C.preset("cpu-long")[0]
+    import json
+
+    back = C.from_dict(C.EDConfig, json.loads(C.dumps(cfg)))
+    assert back == cfg and back.augment.enabled
+
+
+def test_init_from_a_run_starts_from_its_parameters(tmp_path, tiny_ed_cfg, tiny_ed_run):
+    trained, _ = ed.load_ed(tiny_ed_run)
+    cfg = dataclasses.replace(tiny_ed_cfg, init_from=str(tiny_ed_run), num_steps=0)
+    fresh = ed.create_train_state(cfg, jax.random.key(cfg.seed))
+    got = ed.init_params(cfg.init_from, fresh.params)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(trained)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(fresh.params), jax.tree.leaves(trained)))
+
+
+def test_init_from_another_model_is_refused(tiny_ed_cfg, tiny_ed_run):
+    other = dataclasses.replace(tiny_ed_cfg, model=dataclasses.replace(tiny_ed_cfg.model, n_coarse=16))
+    fresh = ed.create_train_state(other, jax.random.key(0))
+    with pytest.raises(ValueError, match="another model"):
+        ed.init_params(str(tiny_ed_run), fresh.params)
+
+
+def test_new_run_from_init_from_trains_and_resumes_past_it(tmp_path, tiny_ed_cfg, tiny_ed_run):
+    """A run started with init_from begins at step 0 from those parameters; a re-run resumes
+    its own checkpoint instead of loading them again."""
+    cfg = dataclasses.replace(tiny_ed_cfg, init_from=str(tiny_ed_run), num_steps=4, eval_every=4, ckpt_every=2)
+    ed.train_and_evaluate(dataclasses.replace(cfg, num_steps=2), tmp_path)
+    after2, _ = ed.load_ed(tmp_path, which="latest")
+    ed.train_and_evaluate(cfg, tmp_path)
+    after4, _ = ed.load_ed(tmp_path, which="latest")
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(after2), jax.tree.leaves(after4)))
+
+
+def test_augmented_stream_is_deterministic_by_step(tiny_ed_cfg):
+    cfg = dataclasses.replace(tiny_ed_cfg, augment=C.AugmentConfig(enabled=True))
+    train = load_packed(ed.resolve_data(cfg), "train")
+    a = ed.batches_from(train, cfg, 0)
+    first = [next(a) for _ in range(3)]
+    b = ed.batches_from(train, cfg, 2)  # resumed at step 2
+    np.testing.assert_array_equal(next(b)["partial"], first[2]["partial"])
+    plain = next(ed.batches_from(train, tiny_ed_cfg, 0))
+    assert not np.array_equal(plain["complete"], first[0]["complete"])
