@@ -59,6 +59,17 @@ def feature_distance(y: jnp.ndarray, gx: jnp.ndarray, kind: str) -> jnp.ndarray:
     return jnp.zeros((), jnp.result_type(y.dtype, jnp.float32))
 
 
+def generator_adversarial_loss(fake_logits: jnp.ndarray) -> jnp.ndarray:
+    """Eq. (4): Loss_adv^G = L_bce(D(x, G(x)), 1), the generator's side of the game.
+
+    Args:
+      fake_logits: D(x, G(x)), [B, D // d].
+    Returns:
+      scalar.
+    """
+    return bce_with_logits(fake_logits, 1.0)
+
+
 def generator_loss(
     fake_logits: jnp.ndarray,
     y: jnp.ndarray,
@@ -80,7 +91,7 @@ def generator_loss(
     Returns:
       (total scalar, dict(adv=Loss_adv^G, feat=the unweighted feature term)).
     """
-    adv = bce_with_logits(fake_logits, 1.0)
+    adv = generator_adversarial_loss(fake_logits)
     feat = feature_distance(y, gx, feature_loss)
     return adv_weight * adv + feat_weight * feat, {"adv": adv, "feat": feat}
 

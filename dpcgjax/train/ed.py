@@ -26,7 +26,7 @@ from dpcgjax.data.augment import augment_batch
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import batch_iterator, steps_per_epoch
 from dpcgjax.evaluation import EvalConfig, evaluate
-from dpcgjax.losses import chamfer, emd
+from dpcgjax.losses.completion import ed_loss
 from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.train import loop, sharding
 
@@ -61,19 +61,6 @@ def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> TrainState:
     dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
     params = model.init(rng, dummy)["params"]
     return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
-
-
-def ed_loss(params, apply_fn, batch: dict, alpha: jnp.ndarray, key: jax.Array, n_coarse: int):
-    """Eq. 1 on a batch: partial [B, N, 3], complete [B, G, 3] -> scalar loss, metrics."""
-    out = apply_fn({"params": params}, batch["partial"])
-    gt = batch["complete"]
-    # P'_gt: a random M-subset of the ground truth, fresh every step (PCN uses the first M of
-    # a shuffled cloud; a fresh subset avoids fitting one fixed subset).
-    idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
-    l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()
-    l_cd = chamfer(out["dense"], gt, variant="paper").mean()
-    loss = l_emd + alpha * l_cd
-    return loss, {"loss": loss, "emd_coarse": l_emd, "cd_dense": l_cd, "alpha": alpha}
 
 
 def make_train_step(cfg: C.EDConfig):
