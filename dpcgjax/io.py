@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dpcgjax.points import resample
+
 POINT_EXTS = (".pcd", ".ply", ".xyz", ".txt", ".pts", ".npy", ".npz", ".h5", ".hdf5")
 MESH_EXTS = (".obj", ".off", ".stl", ".glb", ".gltf", ".ply")
 WRITE_EXTS = (".pcd", ".ply", ".npy", ".npz", ".xyz", ".txt", ".pts", ".h5", ".hdf5")
@@ -64,8 +66,6 @@ def read_points(path: str | os.PathLike, n: int | None = None, seed: int = 0) ->
                          f"{sorted(set(POINT_EXTS + MESH_EXTS))}")
     points = _checked(path, readers[ext](path))
     if n is not None:
-        from dpcgjax.data.pipeline import resample  # the one definition of PCN's resample_pcd
-
         points = resample(points, int(n), np.random.default_rng(seed))
     return points
 

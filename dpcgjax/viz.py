@@ -91,23 +91,42 @@ def plot_clouds(
 
 
 def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2,
-                    categories: Sequence[str] | None = None) -> pathlib.Path:
-    """One row per category: a complete cloud (16384 points) and `n_partials` depth partials.
+                    categories: Sequence[str] | None = None, variety: str = "base",
+                    n_models: int = 1) -> pathlib.Path:
+    """One row per category: `n_models` complete clouds, then partials of the first model.
 
-    The models are those of `make_model(category, [seed, category_index, 0])`, which is what
-    `build` writes as the first model of each category.
+    The partials are its first `n_partials` depth views and, for the wide variety, its first
+    LiDAR view. Model `i` is `make_model(category, [seed, category_index, i], variety=variety)`,
+    the model `build` writes as index `i`, with the views `build` writes for it.
     """
+    from dpcgjax.data.build import LIDAR_VIEWS
+    from dpcgjax.data.kitti import lidar_partial
     from dpcgjax.data.partials import depth_views
-    from dpcgjax.data.synthetic import CATEGORIES, make_model
+    from dpcgjax.data.synthetic import CATEGORIES, SIZE_M, make_model, subtype
 
+    if n_models < 1 or n_partials < 0:
+        raise ValueError(f"dataset_gallery needs n_models >= 1 and n_partials >= 0, got {n_models}, {n_partials}")
     categories = tuple(CATEGORIES if categories is None else categories)
     rows, titles = [], []
     for name in categories:
         ci = CATEGORIES.index(name) if name in CATEGORIES else -1
         if ci < 0:
             raise ValueError(f"unknown category {name!r}; expected one of {CATEGORIES}")
-        mesh, complete = make_model(name, [seed, ci, 0])
-        views = depth_views(mesh, n_partials, np.random.default_rng([seed, ci, 0, 1]))
-        rows.append([complete, *views])
-        titles.append([f"{name}: complete ({len(complete)})", *(f"depth view {k} ({len(v)})" for k, v in enumerate(views))])
-    return plot_clouds(rows, titles, path, point_size=0.35, panel_size=2.8)
+        row, title = [], []
+        for i in range(n_models):
+            mesh, complete = make_model(name, [seed, ci, i], variety=variety)
+            row.append(complete if n_models == 1 else complete[:: max(1, len(complete) // 4096)])
+            title.append(f"{name}: complete ({len(complete)})" if n_models == 1
+                         else f"{name} {i}: {subtype(name, mesh.metadata['params'])}")
+            if i == 0:
+                first = mesh
+        views = depth_views(first, n_partials, np.random.default_rng([seed, ci, 0, 1])) if n_partials else []
+        row += views
+        title += [f"{'model 0 ' if n_models > 1 else ''}depth view {k} ({len(v)})" for k, v in enumerate(views)]
+        if variety == "wide" and LIDAR_VIEWS["train"]:
+            lidar = lidar_partial(first, np.random.default_rng([seed, ci, 0, 2]), SIZE_M[name])
+            row.append(lidar)
+            title.append(f"model 0 LiDAR ({len(lidar)})")
+        rows.append(row)
+        titles.append(title)
+    return plot_clouds(rows, titles, path, point_size=0.35, panel_size=2.8 if n_models == 1 else 2.3)

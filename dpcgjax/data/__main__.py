@@ -7,7 +7,7 @@ import sys
 import time
 
 from dpcgjax.data.build import DEFAULT_PER_CATEGORY, build, default_root
-from dpcgjax.data.synthetic import CATEGORIES
+from dpcgjax.data.synthetic import CATEGORIES, VARIETIES
 
 
 def _categories(text: str) -> tuple[str, ...]:
@@ -30,9 +30,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--categories", type=_categories, default=CATEGORIES,
                    help="comma-separated subset, e.g. chair,table (default: all 8)")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
-    g = sub.add_parser("gallery", help="draw one complete cloud and two depth partials per category")
+    b.add_argument("--variety", choices=VARIETIES, default="base",
+                   help="generator set: base (the embedded benchmark) or wide (more sub-types and LiDAR "
+                        f"partials; default folder {default_root('wide')})")
+    g = sub.add_parser("gallery", help="draw models of each category with a depth (and LiDAR) partial")
     g.add_argument("--out", default="results/dataset_gallery.png")
     g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--variety", choices=VARIETIES, default="wide")
+    g.add_argument("--models", type=int, default=5, help="models per category")
     return p
 
 
@@ -41,12 +46,14 @@ def main(argv: list[str] | None = None) -> None:
     try:
         if args.cmd == "build":
             start = time.perf_counter()
-            root = build(args.out, args.per_category, args.seed, args.workers, args.categories, not args.quiet)
+            root = build(args.out, args.per_category, args.seed, args.workers, args.categories, not args.quiet,
+                         args.variety)
             print(f"built {root} in {time.perf_counter() - start:.1f} s")
         else:
             from dpcgjax.viz import dataset_gallery
 
-            print(f"wrote {dataset_gallery(args.out, seed=args.seed)}")
+            out = dataset_gallery(args.out, seed=args.seed, variety=args.variety, n_models=args.models)
+            print(f"wrote {out}")
     except (ValueError, FileNotFoundError) as e:
         print(f"python -m dpcgjax.data: error: {e}", file=sys.stderr)
         raise SystemExit(2)

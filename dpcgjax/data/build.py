@@ -12,7 +12,14 @@ truth and depth partials (8 views in train, view 00 in val/test, as PCN):
 
 Model `i` of category `c` draws all its randomness from `default_rng([seed, c, i])` (shape and
 ground truth) and `default_rng([seed, c, i, 1])` (views), so the set depends on the seed only,
-never on the worker order. A model is written into a temporary folder and renamed into place,
+never on the worker order.
+
+`variety="wide"` builds the wider generator set (`synthetic.VARIETIES`) into its own folder
+(``data/synthetic-wide`` by default) and adds sparse LiDAR partials after the depth views
+(`LIDAR_VIEWS`: views 08-09 in train, 01 in val/test; `kitti.lidar_partial`, drawn from
+`default_rng([seed, c, i, 2])`). PCN's loaders read every train view but only view 00 of val
+and test, so validation and test scores stay on depth views. The manifest records the variety;
+the default ("base") build's files and manifest are unchanged by it. A model is written into a temporary folder and renamed into place,
 its ground truth last, so an interrupted build resumes where it stopped.
 """
 
@@ -32,10 +39,11 @@ from tqdm.auto import tqdm
 
 from dpcgjax.data.partials import N_VIEWS, depth_views
 from dpcgjax.data.pcn import SPLITS, cache_path, pack_split
-from dpcgjax.data.synthetic import CATEGORIES, N_COMPLETE, SYNSETS, make_model
+from dpcgjax.data.synthetic import CATEGORIES, N_COMPLETE, SIZE_M, SYNSETS, VARIETIES, make_model
 
 DEFAULT_PER_CATEGORY = 200  # 1600 models, 10240 train views (80 per category took 35-41 s on 2 shared cores)
 VIEWS_PER_SPLIT = {"train": N_VIEWS, "val": 1, "test": 1}
+LIDAR_VIEWS = {"train": 2, "val": 1, "test": 1}  # the wide build's, after the depth views
 MANIFEST = "synthetic.json"
 ENV_ROOT = "DPCGJAX_DATA"
 
@@ -48,6 +56,7 @@ class ModelTask:
     index: int
     split: str
     seed: int
+    variety: str = "base"
 
     @property
     def model_id(self) -> str:
@@ -57,10 +66,24 @@ class ModelTask:
     def rng_key(self) -> list[int]:
         return [self.seed, CATEGORIES.index(self.category), self.index]
 
+    @property
+    def n_views(self) -> tuple[int, int]:
+        """(depth views, LiDAR views) of this model."""
+        lidar = LIDAR_VIEWS[self.split] if self.variety == "wide" else 0
+        return VIEWS_PER_SPLIT[self.split], lidar
 
-def default_root() -> pathlib.Path:
-    """`$DPCGJAX_DATA` if set, else ``data/synthetic`` (relative to the working directory)."""
-    return pathlib.Path(os.environ.get(ENV_ROOT) or "data/synthetic")
+
+def default_root(variety: str = "base") -> pathlib.Path:
+    """`$DPCGJAX_DATA` if set, else ``data/synthetic``; the wide build is its ``-wide`` sibling."""
+    _check_variety(variety)
+    root = pathlib.Path(os.environ.get(ENV_ROOT) or "data/synthetic")
+    return root if variety == "base" else root.with_name(f"{root.name}-{variety}")
+
+
+def _check_variety(variety: str) -> str:
+    if variety not in VARIETIES:
+        raise ValueError(f"unknown variety {variety!r}; choose from {VARIETIES}")
+    return variety
 
 
 def split_sizes(per_category: int) -> dict[str, int]:
@@ -79,15 +102,17 @@ def _check_categories(categories: Sequence[str]) -> tuple[str, ...]:
     return tuple(c for c in CATEGORIES if c in categories)  # PCN order, no repeats
 
 
-def plan(per_category: int, seed: int = 0, categories: Sequence[str] = CATEGORIES) -> list[ModelTask]:
+def plan(per_category: int, seed: int = 0, categories: Sequence[str] = CATEGORIES,
+         variety: str = "base") -> list[ModelTask]:
     """Every model of a build: per category, indices 0.. go to train, then val, then test."""
     sizes = split_sizes(per_category)
+    _check_variety(variety)
     tasks = []
     for category in _check_categories(categories):
         index = 0
         for split in SPLITS:
             for _ in range(sizes[split]):
-                tasks.append(ModelTask(category, index, split, int(seed)))
+                tasks.append(ModelTask(category, index, split, int(seed), variety))
                 index += 1
     return tasks
 
@@ -97,7 +122,7 @@ def model_paths(root: pathlib.Path, task: ModelTask) -> tuple[pathlib.Path, list
     synset = SYNSETS[task.category]
     complete = root / task.split / "complete" / synset / f"{task.model_id}.pcd"
     folder = root / task.split / "partial" / synset / task.model_id
-    return complete, [folder / f"{v:02d}.pcd" for v in range(VIEWS_PER_SPLIT[task.split])]
+    return complete, [folder / f"{v:02d}.pcd" for v in range(sum(task.n_views))]
 
 
 def is_done(root: pathlib.Path, task: ModelTask) -> bool:
@@ -107,9 +132,18 @@ def is_done(root: pathlib.Path, task: ModelTask) -> bool:
 
 
 def model_data(task: ModelTask) -> tuple[np.ndarray, list[np.ndarray]]:
-    """(complete [16384, 3], views [K_v, 3] each) of a task, computed from its seed alone."""
-    mesh, complete = make_model(task.category, task.rng_key, N_COMPLETE)
-    views = depth_views(mesh, VIEWS_PER_SPLIT[task.split], np.random.default_rng([*task.rng_key, 1]))
+    """(complete [16384, 3], views [K_v, 3] each) of a task, computed from its seed alone.
+
+    The views are the depth views, then (wide builds) the LiDAR views.
+    """
+    mesh, complete = make_model(task.category, task.rng_key, N_COMPLETE, task.variety)
+    n_depth, n_lidar = task.n_views
+    views = depth_views(mesh, n_depth, np.random.default_rng([*task.rng_key, 1]))
+    if n_lidar:
+        from dpcgjax.data.kitti import lidar_partial
+
+        rng = np.random.default_rng([*task.rng_key, 2])
+        views += [lidar_partial(mesh, rng, SIZE_M[task.category]) for _ in range(n_lidar)]
     return complete, views
 
 
@@ -142,9 +176,12 @@ def _write_model_job(args: tuple[str, ModelTask]) -> str:
     return write_model(pathlib.Path(args[0]), args[1])
 
 
-def _manifest(per_category: int, seed: int, categories: tuple[str, ...]) -> dict:
-    return {"per_category": int(per_category), "seed": int(seed), "categories": list(categories),
-            "n_complete": N_COMPLETE, "views": VIEWS_PER_SPLIT}
+def _manifest(per_category: int, seed: int, categories: tuple[str, ...], variety: str = "base") -> dict:
+    found = {"per_category": int(per_category), "seed": int(seed), "categories": list(categories),
+             "n_complete": N_COMPLETE, "views": VIEWS_PER_SPLIT}
+    if variety != "base":  # the base manifest stays as every existing build wrote it
+        found.update(variety=variety, lidar_views=LIDAR_VIEWS)
+    return found
 
 
 def _read_manifest(root: pathlib.Path) -> dict | None:
@@ -157,9 +194,10 @@ def _check_manifest(root: pathlib.Path, wanted: dict) -> None:
     if found is not None and found != wanted:
         raise ValueError(
             f"{root} already holds a synthetic build with per_category={found.get('per_category')}, "
-            f"seed={found.get('seed')}, categories={found.get('categories')}; asked for "
-            f"per_category={wanted['per_category']}, seed={wanted['seed']}, categories={wanted['categories']}. "
-            "Choose another output folder or delete this one.")
+            f"seed={found.get('seed')}, categories={found.get('categories')}, "
+            f"variety={found.get('variety', 'base')}; asked for per_category={wanted['per_category']}, "
+            f"seed={wanted['seed']}, categories={wanted['categories']}, "
+            f"variety={wanted.get('variety', 'base')}. Choose another output folder or delete this one.")
     if found is None and root.exists() and any(root.iterdir()):
         raise ValueError(f"{root} exists, is not empty and is not a synthetic build (no {MANIFEST}); "
                          "choose an empty or new output folder")
@@ -185,27 +223,29 @@ def build(
     workers: int | None = None,
     categories: Sequence[str] = CATEGORIES,
     progress: bool = True,
+    variety: str = "base",
 ) -> pathlib.Path:
     """Build (or resume) the synthetic benchmark at `out` and pack its split caches.
 
     Args:
-      out: output folder (default `default_root()`).
+      out: output folder (default `default_root(variety)`).
       per_category: models per category, split as `split_sizes`.
       seed: dataset seed; the same seed gives the same files.
       workers: processes (default: all cores); 1 runs in this process.
       categories: a subset of `CATEGORIES` (tests build one or two).
       progress: show tqdm bars.
+      variety: "base" (the embedded benchmark) or "wide" (more sub-types, LiDAR partials).
 
     Returns:
       The dataset root.
     """
-    root = pathlib.Path(out) if out is not None else default_root()
+    root = pathlib.Path(out) if out is not None else default_root(variety)
     categories = _check_categories(categories)
-    tasks = plan(per_category, seed, categories)
+    tasks = plan(per_category, seed, categories, variety)
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    wanted = _manifest(per_category, seed, categories)
+    wanted = _manifest(per_category, seed, categories, variety)
     _check_manifest(root, wanted)
     root.mkdir(parents=True, exist_ok=True)
     (root / MANIFEST).write_text(json.dumps(wanted, indent=2))
@@ -230,31 +270,35 @@ def build(
 
 
 def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int | None = None,
-             categories: Sequence[str] | None = CATEGORIES) -> bool:
+             categories: Sequence[str] | None = CATEGORIES, variety: str | None = None) -> bool:
     """True when `root` holds a finished build (with these parameters, where not None)."""
     root = pathlib.Path(root)
     found = _read_manifest(root)
     if found is None or not (root / "PCN.json").exists():
         return False
+    found = {"variety": "base", **found}
     for key, value in (("per_category", per_category), ("seed", seed),
-                       ("categories", None if categories is None else list(_check_categories(categories)))):
+                       ("categories", None if categories is None else list(_check_categories(categories))),
+                       ("variety", variety)):
         if value is not None and found.get(key) != value:
             return False
     return all(cache_path(root, s).exists() for s in SPLITS)
 
 
 def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | None = None, seed: int | None = None,
-                   workers: int | None = None, progress: bool = True) -> pathlib.Path:
+                   workers: int | None = None, progress: bool = True,
+                   variety: str | None = None) -> pathlib.Path:
     """The synthetic benchmark's root, built (or resumed) first if it is not finished.
 
     With `root=None` the default build (`DEFAULT_PER_CATEGORY`, seed 0) lives at
-    `default_root()`; other sizes or seeds get a sibling ``<default_root>-n<N>-s<seed>``, so
-    builds of different sizes never collide. With an explicit `root`, `per_category=None` or
-    `seed=None` accept what `root` holds (a new build uses `DEFAULT_PER_CATEGORY` and seed 0),
-    and a build there with other parameters raises ValueError.
+    `default_root(variety)`; other sizes or seeds get a sibling ``<default_root>-n<N>-s<seed>``,
+    so builds of different sizes never collide. With an explicit `root`, `per_category=None`,
+    `seed=None` or `variety=None` accept what `root` holds (a new build uses
+    `DEFAULT_PER_CATEGORY`, seed 0 and the base variety), and a build there with other
+    parameters raises ValueError.
     """
     if root is None:
-        base = default_root()
+        base = default_root("base" if variety is None else variety)
         n = DEFAULT_PER_CATEGORY if per_category is None else per_category
         s = 0 if seed is None else seed
         root = base if (n, s) == (DEFAULT_PER_CATEGORY, 0) else base.with_name(f"{base.name}-n{n}-s{s}")
@@ -263,6 +307,7 @@ def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | No
     found = _read_manifest(root) or {}
     per_category = found.get("per_category", DEFAULT_PER_CATEGORY) if per_category is None else per_category
     seed = found.get("seed", 0) if seed is None else seed
-    if is_built(root, per_category, seed):
+    variety = found.get("variety", "base") if variety is None else variety
+    if is_built(root, per_category, seed, variety=variety):
         return root
-    return build(root, per_category, seed, workers, progress=progress)
+    return build(root, per_category, seed, workers, progress=progress, variety=variety)

@@ -146,8 +146,18 @@ def normalize(points: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, Kitt
     """
     points = _points3(points, "normalize")
     t = transform_from_box(corners)
+    return to_box_frame(points, t), t
+
+
+def to_box_frame(points: np.ndarray, transform: KittiTransform) -> np.ndarray:
+    """``[N, 3] float32``: sensor-frame points in the normalised frame of ``transform``.
+
+    The exact inverse of `denormalize`; `normalize` is this with the transform read from a box.
+    """
+    points = _points3(points, "to_box_frame")
+    t = transform
     out = ((points.astype(np.float64) - t.center) @ t.rotation / t.scale) @ _SWAP_YZ
-    return out.astype(np.float32), t
+    return out.astype(np.float32)
 
 
 def denormalize(points_n: np.ndarray, transform: KittiTransform) -> np.ndarray:
@@ -310,18 +320,6 @@ def lidar_rays(lidar: Lidar, phase_deg: float = 0.0) -> np.ndarray:
     return np.stack(np.broadcast_arrays(ce * ca, ce * sa, se + 0 * ca), axis=-1).reshape(-1, 3)
 
 
-def _intersector(mesh):
-    """Embree (via embreex) when it loads, else trimesh's pure-numpy ray tests."""
-    try:
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
-
-        return RayMeshIntersector(mesh)
-    except Exception:  # no embreex, or a build that does not load
-        from trimesh.ray.ray_triangle import RayMeshIntersector
-
-        return RayMeshIntersector(mesh)
-
-
 def _facing_rays(directions: np.ndarray, boxes: Sequence[np.ndarray], margin_deg: float = 1.0) -> np.ndarray:
     """Which beams can reach any box: the azimuth window of each box, plus a margin."""
     az = np.arctan2(directions[:, 1], directions[:, 0])
@@ -352,6 +350,8 @@ def simulate_frame(
     """
     import trimesh
 
+    from dpcgjax.data.partials import ray_intersector
+
     if len(meshes) != len(poses) or not meshes:
         raise ValueError(f"simulate_frame needs one pose per mesh, got {len(meshes)} meshes and {len(poses)} poses")
     rng = np.random.default_rng(0) if rng is None else rng
@@ -361,7 +361,7 @@ def simulate_frame(
     directions = lidar_rays(lidar, rng.uniform(0.0, lidar.azimuth_res_deg))
     directions = directions[_facing_rays(directions, [box_of(m, p) for m, p in zip(meshes, poses)])]
     origins = np.zeros_like(directions)
-    locations, ray, tri = _intersector(scene).intersects_location(origins, directions, multiple_hits=False)
+    locations, ray, tri = ray_intersector(scene).intersects_location(origins, directions, multiple_hits=False)
     dist = np.linalg.norm(locations, axis=1)
     if lidar.range_noise > 0:
         dist = dist + rng.normal(0.0, lidar.range_noise, size=dist.shape)
@@ -373,6 +373,40 @@ def simulate_frame(
 def simulate_scan(mesh, pose: KittiTransform, lidar: Lidar = Lidar(), rng: np.random.Generator | None = None) -> np.ndarray:
     """The LiDAR points ``[K, 3] float32`` (sensor frame) of one canonical car placed at ``pose``."""
     return simulate_frame([mesh], [pose], lidar, rng)[0]
+
+
+def lidar_partial(
+    mesh,
+    rng: np.random.Generator,
+    size_m: float,
+    lidar: Lidar = Lidar(),
+    distance: tuple[float, float] = (2.0, 6.0),
+    min_points: int = 24,
+    tries: int = 10,
+) -> np.ndarray:
+    """A sparse LiDAR-like partial of an object mesh, in the mesh's own frame: ``[K, 3] float32``.
+
+    The object (a normalised mesh in the PCN frame, +y up) is scaled so its longest side is
+    ``size_m`` metres, stood on the ground at a random azimuth and yaw, ``distance`` times its
+    size from the sensor (a range where a KITTI car gets a few hundred points), and swept once
+    (`simulate_scan`). The hits come back in the mesh's frame: scan lines, one side only, the
+    top seen from above when the object is small and close. A draw with fewer than
+    ``min_points`` hits is redrawn, at most ``tries`` times.
+    """
+    if size_m <= 0 or not 0 < distance[0] <= distance[1] or min_points < 1 or tries < 1:
+        raise ValueError("lidar_partial needs size_m > 0, 0 < distance[0] <= distance[1], "
+                         "min_points >= 1 and tries >= 1")
+    height = float(mesh.extents[1]) * size_m
+    for _ in range(tries):
+        d = size_m * rng.uniform(*distance)
+        az, yaw = rng.uniform(-np.pi, np.pi, size=2)
+        centre = (d * np.cos(az), d * np.sin(az), -lidar.height + height / 2)
+        pose = KittiTransform(centre, float(yaw), float(size_m))
+        scan = simulate_scan(mesh, pose, lidar, rng)
+        if len(scan) >= min_points:
+            return to_box_frame(scan, pose)
+    raise ValueError(f"lidar_partial: fewer than {min_points} hits in {tries} draws; the mesh is "
+                     "too small or thin at this size and distance")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -84,8 +84,11 @@ def random_camera(rng: np.random.Generator, width: int = WIDTH, height: int = HE
     return look_at(distance * random_direction(rng), None, width, height, fov_deg)
 
 
-def _intersector(mesh: trimesh.Trimesh):
-    """Embree's ray intersector when embreex works (~10x faster), else trimesh's own."""
+def ray_intersector(mesh: trimesh.Trimesh):
+    """Embree's ray intersector when embreex loads, else trimesh's pure-numpy one.
+
+    Both answer ``intersects_id`` / ``intersects_location`` alike; Embree is the fast one.
+    """
     try:
         from trimesh.ray.ray_pyembree import RayMeshIntersector
 
@@ -100,7 +103,7 @@ def render_depth(mesh: trimesh.Trimesh, camera: Camera, intersector=None) -> np.
     """Render a z-depth image [H, W] float32 by ray casting (first hit); 0 where nothing is hit."""
     dirs = camera.ray_directions()
     origins = np.broadcast_to(camera.position, dirs.shape).copy()
-    intersector = _intersector(mesh) if intersector is None else intersector
+    intersector = ray_intersector(mesh) if intersector is None else intersector
     _, ray_idx, hits = intersector.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
     depth = np.zeros(camera.height * camera.width)
     depth[ray_idx] = (hits - camera.position) @ camera.rotation[:, 2]
@@ -142,7 +145,7 @@ def depth_views(mesh: trimesh.Trimesh, n_views: int = N_VIEWS, rng: np.random.Ge
     if n_views < 1:
         raise ValueError(f"n_views must be at least 1, got {n_views}")
     rng = np.random.default_rng() if rng is None else rng
-    intersector = _intersector(mesh)
+    intersector = ray_intersector(mesh)
     return [depth_partial(mesh, rng, intersector=intersector, **camera_kwargs) for _ in range(n_views)]
 
 

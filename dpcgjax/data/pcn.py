@@ -34,7 +34,8 @@ from tqdm.auto import tqdm
 
 from dpcgjax.io import POINT_EXTS, read_points
 
-# The 8 PCN categories, in PCN's order (REFERENCE.md); a label is an index into CATEGORIES.
+# The 8 PCN categories, in PCN's order (its PCN.json): the one category table of the package.
+# A label is an index into CATEGORIES; dpcgjax.data.synthetic derives its names from here.
 TAXONOMY = {
     "02691156": "airplane",
     "02933112": "cabinet",

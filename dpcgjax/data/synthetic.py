@@ -9,6 +9,12 @@ Frame, as ShapeNet/PCN: **+y is up**; vehicles point their nose to **+x** with t
 z (so a KITTI car, yaw-normalised and y/z-swapped as PCN does, lands in the same frame);
 furniture faces +x. `normalize` centres the bounding box at the origin and scales its longest
 side to 1, so every model lies in [-0.5, 0.5]^3.
+
+Two varieties (`VARIETIES`). "base" is the embedded benchmark's generator set and its draws are
+frozen: the same seed gives the same model forever. "wide" adds sub-types where "base" is
+narrow: turboprops and gliders; dining, office, arm chairs and stools; tripod, torchiere,
+chandelier and balanced-arm lamps; desks, oval tops and splayed legs; wagons and pickups;
+rowboats, yachts and speedboats. Cabinets and sofas are the same in both.
 """
 
 from __future__ import annotations
@@ -19,18 +25,14 @@ from typing import Any
 import numpy as np
 import trimesh
 
-CATEGORIES = ("airplane", "cabinet", "car", "chair", "lamp", "sofa", "table", "watercraft")
-SYNSETS = {
-    "airplane": "02691156",
-    "cabinet": "02933112",
-    "car": "02958343",
-    "chair": "03001627",
-    "lamp": "03636649",
-    "sofa": "04256520",
-    "table": "04379243",
-    "watercraft": "04530566",
-}
+from dpcgjax.data.pcn import CATEGORIES, TAXONOMY
+
+SYNSETS = {name: taxonomy_id for taxonomy_id, name in TAXONOMY.items()}  # name -> synset
 N_COMPLETE = 16384  # PCN's ground-truth size
+VARIETIES = ("base", "wide")
+# A typical longest side in metres, so a simulated LiDAR sees each category at a real scale.
+SIZE_M = {"airplane": 15.0, "cabinet": 1.2, "car": 4.5, "chair": 0.9, "lamp": 1.5, "sofa": 2.0,
+          "table": 1.4, "watercraft": 8.0}
 
 Params = dict[str, Any]
 Parts = list[trimesh.Trimesh]
@@ -165,8 +167,18 @@ def _leg(p0: Sequence[float], p1: Sequence[float], radius: float, shape: str) ->
 # ----------------------------------------------------------------------------------------------
 
 
-def _chair_params(rng: np.random.Generator) -> Params:
-    legs = _pick(rng, ("four", "three", "star"), p=(0.6, 0.12, 0.28))
+def _chair_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    if variety == "wide":
+        kind = _pick(rng, ("dining", "office", "armchair", "stool"), p=(0.35, 0.25, 0.2, 0.2))
+        if kind != "dining":
+            return {"office": _office_chair_params, "armchair": _armchair_params,
+                    "stool": _stool_params}[kind](rng)
+        return {"kind": kind, **_frame_chair_params(rng, _pick(rng, ("four", "three"), p=(0.85, 0.15)))}
+    return _frame_chair_params(rng, _pick(rng, ("four", "three", "star"), p=(0.6, 0.12, 0.28)))
+
+
+def _frame_chair_params(rng: np.random.Generator, legs: str) -> Params:
+    """A framed chair (the base set's only chair): seat, `legs`, a back, maybe arms."""
     return {
         "legs": legs,
         "n_legs": {"four": 4, "three": 3, "star": 5}[legs],
@@ -189,6 +201,21 @@ def _chair_params(rng: np.random.Generator) -> Params:
 
 
 def _chair(p: Params) -> Parts:
+    builders = {"office": _office_chair, "armchair": _armchair, "stool": _stool}
+    return builders.get(p.get("kind", "dining"), _frame_chair)(p)
+
+
+def _star_base(under: float) -> Parts:
+    """A five-star swivel base: gas column up to `under`, hub, five spokes, casters."""
+    col_r, spoke = 0.028, 0.3
+    parts = [cylinder([0, 0.06, 0], [0, under, 0], col_r), cylinder([0, 0.045, 0], [0, 0.085, 0], 0.045)]
+    for a in np.radians(np.arange(5) * 72.0):
+        end = [spoke * np.cos(a), 0.05, spoke * np.sin(a)]
+        parts += [capsule([0, 0.065, 0], end, 0.018), ellipsoid([end[0], 0.025, end[2]], [0.025] * 3, 1)]
+    return parts
+
+
+def _frame_chair(p: Params) -> Parts:
     w, d, hs, t, r = p["seat_w"], p["seat_d"], p["seat_h"], p["seat_t"], p["leg_r"]
     under = hs - t
     parts: Parts = []
@@ -209,12 +236,8 @@ def _chair(p: Params) -> Parts:
         for a in np.radians([0.0, 120.0, 240.0]):
             top = [rad * np.cos(a), under, rad * np.sin(a)]
             parts.append(_leg([1.25 * top[0], 0, 1.25 * top[2]], top, r, p["leg_shape"]))
-    else:  # five-star swivel base: gas column, hub, five spokes, casters
-        col_r, spoke = 0.028, 0.3
-        parts += [cylinder([0, 0.06, 0], [0, under, 0], col_r), cylinder([0, 0.045, 0], [0, 0.085, 0], 0.045)]
-        for a in np.radians(np.arange(5) * 72.0):
-            end = [spoke * np.cos(a), 0.05, spoke * np.sin(a)]
-            parts += [capsule([0, 0.065, 0], end, 0.018), ellipsoid([end[0], 0.025, end[2]], [0.025] * 3, 1)]
+    else:
+        parts += _star_base(under)
     # The back rises from the rear edge of the seat and leans back about the z axis.
     bt, bh = p["back_t"], p["back_h"]
     bx, base = -d / 2 + bt / 2, hs
@@ -245,12 +268,133 @@ def _chair(p: Params) -> Parts:
     return parts
 
 
+def _office_chair_params(rng: np.random.Generator) -> Params:
+    return {
+        "kind": "office",
+        "seat_w": _u(rng, 0.46, 0.56),
+        "seat_d": _u(rng, 0.42, 0.5),
+        "seat_h": _u(rng, 0.44, 0.54),
+        "seat_t": _u(rng, 0.06, 0.1),
+        "back_h": _u(rng, 0.45, 0.75),
+        "back_w": _u(rng, 0.8, 1.0),
+        "back_gap": _u(rng, 0.05, 0.12),
+        "back_tilt": _u(rng, 5.0, 20.0),
+        "arms": bool(rng.random() < 0.75),
+        "arm_h": _u(rng, 0.18, 0.26),
+        "headrest": bool(rng.random() < 0.25),
+    }
+
+
+def _office_chair(p: Params) -> Parts:
+    """A swivel office chair: star base, padded seat, a back on a stem behind it, T-arms."""
+    w, d, hs, t = p["seat_w"], p["seat_d"], p["seat_h"], p["seat_t"]
+    parts = _star_base(hs - t) + [box([d, t, w], [0, hs - t / 2, 0])]
+    bh, bw, gap = p["back_h"], p["back_w"] * w, p["back_gap"]
+    back = [box([0.07, bh, bw], [-d / 2 - 0.02, hs + gap + bh / 2, 0]),
+            box([0.04, gap + 0.04, 0.08], [-d / 2 - 0.02, hs + gap / 2, 0])]
+    if p["headrest"]:
+        back.append(box([0.06, 0.12, 0.5 * bw], [-d / 2 - 0.02, hs + gap + bh + 0.1, 0]))
+        back.append(box([0.03, 0.06, 0.06], [-d / 2 - 0.02, hs + gap + bh + 0.03, 0]))
+    parts += rotated(back, p["back_tilt"], [0, 0, 1], [-d / 2, hs, 0])
+    if p["arms"]:
+        ha = p["arm_h"]
+        for sz in (1, -1):
+            z = sz * (w / 2 + 0.03)
+            parts.append(box([0.04, ha, 0.03], [-0.05, hs - t / 2 + ha / 2, z]))
+            parts.append(box([0.26, 0.03, 0.07], [-0.03, hs - t / 2 + ha, z]))
+    return parts
+
+
+def _armchair_params(rng: np.random.Generator) -> Params:
+    """An upholstered club chair: a one-seat sofa's parts with chair proportions, maybe wings."""
+    arm = _pick(rng, ("box", "rolled", "slim"), p=(0.45, 0.35, 0.2))
+    return {
+        "kind": "armchair",
+        "n_seats": 1,
+        "seat_w": _u(rng, 0.48, 0.6),
+        "depth": _u(rng, 0.72, 0.9),
+        "seat_h": _u(rng, 0.38, 0.46),
+        "cushion_t": _u(rng, 0.08, 0.14),
+        "base": _pick(rng, ("legs", "plinth"), p=(0.7, 0.3)),
+        "leg_h": _u(rng, 0.06, 0.16),
+        "arm": arm,
+        "arm_h": _u(rng, 0.55, 0.68),
+        "arm_w": _u(rng, 0.05, 0.08) if arm == "slim" else _u(rng, 0.1, 0.18),
+        "back_h": _u(rng, 0.8, 1.1),
+        "back_t": _u(rng, 0.12, 0.2),
+        "back_cushions": bool(rng.random() < 0.5),
+        "chaise": False,
+        "chaise_len": 0.0,
+        "wings": bool(rng.random() < 0.4),
+    }
+
+
+def _armchair(p: Params) -> Parts:
+    parts = _sofa(p)
+    if p["wings"]:  # a wingback: side panels at head height, from the back forwards
+        dd, inner, bt, bh = p["depth"], p["seat_w"], p["back_t"], p["back_h"]
+        for sz in (1, -1):
+            z = sz * (inner / 2 + p["arm_w"] / 2)
+            parts.append(box_span([-dd / 2, p["arm_h"], z - 0.03], [-dd / 2 + bt + 0.22, bh - 0.02, z + 0.03]))
+    return parts
+
+
+def _stool_params(rng: np.random.Generator) -> Params:
+    bar = bool(rng.random() < 0.55)
+    support = _pick(rng, ("legs", "pedestal"), p=(0.7, 0.3))
+    return {
+        "kind": "stool",
+        "round_seat": bool(rng.random() < 0.7),
+        "seat_r": _u(rng, 0.15, 0.22),
+        "seat_t": _u(rng, 0.03, 0.07),
+        "height": _u(rng, 0.62, 0.8) if bar else _u(rng, 0.4, 0.5),
+        "support": support,
+        "n_legs": int(_pick(rng, (3, 4))),
+        "splay": _u(rng, 1.05, 1.4),
+        "leg_r": _u(rng, 0.012, 0.022),
+        "footrest": bool(bar and rng.random() < 0.8),
+        "low_back": bool(bar and rng.random() < 0.25),
+    }
+
+
+def _stool(p: Params) -> Parts:
+    """A backless stool (or a bar stool with a low back): seat, splayed legs or a pedestal."""
+    rs, h, t = p["seat_r"], p["height"], p["seat_t"]
+    under = h - t
+    if p["round_seat"]:
+        parts = [cylinder([0, under, 0], [0, h, 0], rs, 24)]
+    else:
+        parts = [box([2 * rs, t, 2 * rs], [0, h - t / 2, 0])]
+    foot_y = 0.3 * h
+    if p["support"] == "pedestal":
+        parts += [cylinder([0, 0.02, 0], [0, under, 0], 0.03, 12), cylinder([0, 0, 0], [0, 0.025, 0], 0.8 * rs + 0.04, 24)]
+        if p["footrest"]:
+            ring_ = trimesh.creation.torus(0.75 * rs, 0.012, major_sections=24, minor_sections=8)
+            ring_.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+            parts += [ring_.apply_translation([0, foot_y, 0]), box([1.5 * rs, 0.015, 0.02], [0, foot_y, 0])]
+    else:
+        n, top_r = p["n_legs"], 0.75 * rs
+        angles = np.radians(45.0 + np.arange(n) * 360.0 / n)
+        tops = [np.array([top_r * np.cos(a), under, top_r * np.sin(a)]) for a in angles]
+        feet = [np.array([p["splay"] * q[0], 0.0, p["splay"] * q[2]]) for q in tops]
+        parts += [cylinder(f, q, p["leg_r"], 10) for f, q in zip(feet, tops)]
+        if p["footrest"]:  # rungs between neighbouring legs at footrest height
+            k = foot_y / under
+            mids = [f + k * (q - f) for f, q in zip(feet, tops)]
+            parts += [cylinder(a, b, 0.7 * p["leg_r"], 8) for a, b in zip(mids, mids[1:] + mids[:1])]
+    if p["low_back"]:
+        parts.append(box([0.03, 0.18, 1.4 * rs], [-0.9 * rs, h + 0.12, 0]))
+        parts += [box([0.025, 0.14, 0.025], [-0.85 * rs, h + 0.05, sz * 0.6 * rs]) for sz in (1, -1)]
+    return parts
+
+
 # ----------------------------------------------------------------------------------------------
 # Sofa: frame, seat cushions (1-4), back, arms (box / rolled / slim / none), legs or plinth.
 # ----------------------------------------------------------------------------------------------
 
 
-def _sofa_params(rng: np.random.Generator) -> Params:
+def _sofa_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    del variety  # one kind of sofa serves both varieties
     arm = _pick(rng, ("box", "rolled", "slim", "none"), p=(0.4, 0.25, 0.25, 0.1))
     n_seats = int(_pick(rng, (1, 2, 3, 4), p=(0.1, 0.35, 0.4, 0.15)))
     return {
@@ -320,17 +464,26 @@ def _sofa(p: Params) -> Parts:
 # ----------------------------------------------------------------------------------------------
 
 
-def _table_params(rng: np.random.Generator) -> Params:
-    kind = _pick(rng, ("coffee", "dining", "bar"), p=(0.25, 0.6, 0.15))
-    top = _pick(rng, ("rect", "round"), p=(0.7, 0.3))
-    support_p = (0.55, 0.25, 0.2) if top == "rect" else (0.5, 0.5, 0.0)
-    support = _pick(rng, ("legs", "pedestal", "trestle"), p=support_p)
+def _table_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    if variety == "wide":
+        kind = _pick(rng, ("coffee", "dining", "bar", "desk"), p=(0.25, 0.45, 0.1, 0.2))
+        top = "rect" if kind == "desk" else _pick(rng, ("rect", "round", "oval"), p=(0.55, 0.3, 0.15))
+        supports = ("legs", "pedestal", "trestle", "splayed")
+        support_p = {"rect": (0.4, 0.15, 0.2, 0.25), "round": (0.35, 0.45, 0.0, 0.2),
+                     "oval": (0.4, 0.3, 0.0, 0.3)}[top]
+        support = "desk" if kind == "desk" else _pick(rng, supports, p=support_p)
+    else:
+        kind = _pick(rng, ("coffee", "dining", "bar"), p=(0.25, 0.6, 0.15))
+        top = _pick(rng, ("rect", "round"), p=(0.7, 0.3))
+        support_p = (0.55, 0.25, 0.2) if top == "rect" else (0.5, 0.5, 0.0)
+        support = _pick(rng, ("legs", "pedestal", "trestle"), p=support_p)
     length = _u(rng, 0.8, 1.8) if kind != "bar" else _u(rng, 0.6, 1.0)
-    return {
+    params = {
         "kind": kind,
         "top": top,
         "support": support,
-        "height": {"coffee": _u(rng, 0.35, 0.5), "dining": _u(rng, 0.68, 0.78), "bar": _u(rng, 0.95, 1.1)}[kind],
+        "height": {"coffee": _u(rng, 0.35, 0.5), "dining": _u(rng, 0.68, 0.78),
+                   "bar": _u(rng, 0.95, 1.1)}[kind if kind != "desk" else "dining"],
         "length": length,
         "width": length * _u(rng, 0.45, 1.0),
         "top_t": _u(rng, 0.02, 0.06),
@@ -340,6 +493,32 @@ def _table_params(rng: np.random.Generator) -> Params:
         "shelf": bool(support in ("legs", "trestle") and rng.random() < 0.3),
         "pedestal_foot": _pick(rng, ("disk", "cross")),
     }
+    if kind == "desk":  # a writing desk: shallow, a drawer pedestal at one end
+        params.update(length=_u(rng, 1.0, 1.6), width=_u(rng, 0.5, 0.75), drawers=int(rng.integers(2, 5)),
+                      modesty=bool(rng.random() < 0.6), two_pedestals=bool(rng.random() < 0.3))
+    return params
+
+
+def _desk_support(p: Params, under: float) -> Parts:
+    """A drawer pedestal at +x (two with `two_pedestals`, else a panel leg at -x), fronts to +z."""
+    lx, lz = p["length"], p["width"]
+    pw = min(0.42, 0.32 * lx)
+    parts: Parts = []
+    for sx in (1, -1):
+        x = sx * (lx / 2 - pw / 2 - 0.02)
+        if sx > 0 or p["two_pedestals"]:
+            parts.append(box_span([x - pw / 2, 0, -lz / 2 + 0.03], [x + pw / 2, under, lz / 2 - 0.04]))
+            fronts = _panel_grid(0.0, 0.02, under - 0.02, pw, p["drawers"], 1, "bar", door=False)
+            turn = trimesh.transformations.rotation_matrix(-np.pi / 2, [0, 1, 0])
+            for part in fronts:  # the grid faces +x; turn it to face +z and move it to the pedestal
+                part.apply_transform(turn)
+                part.apply_translation([x, 0, lz / 2 - 0.04])
+            parts += fronts
+        else:
+            parts.append(box_span([x - 0.02, 0, -lz / 2 + 0.03], [x + 0.02, under, lz / 2 - 0.04]))
+    if p["modesty"]:
+        parts.append(box_span([-lx / 2 + 0.04, 0.3 * under, -lz / 2 + 0.03], [lx / 2 - 0.04, under, -lz / 2 + 0.05]))
+    return parts
 
 
 def _table(p: Params) -> Parts:
@@ -349,11 +528,23 @@ def _table(p: Params) -> Parts:
         rad = p["length"] / 2
         parts: Parts = [cylinder([0, under, 0], [0, h, 0], rad, sections=32)]
         hx = hz = rad * 0.62
+    elif p["top"] == "oval":
+        lx, lz = p["length"], p["width"]
+        top = cylinder([0, under, 0], [0, h, 0], 0.5, sections=40)
+        top.apply_scale([lx, 1.0, lz])
+        parts = [top]
+        hx, hz = 0.3 * lx, 0.3 * lz
     else:
         lx, lz = p["length"], p["width"]
         parts = [box([lx, tt, lz], [0, h - tt / 2, 0])]
         hx, hz = lx / 2 - r - 0.05, lz / 2 - r - 0.05
-    if p["support"] == "legs":
+    if p["support"] == "desk":
+        return parts + _desk_support(p, under)
+    if p["support"] == "splayed":  # mid-century legs, their feet pushed out past the corners
+        corners = [(sx * hx, sz * hz) for sx in (1, -1) for sz in (1, -1)]
+        parts += [frustum([1.12 * x + np.sign(x) * 0.04, 0, 1.12 * z + np.sign(z) * 0.04], [x, under, z],
+                          0.45 * r, r, 12) for x, z in corners]
+    elif p["support"] == "legs":
         corners = [(sx * hx, sz * hz) for sx in (1, -1) for sz in (1, -1)]
         parts += [_leg([x, 0, z], [x, under, z], r, p["leg_shape"]) for x, z in corners]
         if p["apron"]:
@@ -385,7 +576,8 @@ def _table(p: Params) -> Parts:
 # ----------------------------------------------------------------------------------------------
 
 
-def _cabinet_params(rng: np.random.Generator) -> Params:
+def _cabinet_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    del variety  # one kind of cabinet serves both varieties
     width, height = _u(rng, 0.4, 1.2), _u(rng, 0.4, 1.8)
     return {
         "width": width,
@@ -473,14 +665,24 @@ _CAR_PROFILES = {
     "suv": (0.24, 0.36, 0.95, 1.0),
     "van": (0.08, 0.20, 0.97, 1.0),
     "sports": (0.38, 0.52, 0.68, 0.92),
+    "wagon": (0.30, 0.44, 0.92, 0.99),
+    "pickup": (0.26, 0.37, 0.55, 0.58),  # a cab only; the open bed behind it is built apart
 }
+_CAR_BODIES = {
+    "base": (("sedan", "hatch", "suv", "van", "sports"), (0.32, 0.2, 0.22, 0.12, 0.14)),
+    "wide": (tuple(_CAR_PROFILES), (0.2, 0.12, 0.18, 0.14, 0.1, 0.1, 0.16)),
+}
+_PICKUP_CAB_END = 0.6  # fraction of the length from the nose where the cab ends and the bed starts
 
 
-def _car_params(rng: np.random.Generator) -> Params:
-    body = _pick(rng, tuple(_CAR_PROFILES), p=(0.32, 0.2, 0.22, 0.12, 0.14))
-    roof = {"sedan": (0.27, 0.31), "hatch": (0.28, 0.33), "suv": (0.35, 0.40), "van": (0.40, 0.48), "sports": (0.22, 0.25)}
-    belt = {"sedan": (0.17, 0.20), "hatch": (0.17, 0.20), "suv": (0.22, 0.25), "van": (0.20, 0.24), "sports": (0.14, 0.16)}
-    tall = body in ("suv", "van")
+def _car_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    bodies, probs = _CAR_BODIES[variety]
+    body = _pick(rng, bodies, p=probs)
+    roof = {"sedan": (0.27, 0.31), "hatch": (0.28, 0.33), "suv": (0.35, 0.40), "van": (0.40, 0.48), "sports": (0.22, 0.25),
+            "wagon": (0.28, 0.32), "pickup": (0.34, 0.39)}
+    belt = {"sedan": (0.17, 0.20), "hatch": (0.17, 0.20), "suv": (0.22, 0.25), "van": (0.20, 0.24), "sports": (0.14, 0.16),
+            "wagon": (0.17, 0.20), "pickup": (0.22, 0.25)}
+    tall = body in ("suv", "van", "pickup")
     return {
         "body": body,
         "width": _u(rng, 0.38, 0.46),
@@ -499,6 +701,9 @@ def _car(p: Params) -> Parts:
     a, b, c, e = _CAR_PROFILES[p["body"]]
     w, yb, yr, cl = p["width"] / 2, p["belt_h"], p["roof_h"], p["clearance"]
     us = np.unique(np.round(np.concatenate([[0.0, 0.03, 0.1, 0.97, 1.0], np.linspace(0, 1, 21), [a, b, c, e]]), 4))
+    pickup = p["body"] == "pickup"
+    if pickup:
+        us = us[us <= _PICKUP_CAB_END]
     stations = []
     for u in us:
         roof = yb + 0.004 + np.interp(u, [0, a, b, c, e, 1.0001], [0, 0, 1, 1, 0, 0]) * (yr - yb - 0.004)
@@ -506,7 +711,7 @@ def _car(p: Params) -> Parts:
             roof = yr
         belt = yb - p["nose_drop"] * max(0.0, 1 - u / 0.12) - 0.02 * max(0.0, (u - 0.9) / 0.1)
         roof = max(roof, belt + 0.004)
-        ww = w * (0.88 + 0.12 * min(1.0, u / 0.12, (1 - u) / 0.06))
+        ww = w * (0.88 + 0.12 * min(1.0, u / 0.12, (1 - u) / 0.06 if not pickup else 1.0))
         k = p["cabin_narrow"]
         x = 0.5 - u  # nose at +x
         sec = [(-ww + 0.02, cl), (ww - 0.02, cl), (ww, cl + 0.03), (ww, belt), (k * ww, roof), (-k * ww, roof), (-ww, belt), (-ww, cl + 0.03)]
@@ -522,6 +727,19 @@ def _car(p: Params) -> Parts:
         parts += [box([0.015, 0.045, 0.015], [0.5 - 0.97, yb + 0.025, sz * 0.7 * w]) for sz in (1, -1)]
     if p["roof_rack"]:
         parts += [box([0.5 * (c - b) + 0.2, 0.015, 0.02], [0.5 - (b + c) / 2, yr + 0.015, sz * 0.7 * w]) for sz in (1, -1)]
+    if pickup:
+        parts += _pickup_bed(w, yb, cl)
+    return parts
+
+
+def _pickup_bed(w: float, belt: float, clearance: float) -> Parts:
+    """An open load bed behind the cab: chassis block, floor, side walls and tailgate to the belt."""
+    x0, x1, t = 0.5 - _PICKUP_CAB_END, -0.5, 0.02
+    floor = clearance + 0.07
+    parts = [box_span([x1, clearance, -w + 0.01], [x0, floor, w - 0.01])]
+    parts += [box_span([x1, floor, sz * w - (t if sz > 0 else 0)], [x0, belt, sz * w + (0 if sz > 0 else t)])
+              for sz in (1, -1)]
+    parts.append(box_span([x1, floor, -w], [x1 + t, belt, w]))
     return parts
 
 
@@ -531,11 +749,21 @@ def _car(p: Params) -> Parts:
 # ----------------------------------------------------------------------------------------------
 
 
-def _watercraft_params(rng: np.random.Generator) -> Params:
-    kind = _pick(rng, ("motorboat", "sailboat", "ship", "canoe"), p=(0.32, 0.3, 0.28, 0.1))
-    beam = {"motorboat": (0.28, 0.38), "sailboat": (0.25, 0.32), "ship": (0.12, 0.17), "canoe": (0.1, 0.15)}[kind]
-    depth = {"motorboat": (0.14, 0.2), "sailboat": (0.1, 0.14), "ship": (0.1, 0.14), "canoe": (0.05, 0.08)}[kind]
-    return {
+_WATERCRAFT_KINDS = {
+    "base": (("motorboat", "sailboat", "ship", "canoe"), (0.32, 0.3, 0.28, 0.1)),
+    "wide": (("motorboat", "sailboat", "ship", "canoe", "rowboat", "yacht", "speedboat"),
+             (0.16, 0.14, 0.16, 0.1, 0.14, 0.14, 0.16)),
+}
+
+
+def _watercraft_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    kinds, probs = _WATERCRAFT_KINDS[variety]
+    kind = _pick(rng, kinds, p=probs)
+    beam = {"motorboat": (0.28, 0.38), "sailboat": (0.25, 0.32), "ship": (0.12, 0.17), "canoe": (0.1, 0.15),
+            "rowboat": (0.3, 0.4), "yacht": (0.26, 0.33), "speedboat": (0.3, 0.38)}[kind]
+    depth = {"motorboat": (0.14, 0.2), "sailboat": (0.1, 0.14), "ship": (0.1, 0.14), "canoe": (0.05, 0.08),
+             "rowboat": (0.1, 0.14), "yacht": (0.1, 0.14), "speedboat": (0.12, 0.16)}[kind]
+    params = {
         "kind": kind,
         "beam": _u(rng, *beam),
         "depth": _u(rng, *depth),
@@ -550,6 +778,14 @@ def _watercraft_params(rng: np.random.Generator) -> Params:
         "decks": int(rng.integers(1, 4)),
         "funnels": int(rng.integers(1, 3)),
     }
+    if kind in ("rowboat", "yacht", "speedboat"):  # the wide set's kinds; their transoms differ
+        params.update(transom={"rowboat": _u(rng, 0.45, 0.7), "yacht": _u(rng, 0.45, 0.8),
+                               "speedboat": _u(rng, 0.75, 0.95)}[kind],
+                      thwarts=int(rng.integers(2, 4)), oars=bool(rng.random() < 0.5),
+                      outboard=bool(rng.random() < 0.7))
+        if kind == "speedboat":
+            params["hull"] = "v"
+    return params
 
 
 def _hull_half_width(u: float, p: Params) -> float:
@@ -568,7 +804,12 @@ def _watercraft(p: Params) -> Parts:
         keel = 0.7 * dep * max(0.0, 1 - u / 0.3) ** 2  # the forefoot rises towards the bow
         t = np.linspace(0, np.pi, 11)
         z, y = w * np.cos(t), keel + (deck - keel) * np.abs(np.cos(t)) ** q
-        stations.append(np.stack([np.full_like(t, 0.5 - u), y, z], -1))
+        section = np.stack([np.full_like(t, 0.5 - u), y, z], -1)
+        if p["kind"] == "rowboat":  # an open hull: the inner skin runs back under the gunwale
+            inner = section[::-1] * [1.0, 1.0, 0.88]
+            inner[:, 1] = np.maximum(inner[:, 1], keel + 0.025)  # the floor boards above the keel
+            section = np.concatenate([section, inner])
+        stations.append(section)
     parts: Parts = [loft(stations)]
     kind, beam = p["kind"], p["beam"]
     if kind == "motorboat":  # a cabin with a raked windscreen, centred a little aft
@@ -578,15 +819,36 @@ def _watercraft(p: Params) -> Parts:
         prof = [(x1, dep - 0.01), (x0 + 0.02, dep - 0.01), (x0 - 0.6 * p["cabin_len"] * 0.5, dep + hc), (x1 + 0.02, dep + hc)]
         parts.append(prism(prof, -0.36 * beam, 0.36 * beam))
     elif kind == "sailboat":
-        xm = 0.5 - 0.4
-        top = dep + p["mast_h"] * 0.55
-        parts.append(cylinder([xm, dep, 0], [xm, top, 0], 0.008, 10))
-        parts.append(cylinder([xm, dep + 0.06, 0], [xm - 0.38, dep + 0.06, 0], 0.006, 8))  # boom
-        parts.append(prism([(xm - 0.01, dep + 0.07), (xm - 0.37, dep + 0.07), (xm - 0.01, top - 0.02)], -0.003, 0.003))
-        if p["jib"]:
-            parts.append(prism([(0.5 - 0.03, dep + 0.05), (xm + 0.01, dep + 0.05), (xm + 0.01, top - 0.06)], -0.003, 0.003))
-        parts.append(box_span([xm - 0.3, dep - 0.01, -0.18 * beam], [xm + 0.02, dep + 0.04, 0.18 * beam]))
-        parts.append(prism([(0.5 - 0.42, 0.0), (0.5 - 0.58, 0.0), (0.5 - 0.56, -0.12), (0.5 - 0.48, -0.12)], -0.008, 0.008))
+        parts += _sail_rig(p)
+    elif kind == "yacht":  # a cruising yacht: a raised cabin trunk and windows forward, then the rig
+        x0, x1, hc = 0.5 - 0.22, 0.5 - 0.62, 0.45 * p["cabin_h"]
+        prof = [(x1, dep - 0.01), (x0, dep - 0.01), (x0 - 0.08, dep + hc), (x1 + 0.02, dep + hc)]
+        parts.append(prism(prof, -0.3 * beam, 0.3 * beam))
+        parts += [box([0.05, 0.6 * hc, 0.004], [x0 - 0.14 - 0.08 * k, dep + 0.5 * hc, sz * 0.3 * beam])
+                  for k in range(3) for sz in (1, -1)]
+        parts += _sail_rig(p)
+    elif kind == "rowboat":  # thwarts (bench seats) across the open hull, oars along it
+        for k in range(p["thwarts"]):
+            u = 0.3 + 0.45 * k / max(p["thwarts"] - 1, 1)
+            w = 0.9 * _hull_half_width(u, p)
+            parts.append(box([0.06, 0.015, 2 * w], [0.5 - u, 0.8 * dep, 0]))
+        if p["oars"]:
+            for sz in (1, -1):
+                z = sz * 0.85 * _hull_half_width(0.5, p)
+                parts += [cylinder([0.25, dep + 0.01, z], [-0.2, dep + 0.01, z], 0.006, 8),
+                          box([0.12, 0.004, 0.03], [-0.26, dep + 0.01, z])]
+    elif kind == "speedboat":  # open cockpit behind a raked windscreen, seats, outboard motor
+        xw = 0.5 - 0.38
+        wz = 0.8 * _hull_half_width(0.38, p)
+        parts.append(prism([(xw, dep - 0.01), (xw + 0.01, dep - 0.01), (xw - 0.06, dep + 0.07),
+                            (xw - 0.07, dep + 0.07)], -wz, wz))
+        for sz in (1, -1):
+            parts.append(box([0.1, 0.06, 0.3 * beam], [xw - 0.16, dep + 0.02, sz * 0.2 * beam]))
+            parts.append(box([0.025, 0.1, 0.3 * beam], [xw - 0.22, dep + 0.06, sz * 0.2 * beam]))
+        parts.append(box([0.28, 0.02, 0.6 * beam], [0.5 - 0.72, dep + 0.01, 0]))
+        if p["outboard"]:
+            parts += [box([0.07, 0.09, 0.06], [-0.5 - 0.03, dep + 0.05, 0]),
+                      box([0.025, 0.16, 0.03], [-0.5 - 0.03, dep - 0.07, 0])]
     elif kind == "ship":  # stacked superstructure decks aft of midships, then funnels
         x_aft = 0.5 - 0.62
         for k in range(p["decks"]):
@@ -601,28 +863,56 @@ def _watercraft(p: Params) -> Parts:
     return parts
 
 
+def _sail_rig(p: Params) -> Parts:
+    """Mast, boom, mainsail, jib (maybe), a cockpit coaming and a fin keel."""
+    dep, beam = p["depth"], p["beam"]
+    xm = 0.5 - 0.4
+    top = dep + p["mast_h"] * 0.55
+    parts = [cylinder([xm, dep, 0], [xm, top, 0], 0.008, 10),
+             cylinder([xm, dep + 0.06, 0], [xm - 0.38, dep + 0.06, 0], 0.006, 8),  # boom
+             prism([(xm - 0.01, dep + 0.07), (xm - 0.37, dep + 0.07), (xm - 0.01, top - 0.02)], -0.003, 0.003)]
+    if p["jib"]:
+        parts.append(prism([(0.5 - 0.03, dep + 0.05), (xm + 0.01, dep + 0.05), (xm + 0.01, top - 0.06)], -0.003, 0.003))
+    parts.append(box_span([xm - 0.3, dep - 0.01, -0.18 * beam], [xm + 0.02, dep + 0.04, 0.18 * beam]))
+    parts.append(prism([(0.5 - 0.42, 0.0), (0.5 - 0.58, 0.0), (0.5 - 0.56, -0.12), (0.5 - 0.48, -0.12)], -0.008, 0.008))
+    return parts
+
+
 # ----------------------------------------------------------------------------------------------
 # Airplane: lofted fuselage, swept tapered wings with dihedral, tail (conventional / T / twin),
 # engines (none, 2 or 4 under the wings, 2 at the rear), canopy or propeller per type.
 # ----------------------------------------------------------------------------------------------
 
 
-def _airplane_params(rng: np.random.Generator) -> Params:
-    kind = _pick(rng, ("airliner", "bizjet", "fighter", "light"), p=(0.4, 0.2, 0.2, 0.2))
+_AIRPLANE_KINDS = {
+    "base": (("airliner", "bizjet", "fighter", "light"), (0.4, 0.2, 0.2, 0.2)),
+    "wide": (("airliner", "bizjet", "fighter", "light", "turboprop", "glider"),
+             (0.26, 0.12, 0.14, 0.16, 0.16, 0.16)),
+}
+
+
+def _airplane_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    kinds, probs = _AIRPLANE_KINDS[variety]
+    kind = _pick(rng, kinds, p=probs)
     ranges = {  # fus_r, span, root chord, taper, sweep, dihedral, wing position, wing height (x fus_r)
         "airliner": ((0.045, 0.065), (0.85, 1.1), (0.15, 0.22), (0.25, 0.4), (25, 38), (3, 7), (0.33, 0.42), -0.6),
         "bizjet": ((0.04, 0.055), (0.7, 0.9), (0.14, 0.2), (0.3, 0.45), (20, 32), (2, 5), (0.45, 0.55), -0.6),
         "fighter": ((0.035, 0.05), (0.45, 0.65), (0.28, 0.4), (0.05, 0.2), (40, 60), (-5, 0), (0.36, 0.46), 0.0),
         "light": ((0.045, 0.06), (0.9, 1.2), (0.12, 0.16), (0.6, 1.0), (0, 6), (1, 4), (0.25, 0.32), 0.75),
+        "turboprop": ((0.045, 0.06), (0.9, 1.15), (0.12, 0.17), (0.5, 0.8), (0, 5), (1, 5), (0.3, 0.38), -0.6),
+        "glider": ((0.028, 0.04), (1.4, 1.9), (0.08, 0.11), (0.35, 0.55), (0, 3), (2, 5), (0.28, 0.34), 0.6),
     }[kind]
-    engines = {"airliner": int(_pick(rng, (2, 4), p=(0.7, 0.3))), "bizjet": 2, "fighter": 0, "light": 0}[kind]
+    engines = {"airliner": int(_pick(rng, (2, 4), p=(0.7, 0.3))), "bizjet": 2, "fighter": 0, "light": 0,
+               "turboprop": 2, "glider": 0}[kind]
     tail = {
         "airliner": _pick(rng, ("conventional", "t"), p=(0.85, 0.15)),
         "bizjet": "t",
         "fighter": "twin",
         "light": _pick(rng, ("conventional", "t"), p=(0.7, 0.3)),
+        "turboprop": "conventional",
+        "glider": "t",
     }[kind]
-    return {
+    params = {
         "kind": kind,
         "fus_r": _u(rng, *ranges[0]),
         "span": _u(rng, *ranges[1]),
@@ -637,6 +927,10 @@ def _airplane_params(rng: np.random.Generator) -> Params:
         "tail": tail,
         "fin_h": _u(rng, 0.12, 0.2) if kind != "fighter" else _u(rng, 0.1, 0.14),
     }
+    if kind == "turboprop":  # wing-mounted nacelles with propellers; high or low wing
+        params.update(engine_mount="prop", wing_y=_pick(rng, (0.75, -0.6)), blades=int(rng.integers(3, 5)),
+                      tail=_pick(rng, ("conventional", "t"), p=(0.6, 0.4)))
+    return params
 
 
 def _airfoil(le: Sequence[float], chord: float, thick: float, plane: str = "xy") -> np.ndarray:
@@ -674,6 +968,8 @@ def _airplane(p: Params) -> Parts:
     us = np.array([0.0, 0.015, 0.05, 0.12, 0.62, 0.85, 1.0])
     if kind == "fighter":
         fr, fy = [0.05, 0.25, 0.5, 0.85, 1.0, 0.9, 0.75], [0.0] * 7
+    elif kind == "glider":  # a pod and a slender tail boom
+        fr, fy = [0.1, 0.6, 0.9, 1.0, 0.42, 0.32, 0.25], [-0.1, -0.05, 0, 0, 0.25, 0.4, 0.55]
     else:
         fr, fy = [0.08, 0.5, 0.8, 1.0, 1.0, 0.6, 0.18], [-0.15, -0.1, -0.05, 0, 0, 0.3, 0.65]
     x_of = lambda u: 0.5 - u  # noqa: E731 - nose at +x
@@ -686,6 +982,8 @@ def _airplane(p: Params) -> Parts:
     fin_root = [x_of(0.84), tail_top, 0.0]
     fin_chord = 0.15 if kind != "fighter" else 0.14
     hs_span = 0.36 * p["span"] if kind != "fighter" else 0.5 * p["span"]
+    if kind == "glider":
+        hs_span = 0.16 * p["span"]
     if p["tail"] == "twin":
         parts += [_fin([x_of(0.8), 0.4 * r, sz * 0.7 * r], p["fin_h"], fin_chord, 40, sz * 0.35) for sz in (1, -1)]
         if p["wing_u"] + p["root_chord"] < 0.8:  # a tailed fighter; otherwise a tailless delta
@@ -712,11 +1010,39 @@ def _airplane(p: Params) -> Parts:
             zc = sz * (r + er + 0.012)
             parts.append(frustum([x_of(0.66), 0.45 * r, zc], [x_of(0.8), 0.45 * r, zc], er, 0.75 * er, 14))
             parts.append(box([0.06, 0.015, er + 0.02], [x_of(0.74), 0.45 * r, sz * (r + er / 2)]))
+    elif p["engine_mount"] == "prop":
+        parts += _prop_nacelles(p, wing_le)
+    if kind == "glider":  # a long, low canopy over the pod
+        parts.append(ellipsoid([x_of(0.14), 0.6 * r, 0], [0.09, 0.5 * r, 0.7 * r]))
     if kind in ("fighter", "light"):  # cockpit canopy
         parts.append(ellipsoid([x_of(0.18 if kind == "fighter" else 0.2), 0.7 * r, 0], [0.08, 0.55 * r, 0.6 * r]))
     if kind == "light":  # propeller spinner and blades
         parts.append(frustum([0.5, 0, 0], [0.53, 0, 0], 0.35 * r, 0.02, 12))
         parts.append(box([0.008, 0.22, 0.025], [0.505, 0, 0]))
+    return parts
+
+
+def _propeller(hub: Sequence[float], radius: float, blades: int) -> Parts:
+    """A spinner and `blades` flat blades turning about the x axis at `hub` (its front face)."""
+    hub = np.asarray(hub, float)
+    parts = [frustum(hub - [0.02, 0, 0], hub + [0.02, 0, 0], 0.2 * radius + 0.01, 0.01, 12)]
+    blade = [box([0.006, radius, 0.22 * radius], hub + [0, radius / 2, 0])]
+    for k in range(blades):
+        parts += rotated(blade, 360.0 * k / blades + 20.0, [1, 0, 0], hub)
+    return parts
+
+
+def _prop_nacelles(p: Params, wing_le: Sequence[float]) -> Parts:
+    """Turboprop nacelles on the wing leading edge, one per side, each with its propeller."""
+    r, parts = p["fus_r"], []
+    er, prop_r = 0.5 * r, 0.08 + 0.6 * r
+    for sz in (1, -1):
+        zc = sz * 0.32 * p["span"] / 2
+        xle = wing_le[0] - np.tan(np.radians(p["sweep"])) * abs(zc)
+        yw = wing_le[1] + np.tan(np.radians(p["dihedral"])) * abs(zc)
+        front = xle + 0.1
+        parts.append(frustum([front, yw, zc], [xle - 0.12, yw, zc], er, 0.5 * er, 14))
+        parts += _propeller([front + 0.02, yw, zc], prop_r, p["blades"])
     return parts
 
 
@@ -726,14 +1052,25 @@ def _airplane(p: Params) -> Parts:
 # ----------------------------------------------------------------------------------------------
 
 
-def _lamp_params(rng: np.random.Generator) -> Params:
-    kind = _pick(rng, ("floor", "desk", "hanging", "table"), p=(0.3, 0.3, 0.2, 0.2))
+_LAMP_KINDS = {
+    "base": (("floor", "desk", "hanging", "table"), (0.3, 0.3, 0.2, 0.2)),
+    "wide": (("floor", "desk", "hanging", "table", "tripod", "torchiere", "chandelier", "architect"),
+             (0.14, 0.14, 0.14, 0.14, 0.11, 0.1, 0.11, 0.12)),
+}
+# The wide set's lamps draw their common parameters as the base kind they resemble.
+_LAMP_LIKE = {"tripod": "floor", "torchiere": "floor", "chandelier": "hanging", "architect": "desk"}
+
+
+def _lamp_params(rng: np.random.Generator, variety: str = "base") -> Params:
+    kinds, probs = _LAMP_KINDS[variety]
+    kind = _pick(rng, kinds, p=probs)
+    like = _LAMP_LIKE.get(kind, kind)
     n_seg = int(rng.integers(2, 4))
-    return {
+    params = {
         "kind": kind,
         "shade": _pick(rng, ("cone", "cylinder", "dome")),
         "shade_r": {"floor": _u(rng, 0.15, 0.25), "desk": _u(rng, 0.06, 0.1), "hanging": _u(rng, 0.12, 0.3),
-                    "table": _u(rng, 0.14, 0.22)}[kind],
+                    "table": _u(rng, 0.14, 0.22)}[like],
         "shade_h_ratio": _u(rng, 0.7, 1.3),
         "base_r": _u(rng, 0.08, 0.2),
         "height": _u(rng, 1.2, 1.7),
@@ -748,6 +1085,10 @@ def _lamp_params(rng: np.random.Generator) -> Params:
         "vase_r": _u(rng, 0.06, 0.12),
         "vase_h": _u(rng, 0.2, 0.35),
     }
+    if kind in _LAMP_LIKE:
+        params.update(spread=_u(rng, 0.22, 0.38), arms=int(rng.integers(5, 9)), arm_r=_u(rng, 0.22, 0.4),
+                      candles=bool(rng.random() < 0.5), bowl=_pick(rng, ("cone", "dome")))
+    return params
 
 
 def _shade(apex: Sequence[float], direction: Sequence[float], kind: str, radius: float, height: float) -> trimesh.Trimesh:
@@ -767,6 +1108,10 @@ def _shade(apex: Sequence[float], direction: Sequence[float], kind: str, radius:
 def _lamp(p: Params) -> Parts:
     kind, sr = p["kind"], p["shade_r"]
     sh = sr * p["shade_h_ratio"]
+    wide = {"tripod": _tripod_lamp, "torchiere": _torchiere, "chandelier": _chandelier,
+            "architect": _architect_lamp}
+    if kind in wide:
+        return wide[kind](p, sr, sh)
     parts: Parts = []
     if kind == "hanging":  # hangs from a ceiling canopy at y = 0
         n = p["pendants"]
@@ -811,11 +1156,63 @@ def _lamp(p: Params) -> Parts:
     return parts
 
 
+def _tripod_lamp(p: Params, sr: float, sh: float) -> Parts:
+    """Three splayed legs meeting under a drum shade."""
+    h, spread = p["height"], p["spread"]
+    top = np.array([0.0, h - 0.3 * sh, 0.0])
+    parts = [cylinder([spread * np.cos(a), 0, spread * np.sin(a)], top + [0.02 * np.cos(a), 0, 0.02 * np.sin(a)],
+                      0.012, 8) for a in np.radians([90.0, 210.0, 330.0])]
+    parts.append(cylinder(top, top + [0, 0.1, 0], 0.01, 8))
+    parts.append(_shade([0, h + 0.5 * sh, 0], [0, -1, 0], "cylinder", 1.1 * sr, sh))
+    return parts
+
+
+def _torchiere(p: Params, sr: float, sh: float) -> Parts:
+    """An uplighter: a base, a tall pole and a bowl open at the top."""
+    h = p["height"] + 0.15
+    return [cylinder([0, 0, 0], [0, 0.03, 0], p["base_r"], 24), cylinder([0, 0.03, 0], [0, h, 0], 0.012, 10),
+            _shade([0, h, 0], [0, 1, 0], p["bowl"], 1.2 * sr, 0.45 * sh)]
+
+
+def _chandelier(p: Params, sr: float, sh: float) -> Parts:
+    """A ceiling canopy, a stem, a hub and a ring of curved arms holding candles or small shades."""
+    hub_y = -0.03 - 0.6 * p["cord"]
+    parts = [cylinder([0, -0.03, 0], [0, 0, 0], 0.07, 16), cylinder([0, -0.03, 0], [0, hub_y, 0], 0.008, 8),
+             ellipsoid([0, hub_y - 0.03, 0], [0.05, 0.08, 0.05])]
+    ra, cup_r = p["arm_r"], 0.035
+    for a in np.radians(np.arange(p["arms"]) * 360.0 / p["arms"]):
+        d = np.array([np.cos(a), 0.0, np.sin(a)])
+        p0, p1 = np.array([0.0, hub_y - 0.04, 0.0]), ra * 0.6 * d + [0, hub_y - 0.08, 0]
+        p2 = ra * d + [0, hub_y + 0.02, 0]
+        parts += [cylinder(p0, p1, 0.007, 8), cylinder(p1, p2, 0.007, 8), cylinder(p2, p2 + [0, 0.02, 0], cup_r, 12)]
+        if p["candles"]:
+            parts.append(cylinder(p2 + [0, 0.02, 0], p2 + [0, 0.1, 0], 0.01, 8))
+        else:
+            parts.append(_shade(p2 + [0, 0.14, 0], [0, -1, 0], "cone", 0.3 * sr + 0.03, 0.12))
+    return parts
+
+
+def _architect_lamp(p: Params, sr: float, sh: float) -> Parts:
+    """A balanced-arm desk lamp: two arms of paired parallel rods, hinged, a cone shade at the end."""
+    parts = [cylinder([0, 0, 0], [0, 0.03, 0], 0.6 * p["base_r"] + 0.03, 24),
+             cylinder([0, 0.03, 0], [0, 0.08, 0], 0.015, 10)]
+    pt = np.array([0.0, 0.08, 0.0])
+    for ln, heading in zip(p["arm_lengths"][:2], [p["arm_angles"][0], p["arm_angles"][1] - 10.0]):
+        nxt = pt + ln * np.array([np.cos(np.radians(heading)), np.sin(np.radians(heading)), 0.0])
+        parts += [cylinder(pt + [0, 0, dz], nxt + [0, 0, dz], 0.006, 8) for dz in (-0.014, 0.014)]
+        parts.append(cylinder(nxt - [0, 0, 0.025], nxt + [0, 0, 0.025], 0.014, 10))  # the hinge
+        pt = nxt
+    tilt = np.radians(p["shade_tilt"])
+    parts.append(_shade(pt, [np.cos(tilt), -np.sin(tilt), 0.0], "cone", 1.2 * sr, 1.1 * sh))
+    return parts
+
+
 # ----------------------------------------------------------------------------------------------
 # Public API
 # ----------------------------------------------------------------------------------------------
 
-_GENERATORS: dict[str, tuple[Callable[[np.random.Generator], Params], Callable[[Params], Parts]]] = {
+Sampler = Callable[[np.random.Generator, str], Params]
+_GENERATORS: dict[str, tuple[Sampler, Callable[[Params], Parts]]] = {
     "airplane": (_airplane_params, _airplane),
     "cabinet": (_cabinet_params, _cabinet),
     "car": (_car_params, _car),
@@ -827,20 +1224,26 @@ _GENERATORS: dict[str, tuple[Callable[[np.random.Generator], Params], Callable[[
 }
 
 
-def _check_category(category: str) -> None:
+def _check(category: str, variety: str = "base") -> None:
     if category not in _GENERATORS:
         raise ValueError(f"unknown category {category!r}; expected one of {CATEGORIES}")
+    if variety not in VARIETIES:
+        raise ValueError(f"unknown variety {variety!r}; expected one of {VARIETIES}")
 
 
-def sample_params(category: str, rng: np.random.Generator) -> Params:
-    """Draw the shape parameters of one `category` model (a JSON-serialisable dict)."""
-    _check_category(category)
-    return _GENERATORS[category][0](rng)
+def sample_params(category: str, rng: np.random.Generator, variety: str = "base") -> Params:
+    """Draw the shape parameters of one `category` model (a JSON-serialisable dict).
+
+    `variety` picks the generator set (`VARIETIES`): "base" is the embedded benchmark's,
+    "wide" adds sub-types (see the module docstring). "base" draws never change.
+    """
+    _check(category, variety)
+    return _GENERATORS[category][0](rng, variety)
 
 
 def build_mesh(category: str, params: Params) -> trimesh.Trimesh:
     """The normalised mesh of `params` (from `sample_params`), with them in `mesh.metadata`."""
-    _check_category(category)
+    _check(category)
     mesh = trimesh.util.concatenate(_GENERATORS[category][1](params))
     mesh.update_faces(mesh.nondegenerate_faces())
     mesh.remove_unreferenced_vertices()
@@ -849,9 +1252,23 @@ def build_mesh(category: str, params: Params) -> trimesh.Trimesh:
     return mesh
 
 
-def make_mesh(category: str, rng: np.random.Generator) -> trimesh.Trimesh:
+def subtype(category: str, params: Params) -> str:
+    """A short name for what `params` builds, e.g. "glider", "pickup", "3-seat" (for labels)."""
+    _check(category)
+    if category == "sofa":
+        return f"{params['n_seats']}-seat"
+    if category == "cabinet":
+        return params["front"]
+    if category == "car":
+        return params["body"]
+    if category == "chair" and "kind" not in params:  # the base set's chairs are framed chairs
+        return {"four": "four-leg", "three": "three-leg", "star": "swivel"}[params["legs"]]
+    return params["kind"]
+
+
+def make_mesh(category: str, rng: np.random.Generator, variety: str = "base") -> trimesh.Trimesh:
     """A random ShapeNet-like mesh of `category`: +y up, nose/front at +x, inside [-0.5, 0.5]^3."""
-    return build_mesh(category, sample_params(category, rng))
+    return build_mesh(category, sample_params(category, rng, variety))
 
 
 def sample_complete(mesh: trimesh.Trimesh, n: int = N_COMPLETE, rng: np.random.Generator | int | None = None) -> np.ndarray:
@@ -862,8 +1279,9 @@ def sample_complete(mesh: trimesh.Trimesh, n: int = N_COMPLETE, rng: np.random.G
     return np.asarray(points, dtype=np.float32)
 
 
-def make_model(category: str, seed: int | Sequence[int], n: int = N_COMPLETE) -> tuple[trimesh.Trimesh, np.ndarray]:
+def make_model(category: str, seed: int | Sequence[int], n: int = N_COMPLETE,
+               variety: str = "base") -> tuple[trimesh.Trimesh, np.ndarray]:
     """A (mesh, complete [n, 3] float32) pair, deterministic by `seed` (an int or a list of ints)."""
     rng = np.random.default_rng(seed)
-    mesh = make_mesh(category, rng)
+    mesh = make_mesh(category, rng, variety)
     return mesh, sample_complete(mesh, n, rng)

@@ -8,6 +8,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from dpcgjax.data import kitti
+from dpcgjax.data.partials import ray_intersector
 from dpcgjax.io import read_points
 
 
@@ -132,7 +133,7 @@ def test_embree_and_numpy_intersectors_agree(rng):
     from trimesh.ray.ray_triangle import RayMeshIntersector as Numpy
 
     mesh = kitti.place(box_car(), kitti.KittiTransform((8.0, 1.0, -1.0), 0.5, 4.2))
-    assert isinstance(kitti._intersector(mesh), Embree)
+    assert isinstance(ray_intersector(mesh), Embree)
     rays = kitti.lidar_rays(kitti.Lidar(elevations_deg=tuple(np.linspace(0, -15, 12)), azimuth_res_deg=1.0))
     hits = [cls(mesh).intersects_location(np.zeros_like(rays), rays, multiple_hits=False) for cls in (Embree, Numpy)]
     (pa, ra, _), (pb, rb, _) = hits
