@@ -31,13 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated subset, e.g. chair,table (default: all 8)")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
     b.add_argument("--variety", choices=VARIETIES, default="base",
-                   help="generator set: base (the embedded benchmark) or wide (more sub-types and LiDAR "
-                        f"partials; default folder {default_root('wide')})")
-    g = sub.add_parser("gallery", help="draw models of each category with a depth (and LiDAR) partial")
+                   help="generator set: base (the embedded benchmark) or wide (more sub-types "
+                        f"and LiDAR partials; default folder {default_root('wide')})")
+    g = sub.add_parser("gallery", help="draw models of each category, a depth (and LiDAR) partial")
     g.add_argument("--out", default="results/dataset_gallery.png")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--variety", choices=VARIETIES, default="wide")
-    g.add_argument("--models", type=int, default=5, help="models per category")
+    g.add_argument("--models", type=int, default=6, help="models per category (distinct sub-types)")
+    g.add_argument("--partials", type=int, default=1, help="depth views of each category's model 0")
     return p
 
 
@@ -46,13 +47,14 @@ def main(argv: list[str] | None = None) -> None:
     try:
         if args.cmd == "build":
             start = time.perf_counter()
-            root = build(args.out, args.per_category, args.seed, args.workers, args.categories, not args.quiet,
-                         args.variety)
+            root = build(args.out, args.per_category, args.seed, args.workers, args.categories,
+                         not args.quiet, args.variety)
             print(f"built {root} in {time.perf_counter() - start:.1f} s")
         else:
             from dpcgjax.viz import dataset_gallery
 
-            out = dataset_gallery(args.out, seed=args.seed, variety=args.variety, n_models=args.models)
+            out = dataset_gallery(args.out, args.seed, args.partials, None, args.variety,
+                                  args.models)
             print(f"wrote {out}")
     except (ValueError, FileNotFoundError) as e:
         print(f"python -m dpcgjax.data: error: {e}", file=sys.stderr)

@@ -12,15 +12,15 @@ truth and depth partials (8 views in train, view 00 in val/test, as PCN):
 
 Model `i` of category `c` draws all its randomness from `default_rng([seed, c, i])` (shape and
 ground truth) and `default_rng([seed, c, i, 1])` (views), so the set depends on the seed only,
-never on the worker order.
+never on the worker order. A model is written into a temporary folder and renamed into place,
+its ground truth last, so an interrupted build resumes where it stopped.
 
 `variety="wide"` builds the wider generator set (`synthetic.VARIETIES`) into its own folder
 (``data/synthetic-wide`` by default) and adds sparse LiDAR partials after the depth views
 (`LIDAR_VIEWS`: views 08-09 in train, 01 in val/test; `kitti.lidar_partial`, drawn from
 `default_rng([seed, c, i, 2])`). PCN's loaders read every train view but only view 00 of val
 and test, so validation and test scores stay on depth views. The manifest records the variety;
-the default ("base") build's files and manifest are unchanged by it. A model is written into a temporary folder and renamed into place,
-its ground truth last, so an interrupted build resumes where it stopped.
+the default ("base") build's files and manifest are unchanged by it.
 """
 
 from __future__ import annotations
@@ -176,7 +176,8 @@ def _write_model_job(args: tuple[str, ModelTask]) -> str:
     return write_model(pathlib.Path(args[0]), args[1])
 
 
-def _manifest(per_category: int, seed: int, categories: tuple[str, ...], variety: str = "base") -> dict:
+def _manifest(per_category: int, seed: int, categories: tuple[str, ...],
+              variety: str = "base") -> dict:
     found = {"per_category": int(per_category), "seed": int(seed), "categories": list(categories),
              "n_complete": N_COMPLETE, "views": VIEWS_PER_SPLIT}
     if variety != "base":  # the base manifest stays as every existing build wrote it
@@ -195,9 +196,10 @@ def _check_manifest(root: pathlib.Path, wanted: dict) -> None:
         raise ValueError(
             f"{root} already holds a synthetic build with per_category={found.get('per_category')}, "
             f"seed={found.get('seed')}, categories={found.get('categories')}, "
-            f"variety={found.get('variety', 'base')}; asked for per_category={wanted['per_category']}, "
-            f"seed={wanted['seed']}, categories={wanted['categories']}, "
-            f"variety={wanted.get('variety', 'base')}. Choose another output folder or delete this one.")
+            f"variety={found.get('variety', 'base')}; asked for "
+            f"per_category={wanted['per_category']}, seed={wanted['seed']}, "
+            f"categories={wanted['categories']}, variety={wanted.get('variety', 'base')}. "
+            "Choose another output folder or delete this one.")
     if found is None and root.exists() and any(root.iterdir()):
         raise ValueError(f"{root} exists, is not empty and is not a synthetic build (no {MANIFEST}); "
                          "choose an empty or new output folder")
@@ -277,9 +279,9 @@ def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int
     if found is None or not (root / "PCN.json").exists():
         return False
     found = {"variety": "base", **found}
+    wanted_categories = None if categories is None else list(_check_categories(categories))
     for key, value in (("per_category", per_category), ("seed", seed),
-                       ("categories", None if categories is None else list(_check_categories(categories))),
-                       ("variety", variety)):
+                       ("categories", wanted_categories), ("variety", variety)):
         if value is not None and found.get(key) != value:
             return False
     return all(cache_path(root, s).exists() for s in SPLITS)

@@ -361,7 +361,8 @@ def simulate_frame(
     directions = lidar_rays(lidar, rng.uniform(0.0, lidar.azimuth_res_deg))
     directions = directions[_facing_rays(directions, [box_of(m, p) for m, p in zip(meshes, poses)])]
     origins = np.zeros_like(directions)
-    locations, ray, tri = ray_intersector(scene).intersects_location(origins, directions, multiple_hits=False)
+    locations, ray, tri = ray_intersector(scene).intersects_location(
+        origins, directions, multiple_hits=False)
     dist = np.linalg.norm(locations, axis=1)
     if lidar.range_noise > 0:
         dist = dist + rng.normal(0.0, lidar.range_noise, size=dist.shape)

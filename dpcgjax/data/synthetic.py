@@ -1253,7 +1253,7 @@ def build_mesh(category: str, params: Params) -> trimesh.Trimesh:
 
 
 def subtype(category: str, params: Params) -> str:
-    """A short name for what `params` builds, e.g. "glider", "pickup", "3-seat" (for labels)."""
+    """A short name for what `params` builds, e.g. "glider", "pickup", "dining, round pedestal"."""
     _check(category)
     if category == "sofa":
         return f"{params['n_seats']}-seat"
@@ -1261,6 +1261,8 @@ def subtype(category: str, params: Params) -> str:
         return params["front"]
     if category == "car":
         return params["body"]
+    if category == "table":
+        return f"{params['kind']}, {params['top']} {params['support']}"
     if category == "chair" and "kind" not in params:  # the base set's chairs are framed chairs
         return {"four": "four-leg", "three": "three-leg", "star": "swivel"}[params["legs"]]
     return params["kind"]

@@ -154,3 +154,48 @@ def test_plot_clouds(tmp_path):
         plot_clouds([[np.zeros((4, 2))]], None, tmp_path / "x.png")
     with pytest.raises(ValueError, match="same nesting"):
         plot_clouds(clouds, [["a"]], tmp_path / "x.png")
+
+
+def test_base_manifest_is_as_before(built):
+    manifest = json.loads((built / B.MANIFEST).read_text())
+    assert manifest == {"per_category": 3, "seed": 0, "categories": list(CATS), "n_complete": 16384,
+                        "views": {"train": 8, "val": 1, "test": 1}}
+
+
+def test_wide_build_adds_lidar_views(tmp_path, monkeypatch):
+    from dpcgjax.data.kitti import lidar_partial
+    from dpcgjax.data.synthetic import SIZE_M, make_model
+
+    root = B.build(tmp_path / "wide", per_category=3, seed=0, workers=1, categories=("lamp",),
+                   progress=False, variety="wide")
+    manifest = json.loads((root / B.MANIFEST).read_text())
+    assert manifest["variety"] == "wide" and manifest["lidar_views"] == B.LIDAR_VIEWS
+    assert B.is_built(root, 3, 0, ("lamp",), variety="wide") and not B.is_built(root, 3, 0, ("lamp",), "base")
+    # train packs 8 depth views and 2 LiDAR views; val and test load their depth view 00 only
+    train = read_packed(cache_path(root, "train"))
+    assert train.partial_view.tolist() == list(range(10))
+    task = B.ModelTask("lamp", 0, "train", 0, "wide")
+    mesh, complete = make_model("lamp", task.rng_key, variety="wide")
+    lidar = lidar_partial(mesh, np.random.default_rng([*task.rng_key, 2]), SIZE_M["lamp"])
+    np.testing.assert_array_equal(train.partial(8), lidar)
+    np.testing.assert_array_equal(train.complete[0], complete)
+    assert len(train.partial(8)) < len(train.partial(0)) or len(train.partial(9)) < len(train.partial(1))
+    val_task = B.ModelTask("lamp", 1, "val", 0, "wide")
+    assert [p.name for p in B.model_paths(root, val_task)[1]] == ["00.pcd", "01.pcd"]
+    assert all(p.exists() for p in B.model_paths(root, val_task)[1])
+    assert len(read_packed(cache_path(root, "val"))) == 1
+    with pytest.raises(ValueError, match="variety=wide"):
+        B.build(root, per_category=3, seed=0, categories=("lamp",), progress=False)
+    monkeypatch.setenv(B.ENV_ROOT, str(tmp_path / "synthetic"))
+    assert B.default_root("wide") == tmp_path / "synthetic-wide"
+    with pytest.raises(ValueError, match="unknown variety"):
+        B.plan(3, 0, ("lamp",), "huge")
+
+
+def test_dataset_gallery(tmp_path):
+    from dpcgjax.viz import dataset_gallery
+
+    out = dataset_gallery(tmp_path / "g.png", categories=("car",), n_partials=1, variety="wide", n_models=2)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="n_models"):
+        dataset_gallery(tmp_path / "g.png", n_models=0)

@@ -179,3 +179,26 @@ def test_build_kitti_writes_the_format(tmp_path):
     again = tmp_path / "again"
     kitti.build_kitti(again, n_tracklets=3, frames_per_tracklet=3, seed=1, progress=False)
     assert (again / "cars" / "frame_2_car_1.pcd").read_bytes() == (root / "cars" / "frame_2_car_1.pcd").read_bytes()
+
+
+def test_to_box_frame_inverts_denormalize(rng):
+    t = kitti.KittiTransform((12.0, -3.0, -0.8), 1.1, 4.3)
+    pts = rng.uniform(-0.5, 0.5, (100, 3))
+    np.testing.assert_allclose(kitti.to_box_frame(kitti.denormalize(pts, t), t), pts, atol=1e-6)
+
+
+def test_lidar_partial_is_a_sparse_one_sided_scan():
+    car = box_car()
+    scan = kitti.lidar_partial(car, np.random.default_rng(3), 4.5, distance=(3.0, 4.0))
+    again = kitti.lidar_partial(car, np.random.default_rng(3), 4.5, distance=(3.0, 4.0))
+    np.testing.assert_array_equal(scan, again)
+    assert scan.dtype == np.float32 and 100 < len(scan) < 4000
+    # on the surface, up to the range noise (0.02 m on a 4.5 m car)
+    _, dist, _ = trimesh.proximity.closest_point(car, scan.astype(np.float64))
+    assert dist.max() < 4 * 0.02 / 4.5
+    # one side only: much of the car is farther than 5 cm from any scanned point
+    surface = trimesh.sample.sample_surface(car, 4000, seed=0)[0]
+    covered = cKDTree(scan).query(surface)[0] < 0.05
+    assert 0.1 < covered.mean() < 0.75
+    with pytest.raises(ValueError, match="fewer than"):
+        kitti.lidar_partial(car, np.random.default_rng(0), 0.05, distance=(50.0, 60.0))

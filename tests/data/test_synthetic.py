@@ -96,3 +96,121 @@ def test_bad_input_raises_value_error():
         syn.make_mesh("bicycle", np.random.default_rng(0))
     with pytest.raises(ValueError, match="positive"):
         syn.sample_complete(syn.make_mesh("car", np.random.default_rng(0)), 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# The base variety is frozen; the wide one adds sub-types
+
+
+def test_categories_come_from_the_pcn_table():
+    from dpcgjax.data import pcn
+
+    assert syn.CATEGORIES is pcn.CATEGORIES
+    assert syn.SYNSETS == {name: tid for tid, name in pcn.TAXONOMY.items()}
+
+
+# Digests of the base generators' first four models per category (params, vertices rounded to
+# 1e-6, faces), taken with the generators that built the embedded set and its committed results.
+BASE_DIGESTS = {
+    "airplane": "fef4147f597fd5ea",
+    "cabinet": "85d3416e3123788c",
+    "car": "c47634977edb839d",
+    "chair": "1885729fdff6fb5b",
+    "lamp": "224979a4fd099a58",
+    "sofa": "17527c3bd2977bd0",
+    "table": "743f06e7e491b159",
+    "watercraft": "4ab98d0cba19c22b",
+}
+
+
+@pytest.mark.parametrize("category", syn.CATEGORIES)
+def test_base_variety_is_unchanged(category):
+    import hashlib
+
+    h = hashlib.sha1()
+    for i in range(4):
+        params = syn.sample_params(category, np.random.default_rng([0, syn.CATEGORIES.index(category), i]))
+        mesh = syn.build_mesh(category, params)
+        h.update(json.dumps(params, sort_keys=True).encode())
+        h.update(np.round(np.asarray(mesh.vertices), 6).tobytes())
+        h.update(np.asarray(mesh.faces, np.int64).tobytes())
+    assert h.hexdigest()[:16] == BASE_DIGESTS[category]
+
+
+WIDE_SUBTYPES = {
+    "airplane": {"airliner", "bizjet", "fighter", "light", "turboprop", "glider"},
+    "chair": {"dining", "office", "armchair", "stool"},
+    "lamp": {"floor", "desk", "hanging", "table", "tripod", "torchiere", "chandelier", "architect"},
+    "table": {"coffee", "dining", "bar", "desk"},
+    "car": {"sedan", "hatch", "suv", "van", "sports", "wagon", "pickup"},
+    "watercraft": {"motorboat", "sailboat", "ship", "canoe", "rowboat", "yacht", "speedboat"},
+}
+
+
+@pytest.mark.parametrize("category", sorted(WIDE_SUBTYPES))
+def test_wide_variety_draws_every_subtype(category):
+    params = [syn.sample_params(category, np.random.default_rng([4, i]), "wide") for i in range(150)]
+    assert {syn.subtype(category, p).split(",")[0] for p in params} == WIDE_SUBTYPES[category]
+    assert all(json.loads(json.dumps(p)) == p for p in params)
+    if category == "table":
+        assert {p["top"] for p in params} == {"rect", "round", "oval"}
+        assert {p["support"] for p in params} == {"legs", "pedestal", "trestle", "splayed", "desk"}
+    if category == "airplane":  # airliners carry 2 or 4 engines under the wings
+        assert {p["engines"] for p in params if p["kind"] == "airliner"} == {2, 4}
+        assert {p["engine_mount"] for p in params if p["kind"] == "airliner"} == {"wing"}
+
+
+def _wide(category, kind, **overrides):
+    """The first wide model of sub-type `kind`, with `overrides` applied to its parameters."""
+    for i in range(400):
+        p = syn.sample_params(category, np.random.default_rng([7, i]), "wide")
+        if syn.subtype(category, p).split(",")[0] == kind:
+            return syn.build_mesh(category, dict(p, **overrides))
+    raise AssertionError(f"no {kind} in 400 draws")
+
+
+def _first_hit_y(mesh, x, z):
+    """Height of the first surface a ray cast straight down at (x, z) meets."""
+    hits, _, _ = mesh.ray.intersects_location([[x, 1.0, z]], [[0.0, -1.0, 0.0]], multiple_hits=False)
+    return float(hits[0, 1])
+
+
+def test_wide_models_are_normalised():
+    for category, kinds in WIDE_SUBTYPES.items():
+        for kind in kinds:
+            lo, hi = _wide(category, kind).bounds
+            np.testing.assert_allclose((lo + hi) / 2, 0.0, atol=1e-9)
+            assert np.max(hi - lo) == pytest.approx(1.0, abs=1e-9), (category, kind)
+
+
+def test_wide_shapes_have_their_parts():
+    glider = _wide("airplane", "glider")
+    assert glider.extents[2] == pytest.approx(1.0) and glider.extents[0] < 0.8  # span beyond length
+    # an office chair stands on five casters, 72 degrees apart
+    office = syn.sample_complete(_wide("chair", "office"), 8192, 0)
+    low = office[office[:, 1] < office[:, 1].min() + 0.02]
+    hub = low.mean(0)  # five symmetric casters centre on the column
+    angles = np.sort(np.degrees(np.arctan2(low[:, 2] - hub[2], low[:, 0] - hub[0])))
+    gaps = np.diff(np.append(angles, angles[0] + 360.0))
+    assert np.sum(gaps > 30.0) == 5 and len(low) > 20  # five clusters of points, no more
+    # a stool has no back: nothing rises above its seat
+    stool = _wide("chair", "stool", low_back=False)
+    seat_top = _first_hit_y(stool, 0.0, 0.0)
+    assert stool.bounds[1, 1] == pytest.approx(seat_top, abs=1e-6)
+    # a pickup's load bed is open: its floor lies well below the top of its side walls
+    pickup = _wide("car", "pickup", roof_rack=False)
+    (x0, _, z0), (x1, _, z1) = pickup.bounds
+    bed_x, wall_z = x0 + 0.15 * (x1 - x0), z0 + 0.02  # the wall, inside the wheel
+    assert _first_hit_y(pickup, bed_x, 0.0) < _first_hit_y(pickup, bed_x, wall_z) - 0.05
+    # a rowboat is open too: its floor boards sit below the gunwale
+    rowboat = _wide("watercraft", "rowboat", thwarts=2, oars=False)
+    (x0, _, _), (x1, y1, _) = rowboat.bounds
+    assert _first_hit_y(rowboat, x0 + 0.35 * (x1 - x0), 0.0) < y1 - 0.05
+
+
+def test_wide_is_deterministic_and_differs_from_base():
+    _, a = syn.make_model("lamp", [0, 4, 1], 2048, variety="wide")
+    _, b = syn.make_model("lamp", [0, 4, 1], 2048, variety="wide")
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="unknown variety 'huge'"):
+        syn.make_mesh("lamp", np.random.default_rng(0), "huge")
