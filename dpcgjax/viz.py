@@ -128,7 +128,8 @@ def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2
             mesh, complete = make_model(name, [seed, ci, i], variety=variety)
             row.append(complete if n_models == 1 else complete[:: max(1, len(complete) // 4096)])
             one = n_models == 1
-            title.append(f"{name}: complete ({len(complete)})" if one else f"{name} {i}: {kinds[i]}")
+            title.append(f"{name}: complete ({len(complete)})" if one
+                         else f"{name} {i}: {kinds[i]}")
             if i == 0:  # always chosen first: its partials close the row
                 first = mesh
         rng = np.random.default_rng([seed, ci, 0, 1])
@@ -142,4 +143,5 @@ def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2
             title.append(f"model 0 LiDAR ({len(lidar)})")
         rows.append(row)
         titles.append(title)
-    return plot_clouds(rows, titles, path, point_size=0.35, panel_size=2.8 if n_models == 1 else 2.3)
+    panel = 2.8 if n_models == 1 else 2.3
+    return plot_clouds(rows, titles, path, point_size=0.35, panel_size=panel)

@@ -24,7 +24,10 @@ def _expected_files(per_category, categories):
             for _ in range(sizes[split]):
                 mid = f"syn_{c}_{index:05d}"
                 files.add(f"{split}/complete/{SYNSETS[c]}/{mid}.pcd")
-                files |= {f"{split}/partial/{SYNSETS[c]}/{mid}/{v:02d}.pcd" for v in range(8 if split == "train" else 1)}
+                files |= {
+                    f"{split}/partial/{SYNSETS[c]}/{mid}/{v:02d}.pcd"
+                    for v in range(8 if split == "train" else 1)
+                }
                 index += 1
     return files
 
@@ -56,8 +59,13 @@ def test_split_file_schema(built, shared_data):
     theirs = json.loads((shared_data / "pcn_meta" / "PCN.json").read_text())
     assert [set(e) for e in ours] == [set(theirs[0])] * len(CATS)
     assert [e["taxonomy_name"] for e in ours] == list(CATS)
-    assert ours[1] == {"taxonomy_id": "03001627", "taxonomy_name": "chair", "train": ["syn_chair_00000"],
-                       "val": ["syn_chair_00001"], "test": ["syn_chair_00002"]}
+    assert ours[1] == {
+        "taxonomy_id": "03001627",
+        "taxonomy_name": "chair",
+        "train": ["syn_chair_00000"],
+        "val": ["syn_chair_00001"],
+        "test": ["syn_chair_00002"],
+    }
 
 
 def test_caches_hold_every_view(built):
@@ -100,7 +108,9 @@ def test_resume_redoes_only_the_missing_model(built, tmp_path):
 
 
 def test_two_workers_write_the_same_bytes(built, tmp_path):
-    other = B.build(tmp_path / "w2", per_category=3, seed=0, workers=2, categories=("car",), progress=False)
+    other = B.build(
+        tmp_path / "w2", per_category=3, seed=0, workers=2, categories=("car",), progress=False
+    )
     for task in B.plan(3, 0, ("car",)):
         for a, b in zip(B.model_paths(built, task)[1], B.model_paths(other, task)[1]):
             assert a.read_bytes() == b.read_bytes()
@@ -131,10 +141,24 @@ def test_ensure_dataset_builds_once(tmp_path, monkeypatch):
 
 
 def test_cli(tmp_path, capsys):
-    data_main(["build", "--out", str(tmp_path / "cli"), "--per-category", "3", "--categories", "lamp",
-               "--workers", "1", "--quiet"])
+    data_main(
+        [
+            "build",
+            "--out",
+            str(tmp_path / "cli"),
+            "--per-category",
+            "3",
+            "--categories",
+            "lamp",
+            "--workers",
+            "1",
+            "--quiet",
+        ]
+    )
     assert "built" in capsys.readouterr().out
-    assert (tmp_path / "cli" / "test" / "complete" / SYNSETS["lamp"] / "syn_lamp_00002.pcd").exists()
+    assert (
+        tmp_path / "cli" / "test" / "complete" / SYNSETS["lamp"] / "syn_lamp_00002.pcd"
+    ).exists()
     with pytest.raises(SystemExit) as e:
         data_main(["build", "--categories", "bicycle"])
     assert e.value.code == 2
@@ -147,7 +171,10 @@ def test_plot_clouds(tmp_path):
     from dpcgjax.viz import plot_clouds
 
     rng = np.random.default_rng(0)
-    clouds = [[rng.uniform(-0.5, 0.5, (500, 3)), None], [rng.uniform(-0.5, 0.5, (50, 3)), rng.normal(size=(9, 3))]]
+    clouds = [
+        [rng.uniform(-0.5, 0.5, (500, 3)), None],
+        [rng.uniform(-0.5, 0.5, (50, 3)), rng.normal(size=(9, 3))],
+    ]
     out = plot_clouds(clouds, [["a", ""], ["b", "c"]], tmp_path / "figs" / "grid.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match=r"rows\[0\]\[0\]"):
@@ -158,19 +185,33 @@ def test_plot_clouds(tmp_path):
 
 def test_base_manifest_is_as_before(built):
     manifest = json.loads((built / B.MANIFEST).read_text())
-    assert manifest == {"per_category": 3, "seed": 0, "categories": list(CATS), "n_complete": 16384,
-                        "views": {"train": 8, "val": 1, "test": 1}}
+    assert manifest == {
+        "per_category": 3,
+        "seed": 0,
+        "categories": list(CATS),
+        "n_complete": 16384,
+        "views": {"train": 8, "val": 1, "test": 1},
+    }
 
 
 def test_wide_build_adds_lidar_views(tmp_path, monkeypatch):
     from dpcgjax.data.kitti import lidar_partial
     from dpcgjax.data.synthetic import SIZE_M, make_model
 
-    root = B.build(tmp_path / "wide", per_category=3, seed=0, workers=1, categories=("lamp",),
-                   progress=False, variety="wide")
+    root = B.build(
+        tmp_path / "wide",
+        per_category=3,
+        seed=0,
+        workers=1,
+        categories=("lamp",),
+        progress=False,
+        variety="wide",
+    )
     manifest = json.loads((root / B.MANIFEST).read_text())
     assert manifest["variety"] == "wide" and manifest["lidar_views"] == B.LIDAR_VIEWS
-    assert B.is_built(root, 3, 0, ("lamp",), variety="wide") and not B.is_built(root, 3, 0, ("lamp",), "base")
+    assert B.is_built(root, 3, 0, ("lamp",), variety="wide") and not B.is_built(
+        root, 3, 0, ("lamp",), "base"
+    )
     # train packs 8 depth views and 2 LiDAR views; val and test load their depth view 00 only
     train = read_packed(cache_path(root, "train"))
     assert train.partial_view.tolist() == list(range(10))
@@ -179,7 +220,9 @@ def test_wide_build_adds_lidar_views(tmp_path, monkeypatch):
     lidar = lidar_partial(mesh, np.random.default_rng([*task.rng_key, 2]), SIZE_M["lamp"])
     np.testing.assert_array_equal(train.partial(8), lidar)
     np.testing.assert_array_equal(train.complete[0], complete)
-    assert len(train.partial(8)) < len(train.partial(0)) or len(train.partial(9)) < len(train.partial(1))
+    assert len(train.partial(8)) < len(train.partial(0)) or len(train.partial(9)) < len(
+        train.partial(1)
+    )
     val_task = B.ModelTask("lamp", 1, "val", 0, "wide")
     assert [p.name for p in B.model_paths(root, val_task)[1]] == ["00.pcd", "01.pcd"]
     assert all(p.exists() for p in B.model_paths(root, val_task)[1])
@@ -195,7 +238,9 @@ def test_wide_build_adds_lidar_views(tmp_path, monkeypatch):
 def test_dataset_gallery(tmp_path):
     from dpcgjax.viz import dataset_gallery
 
-    out = dataset_gallery(tmp_path / "g.png", categories=("car",), n_partials=1, variety="wide", n_models=2)
+    out = dataset_gallery(
+        tmp_path / "g.png", categories=("car",), n_partials=1, variety="wide", n_models=2
+    )
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="n_models"):
         dataset_gallery(tmp_path / "g.png", n_models=0)

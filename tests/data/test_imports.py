@@ -49,7 +49,9 @@ def _cycle_through(graph: dict[str, set[str]], start: str) -> list[str] | None:
 
 def test_no_import_cycle_through_the_data_layer():
     graph = _import_graph()
-    layer = [m for m in graph if m in ("dpcgjax.io", "dpcgjax.points") or m.startswith("dpcgjax.data")]
+    layer = [
+        m for m in graph if m in ("dpcgjax.io", "dpcgjax.points") or m.startswith("dpcgjax.data")
+    ]
     assert "dpcgjax.data.pipeline" in layer and "dpcgjax.data.kitti" in layer
     cycles = {m: c for m in layer if (c := _cycle_through(graph, m))}
     assert not cycles, cycles
@@ -65,5 +67,7 @@ def test_points_imports_only_numpy():
 def test_pipeline_serves_the_same_functions():
     assert pipeline.resample is points.resample and pipeline.pad_with_mask is points.pad_with_mask
     pts = np.arange(30, dtype=np.float32).reshape(10, 3)
-    np.testing.assert_array_equal(points.resample(pts, 4, np.random.default_rng(0)),
-                                  pts[np.random.default_rng(0).permutation(10)[:4]])
+    np.testing.assert_array_equal(
+        points.resample(pts, 4, np.random.default_rng(0)),
+        pts[np.random.default_rng(0).permutation(10)[:4]],
+    )

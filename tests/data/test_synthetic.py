@@ -39,7 +39,10 @@ def test_deterministic_by_seed(category):
     mesh_c, c = syn.make_model(category, [3, 2])
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
-    assert syn.make_mesh(category, np.random.default_rng([3, 1])).metadata["params"] != mesh_c.metadata["params"]
+    assert (
+        syn.make_mesh(category, np.random.default_rng([3, 1])).metadata["params"]
+        != mesh_c.metadata["params"]
+    )
 
 
 def test_vehicles_are_long_along_x_and_up_is_y():
@@ -65,12 +68,24 @@ def test_chairs_differ_structurally():
     base = dict(params[0], legs="four", n_legs=4, arms=False, stretchers=False, back="solid")
     n_plain = _components(syn.build_mesh("chair", base))
     assert _components(syn.build_mesh("chair", dict(base, arms=True))) == n_plain + 4
-    assert _components(syn.build_mesh("chair", dict(base, legs="star", n_legs=5, leg_shape="round"))) != n_plain
+    assert (
+        _components(syn.build_mesh("chair", dict(base, legs="star", n_legs=5, leg_shape="round")))
+        != n_plain
+    )
 
 
-@pytest.mark.parametrize("category,key", [("table", "support"), ("cabinet", "front"), ("sofa", "n_seats"),
-                                          ("airplane", "kind"), ("car", "body"), ("lamp", "kind"),
-                                          ("watercraft", "kind")])
+@pytest.mark.parametrize(
+    "category,key",
+    [
+        ("table", "support"),
+        ("cabinet", "front"),
+        ("sofa", "n_seats"),
+        ("airplane", "kind"),
+        ("car", "body"),
+        ("lamp", "kind"),
+        ("watercraft", "kind"),
+    ],
+)
 def test_each_category_varies(category, key):
     values = {syn.sample_params(category, np.random.default_rng([1, i]))[key] for i in range(40)}
     assert len(values) >= 3, values
@@ -85,8 +100,12 @@ def test_params_are_json_serialisable():
 def test_sampling_is_area_weighted():
     # two boxes with surface areas 6 and 24: a fifth of the points belong on the small one
     small = trimesh.creation.box(extents=[1, 1, 1])
-    big = trimesh.creation.box(extents=[2, 2, 2], transform=trimesh.transformations.translation_matrix([5, 0, 0]))
-    pts = syn.sample_complete(trimesh.util.concatenate([small, big]), 20000, np.random.default_rng(0))
+    big = trimesh.creation.box(
+        extents=[2, 2, 2], transform=trimesh.transformations.translation_matrix([5, 0, 0])
+    )
+    pts = syn.sample_complete(
+        trimesh.util.concatenate([small, big]), 20000, np.random.default_rng(0)
+    )
     frac = np.mean(pts[:, 0] < 2.5)
     assert frac == pytest.approx(1 / 5, abs=0.01)
 
@@ -129,7 +148,9 @@ def test_base_variety_is_unchanged(category):
 
     h = hashlib.sha1()
     for i in range(4):
-        params = syn.sample_params(category, np.random.default_rng([0, syn.CATEGORIES.index(category), i]))
+        params = syn.sample_params(
+            category, np.random.default_rng([0, syn.CATEGORIES.index(category), i])
+        )
         mesh = syn.build_mesh(category, params)
         h.update(json.dumps(params, sort_keys=True).encode())
         h.update(np.round(np.asarray(mesh.vertices), 6).tobytes())
@@ -149,7 +170,9 @@ WIDE_SUBTYPES = {
 
 @pytest.mark.parametrize("category", sorted(WIDE_SUBTYPES))
 def test_wide_variety_draws_every_subtype(category):
-    params = [syn.sample_params(category, np.random.default_rng([4, i]), "wide") for i in range(150)]
+    params = [
+        syn.sample_params(category, np.random.default_rng([4, i]), "wide") for i in range(150)
+    ]
     assert {syn.subtype(category, p).split(",")[0] for p in params} == WIDE_SUBTYPES[category]
     assert all(json.loads(json.dumps(p)) == p for p in params)
     if category == "table":
@@ -171,7 +194,9 @@ def _wide(category, kind, **overrides):
 
 def _first_hit_y(mesh, x, z):
     """Height of the first surface a ray cast straight down at (x, z) meets."""
-    hits, _, _ = mesh.ray.intersects_location([[x, 1.0, z]], [[0.0, -1.0, 0.0]], multiple_hits=False)
+    hits, _, _ = mesh.ray.intersects_location(
+        [[x, 1.0, z]], [[0.0, -1.0, 0.0]], multiple_hits=False
+    )
     return float(hits[0, 1])
 
 
