@@ -12,7 +12,7 @@ REPRO_ARGS ?= --per-category 8 --eval-points 1024
 # train-gan's WORKDIR is the GAN run's when given on the command line, else runs/gan-<config>.
 GAN_DIR = $(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR))
 
-.PHONY: setup test bench data train-ed train-gan sweep demo reproduce
+.PHONY: setup test bench data data-wide train-ed train-gan sweep demo reproduce
 
 setup:
 	python3 -m venv .venv
@@ -28,6 +28,9 @@ bench:
 
 data:
 	$(PY) -m dpcgjax.data build
+
+data-wide:
+	$(PY) -m dpcgjax.data build --variety wide
 
 train-ed:
 	$(PY) -m dpcgjax.train.ed --config $(CONFIG) --workdir $(WORKDIR) $(DATA_ARG)

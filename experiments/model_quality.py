@@ -1,0 +1,117 @@
+"""The shipped models' quality on the test split and on the real demo scans.
+
+For each shipped weights file: CD-L1 x1e3, EMD x10 (exact, on random subsets) and F-Score@1 %
+of N-DPC and DPCG-Net on the test split's depth partials and at 80 % missing, with the input
+itself as a floor to beat; and a figure of the real scans in ../shared/data/pcn_demo beside
+their completions from two viewpoints.
+
+    python -m experiments.model_quality --weights cpu,cpu-long [--per-category N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+from dpcgjax import metrics
+from dpcgjax.data.pcn import CATEGORIES, load_packed
+from dpcgjax.points import resample
+
+DEMO = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pcn_demo"
+
+
+def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):
+    """(depth partials, 80 %-masked inputs, completes [M, G, 3], labels [M]) of the test split."""
+    from experiments.common import masked
+    from dpcgjax.data.build import ensure_dataset
+    from dpcgjax.train.ed import validation_items
+
+    packed = load_packed(ensure_dataset(None), "test")
+    n = None if per_category is None else per_category * len(set(packed.labels.tolist()))
+    partials, completes, labels = validation_items(packed, n)
+    return partials, masked(completes, ratio, seed), completes, labels
+
+
+def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
+    """Per-category means, then their mean, of CD-L1 x1e3, EMD x10 and F-Score@1 %."""
+    rng = np.random.default_rng(seed)
+    cats = [CATEGORIES[int(c)] for c in labels]
+    rows = {"cd_l1_x1e3": [], "emd_x10": [], "fscore": []}
+    for pred, gt in zip(clouds, completes):
+        pred, gt = np.asarray(pred, np.float32)[None], np.asarray(gt, np.float32)[None]
+        rows["cd_l1_x1e3"].append(float(metrics.cd_l1_x1e3(pred, gt)[0]))
+        rows["fscore"].append(float(metrics.fscore(pred, gt)[0]))
+        sub = lambda a: a[:, rng.choice(a.shape[1], min(eval_points, a.shape[1]), replace=False)]  # noqa: E731
+        p_s, g_s = sub(pred), sub(gt)
+        m = min(p_s.shape[1], g_s.shape[1])
+        rows["emd_x10"].append(float(metrics.emd_x10(p_s[:, :m], g_s[:, :m])[0]))
+    out = {}
+    for k, v in rows.items():
+        per_cat, mean = metrics.per_category_mean(v, cats)
+        out[k] = {"mean": mean, "per_category": per_cat}
+    return out
+
+
+def real_scans_figure(names: list[str], path: pathlib.Path) -> None:
+    """Each demo scan beside each model's completion, from the front and turned 90 degrees."""
+    from dpcgjax.api import load
+    from dpcgjax.io import read_points
+    from dpcgjax.viz import plot_clouds
+
+    scans = sorted(DEMO.glob("*.pcd"))
+    clouds = [read_points(p) for p in scans]
+    completions = {n: load(n).complete(clouds) for n in names}
+    turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    rows, titles = [], []
+    for i, (scan, cloud) in enumerate(zip(scans, clouds)):
+        lo, hi = cloud.min(0), cloud.max(0)
+        frame = lambda a: (a - (lo + hi) / 2) * (0.8 / (hi - lo).max())  # noqa: E731
+        row, title = [], []
+        for view, rot in (("front", np.eye(3)), ("turned 90 deg", turn)):
+            row += [frame(cloud) @ rot.T] + [frame(completions[n][i]) @ rot.T for n in names]
+            title += [f"{scan.stem} scan ({len(cloud)} pts), {view}"] + [f"{n}, {view}" for n in names]
+        rows.append(row)
+        titles.append(title)
+    plot_clouds(rows, titles, path)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", default="cpu,cpu-long", help="comma-separated shipped weights names or .npz paths")
+    p.add_argument("--per-category", type=int, default=None, help="test shapes per category (default: all 20)")
+    p.add_argument("--eval-points", type=int, default=2048, help="EMD on random subsets of this size")
+    p.add_argument("--out", default="results/model_quality")
+    args = p.parse_args(argv)
+    from dpcgjax.api import load
+
+    names = [n for n in args.weights.split(",") if n]
+    partials, masked80, completes, labels = test_inputs(args.per_category)
+    results = {"inputs": {}, "n_shapes": len(completes), "eval_points": args.eval_points}
+    for tag, inputs in (("depth", partials), ("masked80", masked80)):
+        floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
+        results["inputs"][tag] = {"input as it is": score(floor, completes, labels, args.eval_points)}
+        for name in names:
+            for model in ("ned", "dpcg"):
+                out = load(name, model=model).complete(list(inputs))
+                results["inputs"][tag][f"{name} {model}"] = score(out, completes, labels, args.eval_points)
+                print(tag, name, model, {k: round(v["mean"], 4) for k, v in results["inputs"][tag][f"{name} {model}"].items()})
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    lines = [f"# Model quality on the test split ({len(completes)} shapes; EMD x10 exact on "
+             f"{args.eval_points}-point subsets; per-category means, then their mean)", ""]
+    for tag, table in results["inputs"].items():
+        lines += [f"## {tag}", "", "| model | CD-L1 x1e3 | EMD x10 | F-Score@1% |", "|---|---|---|---|"]
+        for name, r in table.items():
+            lines.append(f"| {name} | {r['cd_l1_x1e3']['mean']:.2f} | {r['emd_x10']['mean']:.3f} | {r['fscore']['mean']:.3f} |")
+        lines.append("")
+    (out / "table.md").write_text("\n".join(lines))
+    real_scans_figure(names, pathlib.Path("results/real_scans.png"))
+    print(f"wrote {out}/table.md and results/real_scans.png")
+
+
+if __name__ == "__main__":
+    main()
