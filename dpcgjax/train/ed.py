@@ -57,7 +57,8 @@ def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> TrainState:
     return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
 
 
-def ed_loss(params, apply_fn, batch: dict, alpha: jnp.ndarray, key: jax.Array, n_coarse: int):
+def ed_loss(params, apply_fn, batch: dict, alpha: jnp.ndarray, key: jax.Array, n_coarse: int,
+            knn_backend: str = "auto"):
     """Eq. 1 on a batch: partial [B, N, 3], complete [B, G, 3] -> scalar loss, metrics."""
     out = apply_fn({"params": params}, batch["partial"])
     gt = batch["complete"]
@@ -65,13 +66,15 @@ def ed_loss(params, apply_fn, batch: dict, alpha: jnp.ndarray, key: jax.Array, n
     # a shuffled cloud; a fresh subset avoids fitting one fixed subset).
     idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
     l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()
-    l_cd = chamfer(out["dense"], gt, variant="paper").mean()
+    l_cd = chamfer(out["dense"], gt, variant="paper", backend=knn_backend).mean()
     loss = l_emd + alpha * l_cd
     return loss, {"loss": loss, "emd_coarse": l_emd, "cd_dense": l_cd, "alpha": alpha}
 
 
-def make_train_step(cfg: C.EDConfig):
-    """A pure, jitted `train_step(state, batch) -> (state, metrics)` that donates the state."""
+def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
+    """A pure, jitted `train_step(state, batch) -> (state, metrics)` that donates the state.
+
+    `knn_backend` is the chamfer search's (`chamfer(backend=...)`; "brute" exports for GPUs)."""
     alpha_fn = alpha_schedule(cfg)
     base_key = jax.random.key(cfg.seed)
 
@@ -80,7 +83,9 @@ def make_train_step(cfg: C.EDConfig):
         key = jax.random.fold_in(base_key, state.step)  # resumed runs draw the same keys
         alpha = alpha_fn(state.step)
         grad_fn = jax.grad(ed_loss, has_aux=True)
-        grads, metrics = grad_fn(state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse)
+        grads, metrics = grad_fn(
+            state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse, knn_backend
+        )
         metrics["grad_norm"] = optax.tree.norm(grads)
         return state.apply_gradients(grads=grads), metrics
 
