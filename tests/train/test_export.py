@@ -72,7 +72,8 @@ def test_a_host_callback_fails_the_export():
 def test_gan_step_exports_for_cuda(paper):
     ed_cfg, cfg, _, state = paper
     feats = _f32(cfg.d_steps, cfg.batch_size, ed_cfg.model.gfv_dim)
-    exp = export.export(gan.make_gan_step(cfg), platforms=("cuda",))(state, {"x": feats, "y": feats})
+    step = gan.make_gan_step(cfg)
+    exp = export.export(step, platforms=("cuda",))(state, {"x": feats, "y": feats})
     _assert_device_only(exp, ("cuda",))
 
 
@@ -85,7 +86,8 @@ def test_inference_exports_for_cpu_and_cuda(paper, with_gan):
         ed_state.params, g_params, points, model_cfg=ed_cfg.model, gan_cfg=gan_cfg
     )
     _assert_device_only(exp, ("cpu", "cuda"))
-    assert [a.shape for a in exp.out_avals] == [(8, 1024, 3), (8, 16384, 3), (8, 1024)]  # coarse, dense, gfv
+    # coarse, dense, gfv
+    assert [a.shape for a in exp.out_avals] == [(8, 1024, 3), (8, 16384, 3), (8, 1024)]
 
 
 def test_exported_inference_runs_like_the_function():
@@ -94,7 +96,9 @@ def test_exported_inference_runs_like_the_function():
     cfg, _ = C.preset("tiny")
     params = ed.create_train_state(cfg, jax.random.key(0)).params
     points = np.random.default_rng(0).uniform(-0.4, 0.4, (2, cfg.data.n_input, 3)).astype("f4")
-    exp = export.export(complete_batch, platforms=("cpu", "cuda"))(params, None, points, model_cfg=cfg.model)
+    exported = export.export(complete_batch, platforms=("cpu", "cuda"))
+    exp = exported(params, None, points, model_cfg=cfg.model)
     got = exp.call(params, None, points)
     want = complete_batch(params, None, points, model_cfg=cfg.model)
-    np.testing.assert_allclose(np.asarray(got["dense"]), np.asarray(want["dense"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got["dense"]), np.asarray(want["dense"]), rtol=1e-5,
+                               atol=1e-6)
