@@ -94,7 +94,7 @@ def test_exported_inference_runs_like_the_function():
     """The cpu half of a two-platform export, run, gives complete_batch's numbers (tiny sizes:
     this one compiles)."""
     cfg, _ = C.preset("tiny")
-    params = ed.create_train_state(cfg, jax.random.key(0)).params
+    params = jax.jit(ed.create_train_state, static_argnums=0)(cfg, jax.random.key(0)).params
     points = np.random.default_rng(0).uniform(-0.4, 0.4, (2, cfg.data.n_input, 3)).astype("f4")
     exported = export.export(complete_batch, platforms=("cpu", "cuda"))
     exp = exported(params, None, points, model_cfg=cfg.model)
