@@ -8,7 +8,8 @@ from dpcgjax.losses.chamfer import chamfer
 from dpcgjax.losses.emd import emd
 
 
-def ed_loss(params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int):
+def ed_loss(params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int,
+            knn_backend: str = "auto"):
     """Eq. (1): L = EMD(P_coarse, P'_gt) + alpha CD(P_dense, P_gt), averaged over the batch.
 
     Args:
@@ -19,6 +20,7 @@ def ed_loss(params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int)
       key: draws P'_gt, a random M-subset of the ground truth, fresh every step (PCN uses the
         first M of a shuffled cloud; a fresh subset avoids fitting one fixed subset).
       n_coarse: M.
+      knn_backend: the chamfer's nearest-neighbour search (`chamfer(backend=...)`).
     Returns:
       (scalar loss, dict(loss, emd_coarse, cd_dense, alpha)).
     """
@@ -26,6 +28,6 @@ def ed_loss(params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int)
     gt = batch["complete"]
     idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
     l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()
-    l_cd = chamfer(out["dense"], gt, variant="paper").mean()
+    l_cd = chamfer(out["dense"], gt, variant="paper", backend=knn_backend).mean()
     loss = l_emd + alpha * l_cd
     return loss, {"loss": loss, "emd_coarse": l_emd, "cd_dense": l_cd, "alpha": alpha}

@@ -63,8 +63,10 @@ def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> TrainState:
     return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
 
 
-def make_train_step(cfg: C.EDConfig):
-    """A pure, jitted `train_step(state, batch) -> (state, metrics)` that donates the state."""
+def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
+    """A pure, jitted `train_step(state, batch) -> (state, metrics)` that donates the state.
+
+    `knn_backend` is the chamfer search's (`chamfer(backend=...)`; "brute" exports for GPUs)."""
     alpha_fn = alpha_schedule(cfg)
     base_key = jax.random.key(cfg.seed)
 
@@ -73,7 +75,9 @@ def make_train_step(cfg: C.EDConfig):
         key = jax.random.fold_in(base_key, state.step)  # resumed runs draw the same keys
         alpha = alpha_fn(state.step)
         grad_fn = jax.grad(ed_loss, has_aux=True)
-        grads, metrics = grad_fn(state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse)
+        grads, metrics = grad_fn(
+            state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse, knn_backend
+        )
         metrics["grad_norm"] = optax.tree.norm(grads)
         return state.apply_gradients(grads=grads), metrics
 
