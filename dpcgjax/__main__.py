@@ -13,24 +13,39 @@ OUT_FORMATS = (".pcd", ".ply", ".npy", ".xyz")
 
 
 def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path]:
+    """One output path per input; never an input's own path, never one path twice."""
     if len(inputs) == 1 and out.suffix:
         if out.suffix.lower() not in OUT_FORMATS:
             raise ValueError(f"output {out}: unsupported format {out.suffix!r}; use one of {', '.join(OUT_FORMATS)}")
-        return [out]
-    if out.suffix:
+        outputs = [out]
+    elif out.suffix:
         raise ValueError(f"{len(inputs)} inputs need an output directory, got the file name {out}")
-    return [out / f"{p.stem}_completed.ply" for p in inputs]
+    else:
+        # Inputs of one stem from different folders (a/scan.pcd, b/scan.pcd) get -2, -3, ...
+        outputs, seen = [], {}
+        for p in inputs:
+            n = seen[p.stem] = seen.get(p.stem, 0) + 1
+            outputs.append(out / f"{p.stem}{'' if n == 1 else f'-{n}'}_completed.ply")
+    sources = {p.resolve() for p in inputs}
+    for dst in outputs:
+        if dst.resolve() in sources:
+            raise ValueError(f"output {dst} is one of the inputs; writing it would replace the scan. "
+                             "Pick another -o")
+    return outputs
 
 
 def cmd_complete(args) -> None:
     from tqdm.auto import tqdm
 
     from dpcgjax.api import load
-    from dpcgjax.io import read_points, write_points
+    from dpcgjax.io import is_mesh_file, read_points, write_points
 
     inputs = [pathlib.Path(p) for p in args.inputs]
     outputs = _outputs(inputs, pathlib.Path(args.output))
-    clouds = [read_points(p, n=args.mesh_points) for p in tqdm(inputs, desc="read", disable=len(inputs) < 4)]
+    # Point files are read as they are (the completer resamples them), so the 32-point minimum
+    # and the reported count see the scan's own points; only meshes are sampled.
+    clouds = [read_points(p, n=args.mesh_points if is_mesh_file(p) else None)
+              for p in tqdm(inputs, desc="read", disable=len(inputs) < 4)]
     completer = load(args.weights, model=args.model)
     results, frames = completer.complete_with_frames(clouds, normalization=args.normalization, progress=len(inputs) >= 4)
     for src, cloud, result, dst, frame in zip(inputs, clouds, results, outputs, frames):
@@ -74,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--render", default=None, help="also draw input and completion side by side into this PNG")
     c.set_defaults(fn=cmd_complete)
     d = sub.add_parser("demo", help="complete a few scans of the embedded benchmark with the shipped weights")
-    d.add_argument("--out", default="results/demo")
+    d.add_argument("--out", default="runs/demo", help="default: runs/demo (untracked); "
+                   "--out results/demo refreshes the committed figure")
     d.add_argument("--weights", default="cpu")
     d.set_defaults(fn=cmd_demo)
     e = sub.add_parser("export-weights", help="pack trained runs into a small float16 weights file")

@@ -23,6 +23,7 @@ from dpcgjax.completion import complete_batch
 from dpcgjax.data.pipeline import resample
 
 MIN_POINTS = 32
+MIN_EXTENT = 0.05  # a cloud inside the training box but smaller than this is rescaled (`auto`)
 WEIGHTS_DIR = pathlib.Path(__file__).parent / "weights"
 
 
@@ -58,14 +59,17 @@ def check_cloud(points, name: str = "input") -> np.ndarray:
 def normalize(points: np.ndarray, normalization: str = "auto", partial_extent: float = 0.8) -> tuple[np.ndarray, Frame]:
     """Puts a scan into the training frame.
 
-    `auto` keeps a scan that already lies in [-0.55, 0.55]^3 (PCN data does) and otherwise
-    centres and scales it (`bbox`); `none` never changes it.
+    `auto` keeps a scan that already lies in [-0.55, 0.55]^3 with an extent of at least
+    `MIN_EXTENT` (PCN data does), and otherwise centres and scales it (`bbox`): a cloud far
+    smaller than an object of the training frame would complete at that frame's scale. `none`
+    never changes it.
     """
-    lo, hi = points.min(0), points.max(0)
-    if normalization == "none" or (normalization == "auto" and np.abs(points).max() <= 0.55):
-        return points, Frame(np.zeros(3, np.float32), 1.0, "none")
-    if normalization not in ("auto", "bbox"):
+    if normalization not in ("auto", "bbox", "none"):
         raise ValueError(f"normalization must be 'auto', 'bbox' or 'none', got {normalization!r}")
+    lo, hi = points.min(0), points.max(0)
+    in_frame = np.abs(points).max() <= 0.55 and float((hi - lo).max()) >= MIN_EXTENT
+    if normalization == "none" or (normalization == "auto" and in_frame):
+        return points, Frame(np.zeros(3, np.float32), 1.0, "none")
     center = (lo + hi) / 2
     scale = float((hi - lo).max()) / partial_extent
     return (points - center) / scale, Frame(center.astype(np.float32), scale, "bbox")
@@ -121,9 +125,12 @@ class Completer:
     def complete(self, clouds, *, normalization: str = "auto", seed: int = 0):
         """Completes one cloud [N, 3] or a list of clouds of different sizes.
 
-        Returns [n_dense, 3] float32 for one cloud, a list of them for a list.
+        Accepts numpy or jax arrays (a [K, N, 3] array is K clouds). Returns [n_dense, 3]
+        float32 for one cloud, a list of them for a list.
         """
-        single = isinstance(clouds, np.ndarray) and clouds.ndim == 2
+        single = getattr(clouds, "ndim", None) == 2
+        if single or getattr(clouds, "ndim", None) == 3:
+            clouds = np.asarray(clouds)
         result, _ = self.complete_with_frames([clouds] if single else list(clouds), normalization=normalization, seed=seed)
         return result[0] if single else result
 
@@ -181,19 +188,34 @@ def save_weights(path: str | pathlib.Path, ed_params, ed_cfg: C.EDConfig, g_para
 
 
 def load_weights(path: str | pathlib.Path):
-    """(ed_params, ed_cfg, g_params or None, gan_cfg or None) from `save_weights`' file, in float32."""
-    with np.load(path) as z:
-        meta = json.loads(bytes(z["__meta__"]).decode())
-        groups: dict[str, dict] = {"ed": {}, "g": {}}
-        for k in z.files:
-            if k == "__meta__":
-                continue
-            prefix, rest = k.split("/", 1)
-            groups[prefix][rest] = np.asarray(z[k], dtype=np.float32)
+    """(ed_params, ed_cfg, g_params or None, gan_cfg or None) from `save_weights`' file, in float32.
+
+    Raises:
+      ValueError: (one line) the file is not a readable weights file: not an .npz, truncated,
+        or an .npz without the configs and parameters `save_weights` writes.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["__meta__"]).decode())
+            groups: dict[str, dict] = {"ed": {}, "g": {}}
+            for k in z.files:
+                if k == "__meta__":
+                    continue
+                prefix, rest = k.split("/", 1)
+                groups[prefix][rest] = np.asarray(z[k], dtype=np.float32)
+        ed_cfg = C.from_dict(C.EDConfig, meta["ed"])
+        gan_cfg = C.from_dict(C.GANConfig, meta["gan"]) if meta["gan"] else None
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # np.load and the zip reader raise many types for a bad file
+        raise ValueError(
+            f"{path}: not a readable weights file ({type(e).__name__}: {e}); expected an .npz written "
+            "by `dpcgjax export-weights` (save_weights)"
+        ) from None
+    if not groups["ed"]:
+        raise ValueError(f"{path}: holds no encoder-decoder parameters; expected a file of `dpcgjax export-weights`")
     ed_params = traverse_util.unflatten_dict(groups["ed"], sep="/")
     g_params = traverse_util.unflatten_dict(groups["g"], sep="/") if groups["g"] else None
-    ed_cfg = C.from_dict(C.EDConfig, meta["ed"])
-    gan_cfg = C.from_dict(C.GANConfig, meta["gan"]) if meta["gan"] else None
     return ed_params, ed_cfg, g_params, gan_cfg
 
 
@@ -206,7 +228,7 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
     """
     from dpcgjax.train import loop
     from dpcgjax.train.ed import create_train_state
-    from dpcgjax.train.gan import create_gan_state, steps_per_epoch
+    from dpcgjax.train.gan import create_gan_state, pairs_per_step
 
     path = resolve_checkpoint(path)
     ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
@@ -232,7 +254,7 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
             raise ValueError(f"{path} holds no generator; import it without a GAN folder")
         gstate = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(gan_cfg.seed))
         # The step where the preset ends: known when the pairs are capped (max_pairs), else 0.
-        steps = gan_cfg.epochs * steps_per_epoch(gan_cfg.max_pairs, gan_cfg) if gan_cfg.max_pairs else 0
+        steps = gan_cfg.epochs * loop.steps_per_epoch(gan_cfg.max_pairs, pairs_per_step(gan_cfg)) if gan_cfg.max_pairs else 0
         gstate = gstate.replace(g=gstate.g.replace(params=g_params, step=steps), step=jax.numpy.asarray(steps, jax.numpy.int32))
         write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
         (pathlib.Path(gan_dir) / "ed.json").write_text(

@@ -1,7 +1,8 @@
 """Configs as frozen dataclasses, with the named presets `paper`, `cpu` and `tiny`.
 
 `paper` is the paper's exact sizes and schedule (section III-A, IV-A2); `cpu` is sized for a
-2-core machine; `tiny` is for tests. Every job reads one of these and nothing else.
+2-core machine; `tiny` is for tests. Every job reads one of these and nothing else: the
+encoder-decoder (`EDConfig`), the GAN (`GANConfig`) and the classifier (`ClassifierConfig`).
 """
 
 from __future__ import annotations
@@ -184,6 +185,70 @@ def preset(name: str) -> tuple[EDConfig, GANConfig]:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]()
+
+
+# ---------------------------------------------------------------------------------------------
+# The classifier of the classification test (paper IV-E, Table VII).
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """The classifier's training run. The paper gives the network, not the schedule: the
+    defaults follow PointNet's recipe (batch 32, Adam 1e-3, x0.7 every 200k samples)."""
+
+    n_points: int = 2048  # points per training cloud (a fresh random subset each step)
+    batch_size: int = 32
+    steps: int = 50_000
+    lr: float = 1e-3
+    seed: int = 0
+    lr_decay_steps: int = 6_250  # 200k samples at batch 32
+    lr_decay_rate: float = 0.7
+    point_mlp: tuple[int, ...] = (64, 128, 256, 1024)  # paper IV-E
+    head_mlp: tuple[int, ...] = (512, 256)  # then n_classes
+    dropout_rate: float = 0.3
+    n_classes: int = 8  # PCN's 8 categories: labels index dpcgjax.data.pcn.CATEGORIES
+    scale_range: tuple[float, float] = (0.9, 1.1)  # isotropic scale, uniform
+    jitter: float = 0.01  # Gaussian sigma per coordinate (PCN units: the unit-length box)
+    jitter_clip: float = 0.03
+    eval_split: str = "val"
+    n_eval: int | None = None  # evaluate on the first n_eval models of eval_split (None: all)
+    eval_every: int = 2_000
+    ckpt_every: int = 2_000
+    keep: int = 2
+    name: str = "paper"
+
+    def __post_init__(self):
+        positive = {k: getattr(self, k) for k in ("n_points", "batch_size", "steps", "lr_decay_steps",
+                                                    "n_classes", "eval_every", "ckpt_every", "keep")}
+        bad = [k for k, v in positive.items() if int(v) != v or v < 1]
+        if bad:
+            raise ValueError(f"ClassifierConfig: {bad} must be positive integers, got {[positive[k] for k in bad]}")
+        lo, hi = self.scale_range
+        if not (self.lr > 0 and 0 < lo <= hi and self.jitter >= 0 and self.jitter_clip >= 0
+                and 0 <= self.dropout_rate < 1):
+            raise ValueError("ClassifierConfig needs lr > 0, 0 < scale_range[0] <= scale_range[1], "
+                             "jitter >= 0, jitter_clip >= 0 and dropout_rate in [0, 1)")
+
+
+def _classifier_cpu() -> ClassifierConfig:
+    return ClassifierConfig(name="cpu", n_points=1024, batch_size=16, steps=600, lr_decay_steps=300,
+                            eval_every=200, ckpt_every=200, n_eval=160)
+
+
+def _classifier_tiny() -> ClassifierConfig:
+    return ClassifierConfig(name="tiny", n_points=256, batch_size=8, steps=40, lr=2e-3, lr_decay_steps=1_000,
+                            point_mlp=(32, 64, 128), head_mlp=(64, 32), dropout_rate=0.0,
+                            eval_every=40, ckpt_every=20)
+
+
+CLASSIFIER_PRESETS = {"paper": ClassifierConfig, "cpu": _classifier_cpu, "tiny": _classifier_tiny}
+
+
+def classifier_preset(name: str) -> ClassifierConfig:
+    """The classifier config of a named preset: ``paper``, ``cpu`` (2 cores) or ``tiny`` (tests)."""
+    if name not in CLASSIFIER_PRESETS:
+        raise ValueError(f"unknown classifier preset {name!r}; choose one of {sorted(CLASSIFIER_PRESETS)}")
+    return CLASSIFIER_PRESETS[name]()
 
 
 def to_dict(cfg: Any) -> dict:

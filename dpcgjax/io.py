@@ -52,9 +52,7 @@ def read_points(path: str | os.PathLike, n: int | None = None, seed: int = 0) ->
     if n is not None and (int(n) != n or n <= 0):
         raise ValueError(f"{path}: n must be a positive integer, got {n!r}")
     ext = path.suffix.lower()
-    if ext == ".ply" and _ply_face_count(path) > 0:
-        return _read_mesh(path, DEFAULT_MESH_POINTS if n is None else int(n), seed)
-    if ext in MESH_EXTS and ext != ".ply":
+    if is_mesh_file(path):
         return _read_mesh(path, DEFAULT_MESH_POINTS if n is None else int(n), seed)
     readers = {".pcd": _read_pcd, ".ply": _read_ply_points, ".npy": _read_npy, ".npz": _read_npz,
                ".h5": _read_h5, ".hdf5": _read_h5, ".xyz": _read_text, ".txt": _read_text,
@@ -68,6 +66,19 @@ def read_points(path: str | os.PathLike, n: int | None = None, seed: int = 0) ->
 
         points = resample(points, int(n), np.random.default_rng(seed))
     return points
+
+
+def is_mesh_file(path: str | os.PathLike) -> bool:
+    """True for a mesh file (`read_points` samples its surface), False for a point file.
+
+    Raises:
+      ValueError: a .ply file that is not a PLY file.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".ply":
+        return path.is_file() and _ply_face_count(path) > 0
+    return ext in MESH_EXTS
 
 
 def write_points(path: str | os.PathLike, points: np.ndarray) -> Path:

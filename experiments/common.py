@@ -178,8 +178,9 @@ def masked(completes: np.ndarray, ratio: float, seed: int = 0, method: str = "ne
     """Masking test inputs (paper IV-B): remove the ratio x N points nearest a random point
     (`nearest`), or nearest a random viewpoint (`viewpoint`, PF-Net/PoinTr)."""
     from dpcgjax.data.partials import mask_partial, viewpoint_crop
+    from dpcgjax.train.gan import mask_rng
 
-    rng = np.random.default_rng([seed, int(round(ratio * 100))])
+    rng = mask_rng(seed, ratio)
     fn = mask_partial if method == "nearest" else viewpoint_crop
     return [fn(c, ratio, rng) for c in completes]
 

@@ -19,7 +19,7 @@ from experiments import common
 
 def run(args) -> dict:
     runs = common.runs_from(args)
-    models = [m for m in args.models.split(",") if m]
+    models = common.parse_models(args.models)
     ratios = [float(r) for r in args.ratios.split(",")]
     _, completes, labels = common.test_items(runs, args.per_category)
     inputs = {r: common.masked(completes, r, seed=args.seed, method=args.method) for r in ratios}

@@ -96,6 +96,7 @@ def test_shipped_weights_complete_a_real_scan(tmp_path, shared_data):
 
     dense = read_points(dst)
     scan = read_points(shared_data / "pcn_demo" / "car.pcd")
+    assert f"({len(scan)} points)" in out.stdout  # the scan's own count, not the resampled 16384
     assert dense.shape == (16384, 3) and np.isfinite(dense).all()
     # The completion overlays the scan: the scan's points lie near the completed surface.
     from scipy.spatial import cKDTree
@@ -144,3 +145,90 @@ def test_experiments_use_the_shipped_weights(tmp_path):
         common.ensure_gan(runs, feature_loss="l2", train_missing=False)
     other = common.Runs(preset="cpu", root=tmp_path / "other", data=str(tmp_path))
     assert not common.import_shipped(other)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reliability: what a careless call must not do silently (docs/reliability.md).
+
+
+def test_completer_accepts_jax_arrays(tiny_weights):
+    import jax.numpy as jnp
+
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    completer = Completer(ed_params, ed_cfg, g_params, gan_cfg, batch_size=2)
+    cloud = np.random.default_rng(0).uniform(-0.3, 0.3, (200, 3)).astype(np.float32)
+    np.testing.assert_array_equal(completer.complete(jnp.asarray(cloud)), completer.complete(cloud))
+    both = completer.complete(jnp.stack([jnp.asarray(cloud)] * 2))
+    assert len(both) == 2 and both[0].shape == (ed_cfg.model.n_dense, 3)
+
+
+def test_tiny_scale_clouds_complete_in_their_own_frame(tiny_weights):
+    """A cloud at a 1e-5 scale lies inside the training box, but is not a unit-sized object:
+    it is rescaled, and the completion comes back at the cloud's own scale and place."""
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    completer = Completer(ed_params, ed_cfg, g_params, gan_cfg, batch_size=1)
+    cloud = np.random.default_rng(0).uniform(-0.3, 0.3, (300, 3)).astype(np.float32)
+    small = cloud * 1e-5 + np.float32(1e-4)
+    (out,), (frame,) = completer.complete_with_frames([small])
+    assert frame.mode == "bbox"
+    extent = (small.max(0) - small.min(0)).max()
+    assert (out.max(0) - out.min(0)).max() < 10 * extent
+    assert np.abs(out.mean(0) - small.mean(0)).max() < 5 * extent
+
+
+def test_bad_weights_files_give_one_line_errors(tmp_path, tiny_weights):
+    points = tmp_path / "points.npz"
+    np.savez(points, points=np.zeros((10, 3), np.float32))
+    good = save_weights(tmp_path / "w.npz", *tiny_weights, dtype=np.float32)
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    for path in (points, truncated):
+        with pytest.raises(ValueError, match="not a readable weights file") as e:
+            load_weights(path)
+        assert "\n" not in str(e.value)
+    scan = _write_cloud(tmp_path / "x.xyz", 100)
+    out = _cli("complete", str(scan), "-o", str(tmp_path / "o.ply"), "--weights", str(truncated))
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+    assert "not a readable weights file" in out.stderr
+
+
+def _write_cloud(path, n, seed=0):
+    from dpcgjax.io import write_points
+
+    return write_points(path, np.random.default_rng(seed).uniform(-0.3, 0.3, (n, 3)).astype(np.float32))
+
+
+def test_complete_refuses_to_overwrite_its_input(tmp_path, capsys):
+    from dpcgjax.__main__ import main
+
+    scan = _write_cloud(tmp_path / "scan.ply", 100)
+    before = scan.read_bytes()
+    with pytest.raises(SystemExit) as e:
+        main(["complete", str(scan), "-o", str(scan)])
+    assert e.value.code == 2 and "one of the inputs" in capsys.readouterr().err
+    assert scan.read_bytes() == before
+
+
+def test_inputs_of_one_stem_get_distinct_outputs(tmp_path):
+    from dpcgjax.__main__ import _outputs
+
+    a, b = tmp_path / "a" / "scan.pcd", tmp_path / "b" / "scan.pcd"
+    outs = _outputs([a, b, tmp_path / "other.pcd"], tmp_path / "out")
+    assert len(set(outs)) == 3
+    assert [o.name for o in outs] == ["scan_completed.ply", "scan-2_completed.ply", "other_completed.ply"]
+    with pytest.raises(ValueError, match="one of the inputs"):
+        _outputs([tmp_path / "out" / "x_completed.ply", a], tmp_path / "out")
+
+
+def test_cli_checks_the_point_minimum_on_the_files_own_points(tmp_path):
+    scan = _write_cloud(tmp_path / "few.xyz", 31)
+    out = _cli("complete", str(scan), "-o", str(tmp_path / "few_completed.ply"))
+    assert out.returncode == 2 and "31 points" in out.stderr, out.stderr[-500:]
+    assert not (tmp_path / "few_completed.ply").exists()
+
+
+def test_demo_writes_outside_the_tracked_results():
+    from dpcgjax.__main__ import build_parser
+
+    out = build_parser().parse_args(["demo"]).out
+    assert not out.startswith("results")

@@ -24,6 +24,8 @@ import multiprocessing
 import os
 import pathlib
 import shutil
+import subprocess
+import sys
 import tempfile
 from collections.abc import Sequence
 
@@ -207,6 +209,8 @@ def build(
         raise ValueError(f"workers must be at least 1, got {workers}")
     wanted = _manifest(per_category, seed, categories)
     _check_manifest(root, wanted)
+    if workers > 1 and not _spawn_is_safe():
+        return _build_in_subprocess(root, per_category, seed, workers, categories, progress)
     root.mkdir(parents=True, exist_ok=True)
     (root / MANIFEST).write_text(json.dumps(wanted, indent=2))
     todo = [t for t in tasks if not is_done(root, t)]
@@ -226,6 +230,34 @@ def build(
     write_split_file(root, tasks)
     for split in SPLITS:
         pack_split(root, split, progress=progress)
+    return root
+
+
+def _spawn_is_safe() -> bool:
+    """Whether spawn workers may start here: each one re-imports the caller's `__main__`, which
+    re-runs a user's script that has no `if __name__ == "__main__":` guard (and with it, its
+    training). Safe: no main file (a notebook, `python -c`) or one of this package's CLIs."""
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    if getattr(main, "__file__", None) is None:
+        return True
+    return spec is not None and spec.name.split(".")[0] == "dpcgjax"
+
+
+def _build_in_subprocess(root: pathlib.Path, per_category: int, seed: int, workers: int,
+                         categories: tuple[str, ...], progress: bool) -> pathlib.Path:
+    """`python -m dpcgjax.data build` in a child process, whose workers never see user code."""
+    import dpcgjax
+
+    env = dict(os.environ)
+    package_parent = str(pathlib.Path(dpcgjax.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
+    cmd = [sys.executable, "-m", "dpcgjax.data", "build", "--out", str(root), "--per-category", str(per_category),
+           "--seed", str(seed), "--workers", str(workers), "--categories", ",".join(categories)]
+    done = subprocess.run(cmd + ([] if progress else ["--quiet"]), env=env)
+    if done.returncode != 0:
+        raise ValueError(f"building the synthetic data in {root} failed (status {done.returncode}; "
+                         "its error is above); re-run to resume it")
     return root
 
 

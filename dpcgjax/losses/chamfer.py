@@ -129,6 +129,8 @@ def _tree_query(points: np.ndarray, valid: np.ndarray, queries: np.ndarray) -> n
     if keep.size == 0:  # only reachable inside jit; the mean over no points is NaN anyway
         return np.zeros(len(queries), np.int32)
     all_valid = keep.size == len(points)
+    # NaN/inf only reach here inside jit; any index will do, the distances come out NaN.
+    points, queries = np.nan_to_num(points, posinf=0.0, neginf=0.0), np.nan_to_num(queries, posinf=0.0, neginf=0.0)
     tree = cKDTree(points if all_valid else points[keep])
     _, i = tree.query(queries, k=1, workers=-1)
     return (i if all_valid else keep[i]).astype(np.int32)
@@ -286,9 +288,9 @@ def nearest_sq_dists(x, y, *, x_mask=None, y_mask=None, backend: str = "auto"):
 
 
 def safe_sqrt(d):
-    """sqrt with a zero (sub)gradient at 0, where sqrt's derivative is infinite."""
+    """sqrt with a zero (sub)gradient at 0, where sqrt's derivative is infinite; NaN stays NaN."""
     pos = d > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, d, 1.0)), 0.0)
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, d, 1.0)), jnp.where(jnp.isnan(d), d, 0.0))
 
 
 def masked_mean(v, mask):

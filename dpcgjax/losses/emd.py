@@ -456,6 +456,9 @@ def _lsa_host(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     out = np.empty(x.shape[0], np.float32)
     for b in range(x.shape[0]):
         cost = cdist(np.asarray(x[b], np.float64), np.asarray(y[b], np.float64))
+        if not np.isfinite(cost).all():  # traced NaN/inf input: NaN out, as the Sinkhorn path gives
+            out[b] = np.nan
+            continue
         rows, cols = linear_sum_assignment(cost)
         out[b] = cost[rows, cols].mean()
     return out
@@ -819,7 +822,30 @@ def emd(x, y, *, mode: str = "eval", return_bounds: bool = False, **options):
         _warn_if_loose(np.asarray(out[1]), np.asarray(out[2]))
     else:
         out = sinkhorn_emd(x, y, opts, return_bounds)
+    if method in ("exact", "sparse") or opts.readout == "lower":
+        out = tuple(_no_gradient(v, x, y) for v in out)
     return out if return_bounds else out[0]
+
+
+@jax.custom_vjp
+def _no_gradient(value, x, y):
+    """`value`, with a backward pass that raises: the eval readouts are computed from
+    stop-gradient inputs, and silent zeros would be the worst answer to jax.grad."""
+    return value
+
+
+def _no_gradient_fwd(value, x, y):
+    return value, None
+
+
+def _no_gradient_bwd(_, ct):
+    raise ValueError(
+        "emd: mode='eval' (the exact, sparse or lower-bound readout) has no gradient; "
+        "differentiate emd(x, y, mode='train') instead"
+    )
+
+
+_no_gradient.defvjp(_no_gradient_fwd, _no_gradient_bwd)
 
 
 GAP_WARN = 0.05  # relative (upper - lower) / upper above which the sparse value is flagged

@@ -19,7 +19,6 @@ import json
 import pathlib
 import tempfile
 import time
-from dataclasses import dataclass
 from typing import Iterator, Sequence
 
 import chex
@@ -29,78 +28,20 @@ import numpy as np
 import optax
 from flax.training import train_state
 
+from dpcgjax import config as C
+from dpcgjax.config import ClassifierConfig
 from dpcgjax.data.pcn import CATEGORIES, PackedSplit, load_packed
 from dpcgjax.data.pipeline import epoch_order, resample
 from dpcgjax.models.classifier import PointNetClassifier
 from dpcgjax.train import loop
 
 
-@dataclass(frozen=True)
-class ClassifierConfig:
-    """The classifier's training run. The paper gives the network, not the schedule: the
-    defaults follow PointNet's recipe (batch 32, Adam 1e-3, x0.7 every 200k samples)."""
-
-    n_points: int = 2048  # points per training cloud (a fresh random subset each step)
-    batch_size: int = 32
-    steps: int = 50_000
-    lr: float = 1e-3
-    seed: int = 0
-    lr_decay_steps: int = 6_250  # 200k samples at batch 32
-    lr_decay_rate: float = 0.7
-    point_mlp: tuple[int, ...] = (64, 128, 256, 1024)  # paper IV-E
-    head_mlp: tuple[int, ...] = (512, 256)  # then n_classes
-    dropout_rate: float = 0.3
-    n_classes: int = len(CATEGORIES)  # labels index dpcgjax.data.pcn.CATEGORIES
-    scale_range: tuple[float, float] = (0.9, 1.1)  # isotropic scale, uniform
-    jitter: float = 0.01  # Gaussian sigma per coordinate (PCN units: the unit-length box)
-    jitter_clip: float = 0.03
-    eval_split: str = "val"
-    n_eval: int | None = None  # evaluate on the first n_eval models of eval_split (None: all)
-    eval_every: int = 2_000
-    ckpt_every: int = 2_000
-    keep: int = 2
-    name: str = "paper"
-
-    def __post_init__(self):
-        positive = {k: getattr(self, k) for k in ("n_points", "batch_size", "steps", "lr_decay_steps",
-                                                    "n_classes", "eval_every", "ckpt_every", "keep")}
-        bad = [k for k, v in positive.items() if int(v) != v or v < 1]
-        if bad:
-            raise ValueError(f"ClassifierConfig: {bad} must be positive integers, got {[positive[k] for k in bad]}")
-        lo, hi = self.scale_range
-        if not (self.lr > 0 and 0 < lo <= hi and self.jitter >= 0 and self.jitter_clip >= 0
-                and 0 <= self.dropout_rate < 1):
-            raise ValueError("ClassifierConfig needs lr > 0, 0 < scale_range[0] <= scale_range[1], "
-                             "jitter >= 0, jitter_clip >= 0 and dropout_rate in [0, 1)")
-
-
-def _cpu() -> ClassifierConfig:
-    return ClassifierConfig(name="cpu", n_points=1024, batch_size=16, steps=600, lr_decay_steps=300,
-                            eval_every=200, ckpt_every=200, n_eval=160)
-
-
-def _tiny() -> ClassifierConfig:
-    return ClassifierConfig(name="tiny", n_points=256, batch_size=8, steps=40, lr=2e-3, lr_decay_steps=1_000,
-                            point_mlp=(32, 64, 128), head_mlp=(64, 32), dropout_rate=0.0,
-                            eval_every=40, ckpt_every=20)
-
-
-PRESETS = {"paper": ClassifierConfig, "cpu": _cpu, "tiny": _tiny}
-
-
-def preset(name: str) -> ClassifierConfig:
-    """The classifier config of a named preset: ``paper``, ``cpu`` (2 cores) or ``tiny`` (tests)."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown classifier preset {name!r}; choose one of {sorted(PRESETS)}")
-    return PRESETS[name]()
+PRESETS = C.CLASSIFIER_PRESETS
+preset = C.classifier_preset
 
 
 # ---------------------------------------------------------------------------------------------
 # Model, state, step
-
-
-class TrainState(train_state.TrainState):
-    pass
 
 
 def make_model(cfg: ClassifierConfig) -> PointNetClassifier:
@@ -123,11 +64,11 @@ def model_from_params(params) -> PointNetClassifier:
     return PointNetClassifier(n_classes=n_classes, point_mlp=point_mlp, head_mlp=head_mlp)
 
 
-def create_train_state(cfg: ClassifierConfig, rng: jax.Array) -> TrainState:
+def create_train_state(cfg: ClassifierConfig, rng: jax.Array) -> train_state.TrainState:
     model = make_model(cfg)
     params = jax.jit(model.init)(rng, jnp.zeros((1, cfg.n_points, 3), jnp.float32))["params"]
-    lr = optax.exponential_decay(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate, staircase=True)
-    return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
+    lr = loop.lr_schedule(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate)
+    return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
 
 
 def augment(key: jax.Array, points: jnp.ndarray, cfg: ClassifierConfig) -> jnp.ndarray:
@@ -152,7 +93,7 @@ def make_train_step(cfg: ClassifierConfig):
     base_key = jax.random.key(cfg.seed)
 
     @functools.partial(jax.jit, donate_argnums=(0,))
-    def train_step(state: TrainState, batch: dict):
+    def train_step(state: train_state.TrainState, batch: dict):
         k_aug, k_drop = jax.random.split(jax.random.fold_in(base_key, state.step))
         points = augment(k_aug, batch["points"], cfg)
 
@@ -191,7 +132,7 @@ def batch_at(packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, ste
       ``{"points": [B, n_points, 3] f32, "label": [B] i32}``.
     """
     b = cfg.batch_size
-    per_epoch = max(1, len(models) // b)
+    per_epoch = loop.steps_per_epoch(len(models), b)
     epoch, i = divmod(step, per_epoch)
     order = np.resize(models[epoch_order(len(models), cfg.seed, epoch)], per_epoch * b)
     chosen = order[i * b:(i + 1) * b]
@@ -326,23 +267,17 @@ def _eval_items(root: pathlib.Path, cfg: ClassifierConfig):
 
 
 def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
-    workdir.mkdir(parents=True, exist_ok=True)
-    config_path, summary_path = workdir / "config.json", workdir / "summary.json"
-    if config_path.exists() and loop.has_checkpoint(workdir):
-        old = json.loads(config_path.read_text())
-        if old != json.loads(_dumps(cfg)):
-            raise ValueError(f"{workdir} holds a classifier run of another config ({old.get('name')}); "
-                             "pick another workdir or delete it")
-    ckpts, state, start = loop.resume(workdir, create_train_state(cfg, jax.random.key(cfg.seed)), cfg.keep)
+    summary_path = workdir / "summary.json"
+    run = loop.open_run(workdir, cfg, create_train_state(cfg, jax.random.key(cfg.seed)), read_config=read_config,
+                        extends=("steps",))
+    ckpts, state, start, log = run.ckpts, run.state, run.start, run.log
     if start >= cfg.steps and summary_path.exists():
         ckpts.close()
         return state.params, dict(json.loads(summary_path.read_text()), reloaded=True)
 
-    config_path.write_text(_dumps(cfg))
     train = load_packed(root, "train")
     models = training_models(train)
     items = _eval_items(root, cfg)
-    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
 
     def evaluate(s, step):
         if items is None:
@@ -352,7 +287,7 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
 
     spec = loop.LoopSpec(
         num_steps=cfg.steps, batch_size=cfg.batch_size, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
-        meta={"kind": "classifier", "config": json.loads(_dumps(cfg)), "data_root": str(root)},
+        meta={"kind": "classifier", "config": dataclasses.asdict(cfg), "data_root": str(root)},
         postfix=lambda m: {"loss": f"{m['loss']:.3f}", "acc": f"{m['accuracy']:.2f}"},
         desc=f"train-classifier[{cfg.name}]",
     )
@@ -374,23 +309,13 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
 
 def load_classifier(workdir: str | pathlib.Path):
     """(params, ClassifierConfig) of a finished or interrupted run in ``workdir``."""
-    workdir = pathlib.Path(workdir)
-    path = workdir / "config.json"
-    if not path.exists() or not loop.has_checkpoint(workdir):
-        raise FileNotFoundError(f"{workdir} holds no classifier run (config.json and checkpoints/); "
-                                "train one with train_classifier first")
-    cfg = _from_dict(json.loads(path.read_text()))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    state, _ = ckpts.restore(create_train_state(cfg, jax.random.key(0)))
-    ckpts.close()
+    state, cfg = loop.load_run(workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)),
+                               which="latest", what="a classifier run",
+                               hint="train one with train_classifier first")
     return state.params, cfg
 
 
-def _dumps(cfg: ClassifierConfig) -> str:
-    return json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True)
-
-
-def _from_dict(d: dict) -> ClassifierConfig:
+def read_config(d: dict) -> ClassifierConfig:
     names = {f.name for f in dataclasses.fields(ClassifierConfig)}
     return ClassifierConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
 
@@ -412,12 +337,7 @@ def main(argv=None) -> None:
     else:
         root = pathlib.Path(args.data)
     workdir = args.workdir or f"runs/classifier-{args.config}"
-    try:
-        _, metrics = train_classifier(cfg, root, workdir)
-    except KeyboardInterrupt:
-        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}")
+    _, metrics = loop.cli(lambda: train_classifier(cfg, root, workdir), workdir, "train-classifier")
     print(json.dumps(metrics, indent=2))
 
 

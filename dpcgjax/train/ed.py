@@ -23,15 +23,11 @@ from flax.training import train_state
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch
 from dpcgjax.data.pcn import PackedSplit, load_packed
-from dpcgjax.data.pipeline import batch_iterator, steps_per_epoch
+from dpcgjax.data.pipeline import batch_iterator
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses import chamfer, emd
 from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.train import loop, sharding
-
-
-class TrainState(train_state.TrainState):
-    pass
 
 
 def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
@@ -45,16 +41,12 @@ def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
     return schedule
 
 
-def lr_schedule(cfg: C.EDConfig) -> optax.Schedule:
-    """PCN's staircase decay: lr x decay_rate every lr_decay_steps."""
-    return optax.exponential_decay(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate, staircase=True)
-
-
-def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> TrainState:
+def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainState:
     model = AutoEncoder(cfg.model)
     dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
     params = model.init(rng, dummy)["params"]
-    return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
+    lr = loop.lr_schedule(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate)
+    return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
 
 
 def ed_loss(params, apply_fn, batch: dict, alpha: jnp.ndarray, key: jax.Array, n_coarse: int):
@@ -76,7 +68,7 @@ def make_train_step(cfg: C.EDConfig):
     base_key = jax.random.key(cfg.seed)
 
     @partial(jax.jit, donate_argnums=(0,))
-    def train_step(state: TrainState, batch: dict):
+    def train_step(state: train_state.TrainState, batch: dict):
         key = jax.random.fold_in(base_key, state.step)  # resumed runs draw the same keys
         alpha = alpha_fn(state.step)
         grad_fn = jax.grad(ed_loss, has_aux=True)
@@ -90,7 +82,7 @@ def make_train_step(cfg: C.EDConfig):
 def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Iterator[dict]:
     """An endless stream of training batches, deterministic by (seed, step): a resumed run at
     step s sees exactly the batches an uninterrupted run sees from step s."""
-    spe = steps_per_epoch(packed, cfg.batch_size)
+    spe = loop.steps_per_epoch(len(packed), cfg.batch_size)
     epoch, start = divmod(start_step, spe)
     while True:
         for b in batch_iterator(
@@ -145,10 +137,9 @@ def eval_config(cfg: C.EDConfig) -> EvalConfig:
 def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     """Trains (or resumes) the encoder-decoder in `workdir`; returns the final validation metrics."""
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    _check_config_matches(workdir, cfg)
-    (workdir / "config.json").write_text(C.dumps(cfg))
-
+    run = loop.open_run(workdir, cfg, create_train_state(cfg, jax.random.key(cfg.seed)),
+                        read_config=read_config, extends=("num_steps",), desc="train-ed")
+    ckpts, start, log = run.ckpts, run.start, run.log
     root = resolve_data(cfg)
     train = load_packed(root, "train")
     val = load_packed(root, "val")
@@ -156,16 +147,17 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
 
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
-    ckpts, state, start = loop.resume(workdir, create_train_state(cfg, jax.random.key(cfg.seed)), cfg.keep, "train-ed")
-    state = sharding.replicate(state, mesh)
-    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+    state = sharding.replicate(run.state, mesh)
     meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
 
     step_fn = make_train_step(cfg)
     ecfg = eval_config(cfg)
 
+    last = {}  # the loop's evaluation of the final step is the run's final evaluation
+
     def do_eval(s, step):
         m = evaluate(_predictor(s.params, cfg.model), *val_items, ecfg)
+        last.update(step=step, metrics=m)
         return m, m["emd_x10"]
 
     spec = loop.LoopSpec(
@@ -181,7 +173,10 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     batches = (sharding.shard_batch(b, mesh) for b in batches_from(train, cfg, start))
     state = loop.run_loop(spec, state, start, step_fn, batches, do_eval, ckpts, log)
     wall = time.perf_counter() - t0
-    final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
+    if last.get("step") == int(state.step):
+        final = last["metrics"]
+    else:  # a finished run, re-opened: the loop ran no step
+        final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
     ckpts.close()
     loop.plot_curves(
         workdir / "metrics.jsonl",
@@ -197,32 +192,14 @@ def _predictor(params, model_cfg: C.ModelConfig):
     return lambda points: complete_batch(params, None, points, model_cfg=model_cfg)["dense"]
 
 
-def _check_config_matches(workdir: pathlib.Path, cfg: C.EDConfig) -> None:
-    """Refuses to resume a run with a different model: the checkpoint would not fit."""
-    path = workdir / "config.json"
-    if path.exists() and loop.has_checkpoint(workdir):
-        old = C.from_dict(C.EDConfig, json.loads(path.read_text()))
-        if old.model != cfg.model:
-            raise ValueError(
-                f"{workdir} holds a run of a different model ({old.name}); pick another --workdir "
-                "or delete it"
-            )
+def read_config(d: dict) -> C.EDConfig:
+    return C.from_dict(C.EDConfig, d)
 
 
 def load_ed(workdir: str | pathlib.Path, which: str = "best"):
     """(params, EDConfig) of a trained encoder-decoder run."""
-    workdir = pathlib.Path(workdir)
-    path = workdir / "config.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{workdir} is not an encoder-decoder run (no config.json); run `make train-ed` first")
-    cfg = C.from_dict(C.EDConfig, json.loads(path.read_text()))
-    state = create_train_state(cfg, jax.random.key(0))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    try:
-        state, _ = ckpts.restore(state, which=which)
-    except FileNotFoundError:
-        state, _ = ckpts.restore(state, which="latest")
-    ckpts.close()
+    state, cfg = loop.load_run(workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which=which,
+                               what="an encoder-decoder run", hint="run `make train-ed` first")
     return state.params, cfg
 
 
@@ -246,12 +223,7 @@ def main(argv=None) -> None:
     if args.steps:
         cfg = dataclasses.replace(cfg, num_steps=args.steps)
     workdir = args.workdir or f"runs/ed-{args.config}"
-    try:
-        summary = train_and_evaluate(cfg, workdir)
-    except KeyboardInterrupt:
-        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}")
+    summary = loop.cli(lambda: train_and_evaluate(cfg, workdir), workdir, "train-ed")
     v = summary["val"]
     print(f"done: {workdir}  step {summary['step']}  val EMD x10 {v['emd_x10']:.4f}  CD(paper) x1e3 {v['cd_paper_x1e3']:.3f}")
 

@@ -143,16 +143,16 @@ def features(ed_params, model_cfg: C.ModelConfig, packed: PackedSplit, n_input: 
     return x, y
 
 
-def steps_per_epoch(n_pairs: int, cfg: C.GANConfig) -> int:
-    """An epoch shows every pair once to D: d_steps minibatches of batch_size per step."""
-    return max(1, n_pairs // (cfg.batch_size * cfg.d_steps))
+def pairs_per_step(cfg: C.GANConfig) -> int:
+    """D sees d_steps minibatches of batch_size pairs per step (an epoch shows each pair once)."""
+    return cfg.batch_size * cfg.d_steps
 
 
 def gan_batches(x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_step: int) -> Iterator[dict]:
     """Deterministic by (seed, step): epoch e uses permutation rng(seed, e)."""
     n = len(x)
-    spe = steps_per_epoch(n, cfg)
-    per = cfg.batch_size * cfg.d_steps
+    per = pairs_per_step(cfg)
+    spe = loop.steps_per_epoch(n, per)
     epoch, skip = divmod(start_step, spe)
     while True:
         perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
@@ -169,18 +169,27 @@ def gan_batches(x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_st
 # Evaluation: ED alone against ED + G, on depth partials and masked partials.
 
 
+def mask_rng(seed: int, ratio: float) -> np.random.Generator:
+    """The masking rng of (seed, ratio); int(ratio * 100) would give 0.29 the key 28."""
+    return np.random.default_rng([seed, int(round(ratio * 100))])
+
+
 def masked_items(completes: np.ndarray, labels: np.ndarray, ratio: float, seed: int):
-    rng = np.random.default_rng([seed, int(ratio * 100)])
+    rng = mask_rng(seed, ratio)
     partials = [mask_partial(c, ratio, rng) for c in completes]
     return partials, completes, labels
 
 
-def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items, ecfg: EvalConfig, desc="") -> dict:
-    """EMD x10 / CD of N-DPC (ED alone) and DPCG-Net (ED + G) on the same items."""
+def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items, ecfg: EvalConfig, desc="",
+            dpcg_metrics: dict | None = None) -> dict:
+    """EMD x10 / CD of N-DPC (ED alone) and DPCG-Net (ED + G) on the same items.
+
+    `dpcg_metrics`: DPCG-Net's `evaluate` on these items, where the caller already has it.
+    """
     ned = lambda pts: complete_batch(ed_params, None, pts, model_cfg=ed_cfg.model)["dense"]  # noqa: E731
     dpcg = lambda pts: complete_batch(ed_params, g_params, pts, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]  # noqa: E731
     a = evaluate(ned, *items, ecfg, desc=f"{desc} ned")
-    b = evaluate(dpcg, *items, ecfg, desc=f"{desc} dpcg")
+    b = dpcg_metrics if dpcg_metrics is not None else evaluate(dpcg, *items, ecfg, desc=f"{desc} dpcg")
     return {"ned": a, "dpcg": b, "rel_change_emd": (b["emd_x10"] - a["emd_x10"]) / a["emd_x10"]}
 
 
@@ -192,11 +201,13 @@ def train_and_evaluate(
 ) -> dict:
     """Trains (or resumes) G and D on the frozen encoder of `ed_workdir`."""
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     ed_params, ed_cfg = load_ed(ed_workdir)
     root = pathlib.Path(data) if data else _ed_data_root(ed_workdir, ed_cfg)
-    (workdir / "config.json").write_text(C.dumps(cfg))
-    (workdir / "ed.json").write_text(json.dumps({"ed_workdir": str(pathlib.Path(ed_workdir).absolute()), "data_root": str(root)}))
+    dim = ed_cfg.model.gfv_dim
+    ed_json = {"ed_workdir": str(pathlib.Path(ed_workdir).absolute()), "data_root": str(root)}
+    run = loop.open_run(workdir, cfg, create_gan_state(cfg, dim, jax.random.key(cfg.seed)), read_config=read_config,
+                        extends=("epochs",), sidecars={"ed.json": ed_json}, desc="train-gan")
+    ckpts, start, log = run.ckpts, run.start, run.log
 
     n_input = ed_cfg.data.n_input
     train = load_packed(root, "train")
@@ -210,21 +221,21 @@ def train_and_evaluate(
     vx = _encode_all(ed_params, ed_cfg.model, np.stack([resample(p, n_input, np.random.default_rng(cfg.seed)) for p in val_items[0]]).astype(np.float32), 16, "encode val")
     vy = _encode_all(ed_params, ed_cfg.model, np.stack([c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)] for c in val_items[1]]).astype(np.float32), 16, "encode val gt")
 
-    dim = x.shape[1]
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
-    ckpts, state, start = loop.resume(workdir, create_gan_state(cfg, dim, jax.random.key(cfg.seed)), cfg.keep, "train-gan")
-    state = sharding.replicate(state, mesh)
-    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
-    num_steps = cfg.epochs * steps_per_epoch(len(x), cfg)
+    state = sharding.replicate(run.state, mesh)
+    num_steps = cfg.epochs * loop.steps_per_epoch(len(x), pairs_per_step(cfg))
     ecfg = EvalConfig(n_input=n_input, eval_points=ed_cfg.eval_points, batch_size=ed_cfg.batch_size, seed=cfg.seed)
     gen = Generator(cfg, dim)
     l1_x = float(np.abs(vx - vy).mean())
+
+    last = {}  # the loop's evaluation of the final step is DPCG-Net's depth comparison
 
     def do_eval(s, step):
         gx = np.asarray(gen.apply({"params": s.g.params}, vx))
         dense = lambda pts: complete_batch(ed_params, s.g.params, pts, model_cfg=ed_cfg.model, gan_cfg=cfg)["dense"]  # noqa: E731
         m = evaluate(dense, *val_items, ecfg)
+        last.update(step=step, metrics=m)
         return {"l1_gx_y": float(np.abs(gx - vy).mean()), "l1_x_y": l1_x, "emd_x10": m["emd_x10"], "cd_paper_x1e3": m["cd_paper_x1e3"]}, m["emd_x10"]
 
     spec = loop.LoopSpec(
@@ -256,7 +267,8 @@ def train_and_evaluate(
         "step": int(state.step),
         "wall_s": wall,
         "feature_cache_s": t_feat,
-        "depth": compare(ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth"),
+        "depth": compare(ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth",
+                         dpcg_metrics=last["metrics"] if last.get("step") == int(state.step) else None),
         "mask80": compare(ed_params, g_params, ed_cfg, cfg, masked_items(val_items[1], val_items[2], 0.8, cfg.seed), ecfg, "mask80"),
     }
     (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -264,25 +276,24 @@ def train_and_evaluate(
 
 
 def _ed_data_root(ed_workdir, ed_cfg: C.EDConfig) -> pathlib.Path:
+    """The data the ED run of `ed_workdir` trained on, as its checkpoint records it; where that
+    is gone (or an imported run records none), its config's data."""
     from dpcgjax.train.ed import resolve_data
 
+    saved = loop.read_meta(ed_workdir).get("data_root")
+    if saved and pathlib.Path(saved).exists():
+        return pathlib.Path(saved)
     return resolve_data(ed_cfg)
+
+
+def read_config(d: dict) -> C.GANConfig:
+    return C.from_dict(C.GANConfig, d)
 
 
 def load_gan(workdir: str | pathlib.Path, dim: int, which: str = "best"):
     """(g_params, GANConfig) of a trained GAN run."""
-    workdir = pathlib.Path(workdir)
-    path = workdir / "config.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{workdir} is not a GAN run (no config.json); run `make train-gan` first")
-    cfg = C.from_dict(C.GANConfig, json.loads(path.read_text()))
-    state = create_gan_state(cfg, dim, jax.random.key(0))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    try:
-        state, _ = ckpts.restore(state, which=which)
-    except FileNotFoundError:
-        state, _ = ckpts.restore(state, which="latest")
-    ckpts.close()
+    state, cfg = loop.load_run(workdir, read_config, lambda c: create_gan_state(c, dim, jax.random.key(0)), which=which,
+                               what="a GAN run", hint="run `make train-gan` first")
     return state.g.params, cfg
 
 
@@ -303,7 +314,9 @@ def main(argv=None) -> None:
     cfg = dataclasses.replace(cfg, **overrides)
     ed_workdir = pathlib.Path(args.ed_workdir or f"runs/ed-{args.config}")
     workdir = args.workdir or f"runs/gan-{args.config}"
-    try:
+
+    def body():
+        nonlocal ed_cfg
         if not loop.has_checkpoint(ed_workdir):
             print(f"[train-gan] no encoder-decoder checkpoint in {ed_workdir}: training it first")
             from dpcgjax.train import ed as ed_mod
@@ -311,11 +324,9 @@ def main(argv=None) -> None:
             if args.data:
                 ed_cfg = dataclasses.replace(ed_cfg, data=dataclasses.replace(ed_cfg.data, root=args.data))
             ed_mod.train_and_evaluate(ed_cfg, ed_workdir)
-        s = train_and_evaluate(cfg, workdir, ed_workdir, args.data)
-    except KeyboardInterrupt:
-        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}")
+        return train_and_evaluate(cfg, workdir, ed_workdir, args.data)
+
+    s = loop.cli(body, workdir, "train-gan")
     for name in ("depth", "mask80"):
         r = s[name]
         print(f"{name}: EMD x10 N-DPC {r['ned']['emd_x10']:.4f}  DPCG-Net {r['dpcg']['emd_x10']:.4f}  change {100 * r['rel_change_emd']:+.1f}%")

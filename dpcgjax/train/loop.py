@@ -1,25 +1,31 @@
 """Machinery shared by both training pipelines: checkpoints, metrics log, progress, curves.
 
-Each pipeline (`ed.py`, `gan.py`) owns its model, loss and update step; everything about
-running a step loop safely lives here once: orbax checkpoints (keep the last k and the best
-by a validation metric, config beside the weights), resume, Ctrl-C saving, JSONL metrics,
-a tqdm bar and `curves.png`.
+Each pipeline (`ed.py`, `gan.py`, `classifier.py`) owns its model, loss and update step;
+everything about running a step loop safely lives here once: opening a run (lock the workdir,
+check the saved config, restore, only then write `config.json`), loading a finished run,
+orbax checkpoints (keep the last k and the best by a validation metric), signals that stop
+between steps, JSONL metrics, a tqdm bar, `curves.png` and the trainers' one-line CLI errors.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import logging
+import os
 import pathlib
 import signal
+import sys
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import jax
 import numpy as np
+import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
@@ -125,30 +131,250 @@ class Checkpoints:
         return out["state"], dict(out["meta"])
 
     def close(self) -> None:
-        self.latest.wait_until_finished()
-        self.best.wait_until_finished()
-        self.latest.close()
-        self.best.close()
-
-
-def resume(workdir: str | pathlib.Path, state: PyTree, keep: int, desc: str = "") -> tuple["Checkpoints", PyTree, int]:
-    """Opens `workdir`'s checkpoints and restores the latest one into `state`'s structure.
-
-    Returns (checkpoints, state, start step); a fresh run returns `state` itself and step 0.
-    """
-    ckpts = Checkpoints(workdir, keep=keep)
-    if ckpts.latest_step() is None:
-        return ckpts, state, 0
-    state, _ = ckpts.restore(state)
-    start = int(state.step)
-    if desc:
-        print(f"[{desc}] resuming from step {start} in {workdir}")
-    return ckpts, state, start
+        """Closes both managers and releases the workdir lock that `open_run` took, if any."""
+        try:
+            self.latest.wait_until_finished()
+            self.best.wait_until_finished()
+            self.latest.close()
+            self.best.close()
+        finally:
+            lock, self.lock = getattr(self, "lock", None), None
+            if lock is not None:
+                lock.release()
 
 
 def has_checkpoint(workdir: str | pathlib.Path) -> bool:
     path = pathlib.Path(workdir) / "checkpoints"
     return path.exists() and any(p.name.isdigit() for p in path.iterdir())
+
+
+def read_meta(workdir: str | pathlib.Path) -> dict:
+    """The `meta` dict saved with the latest checkpoint of `workdir` ({} when there is none)."""
+    workdir = pathlib.Path(workdir).absolute()
+    if not has_checkpoint(workdir):
+        return {}
+    with ocp.CheckpointManager(workdir / "checkpoints", item_names=("state", "meta")) as mngr:
+        step = mngr.latest_step()
+        out = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    return dict(out["meta"] or {})
+
+
+def _restore_or_explain(ckpts: Checkpoints, state: PyTree, which: str = "latest") -> PyTree:
+    try:
+        restored, _ = ckpts.restore(state, which=which)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # orbax raises several types for a tree of other shapes
+        raise ValueError(
+            f"{ckpts.workdir}: its checkpoint does not fit this config ({type(e).__name__}); "
+            "pick another workdir or delete this one"
+        ) from None
+    return restored
+
+
+# ---------------------------------------------------------------------------------------------
+# Opening and loading a run: one lock, one config check, then restore, then write.
+
+
+class WorkdirInUse(RuntimeError):
+    """Another process holds the workdir's lock."""
+
+
+_HELD: dict[pathlib.Path, "WorkdirLock"] = {}  # the locks this process holds, by path
+
+
+class WorkdirLock:
+    """An exclusive `flock` on `<workdir>/.lock` while a process trains there.
+
+    The kernel drops the lock when its process ends, however it ends, so a crash never leaves
+    a stale lock behind; the second process of one workdir fails at once with one line. Within
+    one process a new lock takes over the old one (a notebook retrying a failed run).
+    """
+
+    def __init__(self, workdir: str | pathlib.Path):
+        self.path = (pathlib.Path(workdir) / ".lock").absolute()
+        stale = _HELD.pop(self.path, None)
+        if stale is not None:  # this process left it behind (a run that failed before closing)
+            stale.release()
+        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(self._fd, 64).decode(errors="replace").strip() or "another process"
+            os.close(self._fd)
+            self._fd = None
+            raise WorkdirInUse(
+                f"{workdir} is in use by {holder} (one training per workdir); wait for it to end "
+                "or pick another workdir"
+            ) from None
+        os.ftruncate(self._fd, 0)
+        os.write(self._fd, f"pid {os.getpid()}".encode())
+        _HELD[self.path] = self
+
+    def release(self) -> None:
+        if _HELD.get(self.path) is self:
+            del _HELD[self.path]
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def config_json(cfg: Any) -> str:
+    """The `config.json` text of a frozen config dataclass."""
+    return json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def changed_settings(saved: dict, wanted: dict, extends: Sequence[str] = ()) -> list[tuple[str, Any, Any]]:
+    """(dotted key, saved value, wanted value) of every setting that differs, except `extends`."""
+    a, b = _flat(json.loads(json.dumps(saved))), _flat(json.loads(json.dumps(wanted)))
+    keys = sorted(set(a) | set(b))
+    return [(k, a.get(k), b.get(k)) for k in keys if k not in extends and a.get(k) != b.get(k)]
+
+
+def check_resumable(
+    workdir: pathlib.Path,
+    cfg: Any,
+    read_config: Callable[[dict], Any],
+    extends: Sequence[str] = (),
+    sidecars: dict[str, dict] | None = None,
+) -> None:
+    """Refuses (one-line ValueError naming the setting) to resume a run with settings that
+    change what is trained. `extends` (e.g. the step count) may differ: they only lengthen it.
+
+    `sidecars` are other JSON files of the run (`{"ed.json": {...}}`) held to the same rule.
+    """
+    path = workdir / "config.json"
+    if not path.exists():
+        return
+    saved = dataclasses.asdict(read_config(json.loads(path.read_text())))
+    changes = changed_settings(saved, dataclasses.asdict(cfg), extends)
+    for name, content in (sidecars or {}).items():
+        side = workdir / name
+        if side.exists():
+            changes += changed_settings(json.loads(side.read_text()), content)
+    if changes:
+        key, old, new = changes[0]
+        more = f" (and {len(changes) - 1} more)" if len(changes) > 1 else ""
+        allowed = f"; only {', '.join(extends)} may change on resume" if extends else ""
+        raise ValueError(
+            f"{workdir} holds a run of another config: {key} is {old!r} there, {new!r} here{more}"
+            f"{allowed}; pick another workdir or delete this one"
+        )
+
+
+@dataclass
+class Run:
+    """An opened run: its checkpoints (holding the workdir lock), restored state and log."""
+
+    workdir: pathlib.Path
+    ckpts: "Checkpoints"
+    state: PyTree
+    start: int
+    log: "MetricsLog"
+
+
+def open_run(
+    workdir: str | pathlib.Path,
+    cfg: Any,
+    state: PyTree,
+    *,
+    read_config: Callable[[dict], Any],
+    extends: Sequence[str] = (),
+    sidecars: dict[str, dict] | None = None,
+    desc: str = "",
+) -> Run:
+    """Opens a run for training: lock the workdir, check the saved config against `cfg`
+    (`check_resumable`), restore the latest checkpoint into `state`'s structure, and only then
+    write `config.json` (and the `sidecars`). A refused or failed open leaves the run as it was.
+
+    Raises:
+      WorkdirInUse: another process trains in `workdir`.
+      ValueError: the run there has other settings, or its checkpoint does not fit `state`.
+    """
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    lock = WorkdirLock(workdir)
+    try:
+        resuming = has_checkpoint(workdir)
+        if resuming:
+            check_resumable(workdir, cfg, read_config, extends, sidecars)
+        ckpts = Checkpoints(workdir, keep=cfg.keep)
+        start = 0
+        if resuming:
+            try:
+                state = _restore_or_explain(ckpts, state)
+            except BaseException:
+                ckpts.close()
+                raise
+            start = int(state.step)
+            if desc:
+                print(f"[{desc}] resuming from step {start} in {workdir}")
+        (workdir / "config.json").write_text(config_json(cfg))
+        for name, content in (sidecars or {}).items():
+            (workdir / name).write_text(json.dumps(content))
+        log = MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+    except BaseException:
+        lock.release()
+        raise
+    ckpts.lock = lock
+    return Run(workdir, ckpts, state, start, log)
+
+
+def load_run(
+    workdir: str | pathlib.Path,
+    read_config: Callable[[dict], Any],
+    make_state: Callable[[Any], PyTree],
+    *,
+    which: str = "best",
+    what: str = "a training run",
+    hint: str = "",
+) -> tuple[PyTree, Any]:
+    """(state, config) of a finished or interrupted run: the `which` ("best" or "latest")
+    checkpoint, or the latest one where there is no best, restored into `make_state(config)`."""
+    workdir = pathlib.Path(workdir)
+    path = workdir / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{workdir} is not {what} (no config.json){'; ' + hint if hint else ''}")
+    try:
+        cfg = read_config(json.loads(path.read_text()))
+    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable config ({type(e).__name__}: {e})") from None
+    ckpts = Checkpoints(workdir, keep=cfg.keep)
+    try:
+        try:
+            state = _restore_or_explain(ckpts, make_state(cfg), which)
+        except FileNotFoundError:
+            state = _restore_or_explain(ckpts, make_state(cfg), "latest")
+    finally:
+        ckpts.close()
+    return state, cfg
+
+
+# ---------------------------------------------------------------------------------------------
+# Schedules shared by the trainers.
+
+
+def lr_schedule(lr: float, decay_steps: int, decay_rate: float) -> optax.Schedule:
+    """PCN's and PointNet's staircase decay: lr x decay_rate every decay_steps."""
+    return optax.exponential_decay(lr, decay_steps, decay_rate, staircase=True)
+
+
+def steps_per_epoch(n_items: int, per_step: int) -> int:
+    """Steps that show each of n_items once, per_step a step (at least 1: fewer items wrap)."""
+    if per_step < 1:
+        raise ValueError(f"items per step must be positive, got {per_step}")
+    return max(1, n_items // per_step)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,15 +383,18 @@ def has_checkpoint(workdir: str | pathlib.Path) -> bool:
 
 class MetricsLog:
     """Append-only JSONL of `{"step", "split", ...}` rows. On resume, rows past the restored step
-    are dropped, so an interrupted and resumed run logs each step once."""
+    are dropped, so an interrupted and resumed run logs each step once; a torn last line (a
+    crash in the middle of a write) is dropped with a warning."""
 
     def __init__(self, path: pathlib.Path, resume_step: int = 0):
         self.path = pathlib.Path(path)
-        rows = read_metrics(self.path) if self.path.exists() else []
+        rows = read_metrics(self.path, drop_torn=True) if self.path.exists() else []
         kept = [r for r in rows if r.get("step", 0) <= resume_step]
-        with open(self.path, "w") as f:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w") as f:
             for r in kept:
                 f.write(json.dumps(r) + "\n")
+        os.replace(tmp, self.path)  # a crash here keeps the old log whole
 
     def write(self, step: int, split: str, values: dict) -> None:
         row = {"step": int(step), "split": split, "time": time.time()}
@@ -184,9 +413,30 @@ def _to_py(v: Any) -> Any:
     return v
 
 
-def read_metrics(path: str | pathlib.Path) -> list[dict]:
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+def read_metrics(path: str | pathlib.Path, *, drop_torn: bool = False) -> list[dict]:
+    """The rows of a metrics JSONL file.
+
+    Raises:
+      ValueError: a line is not a JSON object (naming the file and line). With `drop_torn`, a
+        bad last line is dropped with a warning on stderr instead.
+    """
+    lines = pathlib.Path(path).read_text().splitlines()
+    last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict):
+                raise ValueError("not an object")
+        except ValueError as e:
+            if drop_torn and i == last:
+                print(f"[metrics] {path}: dropped a torn last line {i + 1} (a write cut short)", file=sys.stderr)
+                break
+            raise ValueError(f"{path}: line {i + 1} is not a JSON row ({e}); the metrics log is damaged") from None
+        rows.append(row)
+    return rows
 
 
 def plot_curves(metrics_path: pathlib.Path, out: pathlib.Path, keys: dict[str, list[str]]) -> None:
@@ -230,6 +480,14 @@ class LoopSpec:
     desc: str = "train"
 
 
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by a signal or Ctrl-C after saving the checkpoint of `step`."""
+
+    def __init__(self, step: int, signum: int = signal.SIGINT):
+        super().__init__(f"interrupted at step {step} by signal {signum}")
+        self.step, self.signum = step, signum
+
+
 def run_loop(
     spec: LoopSpec,
     state: PyTree,
@@ -242,12 +500,15 @@ def run_loop(
 ) -> PyTree:
     """Runs steps `start_step .. spec.num_steps`, evaluating, logging and checkpointing.
 
-    `evaluate(state, step) -> (metrics, score)` where lower score is better. A KeyboardInterrupt
-    saves the current state before it propagates, so re-running the same command resumes.
+    `evaluate(state, step) -> (metrics, score)` where lower score is better. SIGTERM and Ctrl-C
+    only raise a flag; the loop acts on it between steps, once the step's validation row and
+    checkpoints are written, then raises `Interrupted` (a KeyboardInterrupt), so re-running the
+    same command resumes. A second Ctrl-C interrupts at once (and still saves what it can).
     """
     step = start_step
     bar = tqdm(total=spec.num_steps, initial=step, desc=spec.desc, dynamic_ncols=True)
-    restore_sigterm = _sigterm_as_interrupt()
+    stop = _StopFlag()
+    restore_signals = stop.install()
     t_last, n_last = time.perf_counter(), step
     try:
         while step < spec.num_steps:
@@ -269,27 +530,62 @@ def run_loop(
                 bar.write(f"[{spec.desc}] step {step}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in values.items() if not isinstance(v, dict)))
             if step % spec.ckpt_every == 0 or step == spec.num_steps:
                 ckpts.save(step, state, spec.meta)
-    except KeyboardInterrupt:
+            if stop.signum is not None:
+                raise Interrupted(step, stop.signum)
+    except KeyboardInterrupt as e:
         bar.write(f"[{spec.desc}] interrupted at step {step}: saving a checkpoint before exit")
         ckpts.save(step, state, spec.meta, force=True)
         ckpts.close()
+        if isinstance(e, Interrupted):
+            raise
+        raise Interrupted(step) from None
+    except BaseException:
+        ckpts.close()  # releases the workdir lock
         raise
     finally:
         bar.close()
-        restore_sigterm()
+        restore_signals()
     return state
 
 
-def _sigterm_as_interrupt() -> Callable[[], None]:
-    """SIGTERM (a `kill`, a scheduler's preemption) saves and exits like Ctrl-C does."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
+class _StopFlag:
+    """SIGTERM (a `kill`, a scheduler's preemption) and Ctrl-C set `signum`; the loop checks it
+    between steps. The handler never raises while a save or a host callback runs, except on a
+    second Ctrl-C, which a user means as 'now'."""
 
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+    def __init__(self):
+        self.signum: int | None = None
 
-    old = signal.signal(signal.SIGTERM, handler)
-    return lambda: signal.signal(signal.SIGTERM, old)
+    def install(self) -> Callable[[], None]:
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def handler(signum, frame):
+            if self.signum is not None and signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            self.signum = signum
+            # os.write, not print: a handler that interrupts a print must not print.
+            os.write(2, f"\n[signal {signum}] stopping after this step (Ctrl-C again: now)\n".encode())
+
+        old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+        return lambda: [signal.signal(s, h) for s, h in old.items()]
+
+
+def cli(body: Callable[[], Any], workdir: str | pathlib.Path, prog: str) -> Any:
+    """Runs a trainer's command line body: a known error prints one line and exits with status 2;
+    an interrupt says what was saved and exits with 128 + the signal's number."""
+    try:
+        return body()
+    except Interrupted as e:
+        print(f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
+              "re-run the same command to resume", file=sys.stderr)
+        raise SystemExit(128 + int(e.signum)) from None
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted before training began; nothing was saved", file=sys.stderr)
+        raise SystemExit(128 + int(signal.SIGINT)) from None
+    except (ValueError, FileNotFoundError, WorkdirInUse) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def _fmt(v: Any) -> str:
