@@ -29,8 +29,10 @@ def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path
     sources = {p.resolve() for p in inputs}
     for dst in outputs:
         if dst.resolve() in sources:
-            raise ValueError(f"output {dst} is one of the inputs; writing it would replace the scan. "
-                             "Pick another -o")
+            raise ValueError(
+                f"output {dst} is one of the inputs; writing it would replace the scan. "
+                "Pick another -o"
+            )
     return outputs
 
 

@@ -209,11 +209,14 @@ def load_weights(path: str | pathlib.Path):
         raise
     except Exception as e:  # np.load and the zip reader raise many types for a bad file
         raise ValueError(
-            f"{path}: not a readable weights file ({type(e).__name__}: {e}); expected an .npz written "
-            "by `dpcgjax export-weights` (save_weights)"
+            f"{path}: not a readable weights file ({type(e).__name__}: {e}); "
+            "expected an .npz written by `dpcgjax export-weights` (save_weights)"
         ) from None
     if not groups["ed"]:
-        raise ValueError(f"{path}: holds no encoder-decoder parameters; expected a file of `dpcgjax export-weights`")
+        raise ValueError(
+            f"{path}: holds no encoder-decoder parameters; "
+            "expected a file of `dpcgjax export-weights`"
+        )
     ed_params = traverse_util.unflatten_dict(groups["ed"], sep="/")
     g_params = traverse_util.unflatten_dict(groups["g"], sep="/") if groups["g"] else None
     return ed_params, ed_cfg, g_params, gan_cfg
@@ -254,7 +257,10 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
             raise ValueError(f"{path} holds no generator; import it without a GAN folder")
         gstate = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(gan_cfg.seed))
         # The step where the preset ends: known when the pairs are capped (max_pairs), else 0.
-        steps = gan_cfg.epochs * loop.steps_per_epoch(gan_cfg.max_pairs, pairs_per_step(gan_cfg)) if gan_cfg.max_pairs else 0
+        steps = 0
+        if gan_cfg.max_pairs:
+            per_epoch = loop.steps_per_epoch(gan_cfg.max_pairs, pairs_per_step(gan_cfg))
+            steps = gan_cfg.epochs * per_epoch
         gstate = gstate.replace(g=gstate.g.replace(params=g_params, step=steps), step=jax.numpy.asarray(steps, jax.numpy.int32))
         write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
         (pathlib.Path(gan_dir) / "ed.json").write_text(

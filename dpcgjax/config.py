@@ -218,11 +218,13 @@ class ClassifierConfig:
     name: str = "paper"
 
     def __post_init__(self):
-        positive = {k: getattr(self, k) for k in ("n_points", "batch_size", "steps", "lr_decay_steps",
-                                                    "n_classes", "eval_every", "ckpt_every", "keep")}
+        names = ("n_points", "batch_size", "steps", "lr_decay_steps", "n_classes", "eval_every",
+                 "ckpt_every", "keep")
+        positive = {k: getattr(self, k) for k in names}
         bad = [k for k, v in positive.items() if int(v) != v or v < 1]
         if bad:
-            raise ValueError(f"ClassifierConfig: {bad} must be positive integers, got {[positive[k] for k in bad]}")
+            got = [positive[k] for k in bad]
+            raise ValueError(f"ClassifierConfig: {bad} must be positive integers, got {got}")
         lo, hi = self.scale_range
         if not (self.lr > 0 and 0 < lo <= hi and self.jitter >= 0 and self.jitter_clip >= 0
                 and 0 <= self.dropout_rate < 1):
@@ -236,9 +238,9 @@ def _classifier_cpu() -> ClassifierConfig:
 
 
 def _classifier_tiny() -> ClassifierConfig:
-    return ClassifierConfig(name="tiny", n_points=256, batch_size=8, steps=40, lr=2e-3, lr_decay_steps=1_000,
-                            point_mlp=(32, 64, 128), head_mlp=(64, 32), dropout_rate=0.0,
-                            eval_every=40, ckpt_every=20)
+    return ClassifierConfig(name="tiny", n_points=256, batch_size=8, steps=40, lr=2e-3,
+                            lr_decay_steps=1_000, point_mlp=(32, 64, 128), head_mlp=(64, 32),
+                            dropout_rate=0.0, eval_every=40, ckpt_every=20)
 
 
 CLASSIFIER_PRESETS = {"paper": ClassifierConfig, "cpu": _classifier_cpu, "tiny": _classifier_tiny}
@@ -247,7 +249,8 @@ CLASSIFIER_PRESETS = {"paper": ClassifierConfig, "cpu": _classifier_cpu, "tiny":
 def classifier_preset(name: str) -> ClassifierConfig:
     """The classifier config of a named preset: ``paper``, ``cpu`` (2 cores) or ``tiny`` (tests)."""
     if name not in CLASSIFIER_PRESETS:
-        raise ValueError(f"unknown classifier preset {name!r}; choose one of {sorted(CLASSIFIER_PRESETS)}")
+        choices = sorted(CLASSIFIER_PRESETS)
+        raise ValueError(f"unknown classifier preset {name!r}; choose one of {choices}")
     return CLASSIFIER_PRESETS[name]()
 
 

@@ -217,7 +217,7 @@ def test_inputs_of_one_stem_get_distinct_outputs(tmp_path):
     assert len(set(outs)) == 3
     assert [o.name for o in outs] == ["scan_completed.ply", "scan-2_completed.ply", "other_completed.ply"]
     with pytest.raises(ValueError, match="one of the inputs"):
-        _outputs([tmp_path / "out" / "x_completed.ply", a], tmp_path / "out")
+        _outputs([a, b, tmp_path / "out" / "scan-2_completed.ply"], tmp_path / "out")
 
 
 def test_cli_checks_the_point_minimum_on_the_files_own_points(tmp_path):
@@ -232,3 +232,14 @@ def test_demo_writes_outside_the_tracked_results():
 
     out = build_parser().parse_args(["demo"]).out
     assert not out.startswith("results")
+
+
+def test_an_unknown_experiment_model_is_named_as_a_model(tmp_path, capsys):
+    from experiments import masking_sweep
+
+    argv = ["--config", "tiny", "--models", "foo", "--runs", str(tmp_path), "--out", str(tmp_path),
+            "--data", str(tmp_path / "nowhere")]
+    with pytest.raises(SystemExit) as e:
+        masking_sweep.main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--models" in err and "foo" in err and "--decoder" not in err

@@ -252,8 +252,9 @@ def _build_in_subprocess(root: pathlib.Path, per_category: int, seed: int, worke
     env = dict(os.environ)
     package_parent = str(pathlib.Path(dpcgjax.__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
-    cmd = [sys.executable, "-m", "dpcgjax.data", "build", "--out", str(root), "--per-category", str(per_category),
-           "--seed", str(seed), "--workers", str(workers), "--categories", ",".join(categories)]
+    cmd = [sys.executable, "-m", "dpcgjax.data", "build", "--out", str(root),
+           "--per-category", str(per_category), "--seed", str(seed), "--workers", str(workers),
+           "--categories", ",".join(categories)]
     done = subprocess.run(cmd + ([] if progress else ["--quiet"]), env=env)
     if done.returncode != 0:
         raise ValueError(f"building the synthetic data in {root} failed (status {done.returncode}; "

@@ -130,7 +130,8 @@ def _tree_query(points: np.ndarray, valid: np.ndarray, queries: np.ndarray) -> n
         return np.zeros(len(queries), np.int32)
     all_valid = keep.size == len(points)
     # NaN/inf only reach here inside jit; any index will do, the distances come out NaN.
-    points, queries = np.nan_to_num(points, posinf=0.0, neginf=0.0), np.nan_to_num(queries, posinf=0.0, neginf=0.0)
+    points = np.nan_to_num(points, posinf=0.0, neginf=0.0)
+    queries = np.nan_to_num(queries, posinf=0.0, neginf=0.0)
     tree = cKDTree(points if all_valid else points[keep])
     _, i = tree.query(queries, k=1, workers=-1)
     return (i if all_valid else keep[i]).astype(np.int32)

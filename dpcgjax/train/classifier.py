@@ -268,8 +268,8 @@ def _eval_items(root: pathlib.Path, cfg: ClassifierConfig):
 
 def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
     summary_path = workdir / "summary.json"
-    run = loop.open_run(workdir, cfg, create_train_state(cfg, jax.random.key(cfg.seed)), read_config=read_config,
-                        extends=("steps",))
+    state = create_train_state(cfg, jax.random.key(cfg.seed))
+    run = loop.open_run(workdir, cfg, state, read_config=read_config, extends=("steps",))
     ckpts, state, start, log = run.ckpts, run.state, run.start, run.log
     if start >= cfg.steps and summary_path.exists():
         ckpts.close()
@@ -309,9 +309,10 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
 
 def load_classifier(workdir: str | pathlib.Path):
     """(params, ClassifierConfig) of a finished or interrupted run in ``workdir``."""
-    state, cfg = loop.load_run(workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)),
-                               which="latest", what="a classifier run",
-                               hint="train one with train_classifier first")
+    state, cfg = loop.load_run(
+        workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which="latest",
+        what="a classifier run", hint="train one with train_classifier first",
+    )
     return state.params, cfg
 
 

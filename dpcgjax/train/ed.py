@@ -198,8 +198,10 @@ def read_config(d: dict) -> C.EDConfig:
 
 def load_ed(workdir: str | pathlib.Path, which: str = "best"):
     """(params, EDConfig) of a trained encoder-decoder run."""
-    state, cfg = loop.load_run(workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which=which,
-                               what="an encoder-decoder run", hint="run `make train-ed` first")
+    state, cfg = loop.load_run(
+        workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which=which,
+        what="an encoder-decoder run", hint="run `make train-ed` first",
+    )
     return state.params, cfg
 
 

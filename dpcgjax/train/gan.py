@@ -180,8 +180,8 @@ def masked_items(completes: np.ndarray, labels: np.ndarray, ratio: float, seed: 
     return partials, completes, labels
 
 
-def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items, ecfg: EvalConfig, desc="",
-            dpcg_metrics: dict | None = None) -> dict:
+def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items, ecfg: EvalConfig,
+            desc="", dpcg_metrics: dict | None = None) -> dict:
     """EMD x10 / CD of N-DPC (ED alone) and DPCG-Net (ED + G) on the same items.
 
     `dpcg_metrics`: DPCG-Net's `evaluate` on these items, where the caller already has it.
@@ -189,7 +189,9 @@ def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items
     ned = lambda pts: complete_batch(ed_params, None, pts, model_cfg=ed_cfg.model)["dense"]  # noqa: E731
     dpcg = lambda pts: complete_batch(ed_params, g_params, pts, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]  # noqa: E731
     a = evaluate(ned, *items, ecfg, desc=f"{desc} ned")
-    b = dpcg_metrics if dpcg_metrics is not None else evaluate(dpcg, *items, ecfg, desc=f"{desc} dpcg")
+    b = dpcg_metrics
+    if b is None:
+        b = evaluate(dpcg, *items, ecfg, desc=f"{desc} dpcg")
     return {"ned": a, "dpcg": b, "rel_change_emd": (b["emd_x10"] - a["emd_x10"]) / a["emd_x10"]}
 
 
@@ -205,8 +207,9 @@ def train_and_evaluate(
     root = pathlib.Path(data) if data else _ed_data_root(ed_workdir, ed_cfg)
     dim = ed_cfg.model.gfv_dim
     ed_json = {"ed_workdir": str(pathlib.Path(ed_workdir).absolute()), "data_root": str(root)}
-    run = loop.open_run(workdir, cfg, create_gan_state(cfg, dim, jax.random.key(cfg.seed)), read_config=read_config,
-                        extends=("epochs",), sidecars={"ed.json": ed_json}, desc="train-gan")
+    state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
+    run = loop.open_run(workdir, cfg, state, read_config=read_config, extends=("epochs",),
+                        sidecars={"ed.json": ed_json}, desc="train-gan")
     ckpts, start, log = run.ckpts, run.start, run.log
 
     n_input = ed_cfg.data.n_input
@@ -263,12 +266,13 @@ def train_and_evaluate(
         {"train": ["loss_d", "loss_g", "g_adv", "g_feat", "l1_gx_y"], "val": ["l1_gx_y", "l1_x_y", "emd_x10"]},
     )
     g_params = state.g.params
+    dpcg_depth = last["metrics"] if last.get("step") == int(state.step) else None
     summary = {
         "step": int(state.step),
         "wall_s": wall,
         "feature_cache_s": t_feat,
         "depth": compare(ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth",
-                         dpcg_metrics=last["metrics"] if last.get("step") == int(state.step) else None),
+                         dpcg_metrics=dpcg_depth),
         "mask80": compare(ed_params, g_params, ed_cfg, cfg, masked_items(val_items[1], val_items[2], 0.8, cfg.seed), ecfg, "mask80"),
     }
     (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -292,8 +296,10 @@ def read_config(d: dict) -> C.GANConfig:
 
 def load_gan(workdir: str | pathlib.Path, dim: int, which: str = "best"):
     """(g_params, GANConfig) of a trained GAN run."""
-    state, cfg = loop.load_run(workdir, read_config, lambda c: create_gan_state(c, dim, jax.random.key(0)), which=which,
-                               what="a GAN run", hint="run `make train-gan` first")
+    state, cfg = loop.load_run(
+        workdir, read_config, lambda c: create_gan_state(c, dim, jax.random.key(0)), which=which,
+        what="a GAN run", hint="run `make train-gan` first",
+    )
     return state.g.params, cfg
 
 

@@ -10,6 +10,7 @@ between steps, JSONL metrics, a tqdm bar, `curves.png` and the trainers' one-lin
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import json
 import logging
@@ -19,7 +20,6 @@ import signal
 import sys
 import threading
 import time
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
@@ -79,7 +79,9 @@ class Checkpoints:
         # Synchronous saves: a run interrupted right after `save` must find the files there.
         self.latest = ocp.CheckpointManager(
             self.workdir / "checkpoints",
-            options=ocp.CheckpointManagerOptions(max_to_keep=self.keep, enable_async_checkpointing=False),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=self.keep, enable_async_checkpointing=False
+            ),
             item_names=("state", "meta"),
         )
         self.best = ocp.CheckpointManager(
@@ -99,7 +101,9 @@ class Checkpoints:
             return
         self.latest.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+            ),
             force=force,
         )
 
@@ -108,7 +112,9 @@ class Checkpoints:
             return
         self.best.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+            ),
             metrics={"score": float(score)},
             force=True,
         )
@@ -116,7 +122,9 @@ class Checkpoints:
     def latest_step(self) -> int | None:
         return self.latest.latest_step()
 
-    def restore(self, target: PyTree, *, which: str = "latest", step: int | None = None) -> tuple[PyTree, dict]:
+    def restore(
+        self, target: PyTree, *, which: str = "latest", step: int | None = None
+    ) -> tuple[PyTree, dict]:
         """Restores into the structure of `target` (a state or its abstract shape tree)."""
         mngr = self.latest if which == "latest" else self.best
         if step is None:
@@ -126,7 +134,9 @@ class Checkpoints:
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
         out = mngr.restore(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
         )
         return out["state"], dict(out["meta"])
 
@@ -235,7 +245,9 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def changed_settings(saved: dict, wanted: dict, extends: Sequence[str] = ()) -> list[tuple[str, Any, Any]]:
+def changed_settings(
+    saved: dict, wanted: dict, extends: Sequence[str] = ()
+) -> list[tuple[str, Any, Any]]:
     """(dotted key, saved value, wanted value) of every setting that differs, except `extends`."""
     a, b = _flat(json.loads(json.dumps(saved))), _flat(json.loads(json.dumps(wanted)))
     keys = sorted(set(a) | set(b))
@@ -345,7 +357,9 @@ def load_run(
     workdir = pathlib.Path(workdir)
     path = workdir / "config.json"
     if not path.exists():
-        raise FileNotFoundError(f"{workdir} is not {what} (no config.json){'; ' + hint if hint else ''}")
+        raise FileNotFoundError(
+            f"{workdir} is not {what} (no config.json){'; ' + hint if hint else ''}"
+        )
     try:
         cfg = read_config(json.loads(path.read_text()))
     except (json.JSONDecodeError, TypeError, ValueError) as e:
@@ -432,9 +446,14 @@ def read_metrics(path: str | pathlib.Path, *, drop_torn: bool = False) -> list[d
                 raise ValueError("not an object")
         except ValueError as e:
             if drop_torn and i == last:
-                print(f"[metrics] {path}: dropped a torn last line {i + 1} (a write cut short)", file=sys.stderr)
+                print(
+                    f"[metrics] {path}: dropped a torn last line {i + 1} (a write cut short)",
+                    file=sys.stderr,
+                )
                 break
-            raise ValueError(f"{path}: line {i + 1} is not a JSON row ({e}); the metrics log is damaged") from None
+            raise ValueError(
+                f"{path}: line {i + 1} is not a JSON row ({e}); the metrics log is damaged"
+            ) from None
         rows.append(row)
     return rows
 
@@ -450,7 +469,11 @@ def plot_curves(metrics_path: pathlib.Path, out: pathlib.Path, keys: dict[str, l
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.5), squeeze=False)
     for ax, (split, names) in zip(axes[0], keys.items()):
         for name in names:
-            pts = [(r["step"], r[name]) for r in rows if r["split"] == split and isinstance(r.get(name), (int, float))]
+            pts = [
+                (r["step"], r[name])
+                for r in rows
+                if r["split"] == split and isinstance(r.get(name), (int, float))
+            ]
             if pts:
                 s, v = zip(*pts)
                 ax.plot(s, v, label=name)
@@ -527,7 +550,12 @@ def run_loop(
                 values, score = evaluate(state, step)
                 log.write(step, "val", values)
                 ckpts.save_best(step, state, spec.meta, score)
-                bar.write(f"[{spec.desc}] step {step}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in values.items() if not isinstance(v, dict)))
+                bar.write(
+                    f"[{spec.desc}] step {step}: "
+                    + ", ".join(
+                        f"{k}={_fmt(v)}" for k, v in values.items() if not isinstance(v, dict)
+                    )
+                )
             if step % spec.ckpt_every == 0 or step == spec.num_steps:
                 ckpts.save(step, state, spec.meta)
             if stop.signum is not None:
@@ -565,7 +593,9 @@ class _StopFlag:
                 raise KeyboardInterrupt
             self.signum = signum
             # os.write, not print: a handler that interrupts a print must not print.
-            os.write(2, f"\n[signal {signum}] stopping after this step (Ctrl-C again: now)\n".encode())
+            os.write(
+                2, f"\n[signal {signum}] stopping after this step (Ctrl-C again: now)\n".encode()
+            )
 
         old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
         return lambda: [signal.signal(s, h) for s, h in old.items()]
@@ -577,8 +607,11 @@ def cli(body: Callable[[], Any], workdir: str | pathlib.Path, prog: str) -> Any:
     try:
         return body()
     except Interrupted as e:
-        print(f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
-              "re-run the same command to resume", file=sys.stderr)
+        print(
+            f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
+            "re-run the same command to resume",
+            file=sys.stderr,
+        )
         raise SystemExit(128 + int(e.signum)) from None
     except KeyboardInterrupt:
         print(f"\n{prog}: interrupted before training began; nothing was saved", file=sys.stderr)

@@ -11,10 +11,14 @@ from dpcgjax.losses import chamfer, emd
 
 def _pair(n=64, b=2, seed=0):
     rng = np.random.default_rng(seed)
-    return rng.normal(size=(b, n, 3)).astype(np.float32), rng.normal(size=(b, n, 3)).astype(np.float32)
+    return rng.normal(size=(b, n, 3)).astype(np.float32), rng.normal(size=(b, n, 3)).astype(
+        np.float32
+    )
 
 
-@pytest.mark.parametrize("options", [{}, {"method": "sinkhorn"}, {"exact_max": 16}])  # 16: the sparse path
+@pytest.mark.parametrize(
+    "options", [{}, {"method": "sinkhorn"}, {"exact_max": 16}]
+)  # 16: the sparse path
 @pytest.mark.parametrize("jit", [False, True])
 def test_grad_of_eval_emd_raises_instead_of_zeros(options, jit):
     x, y = _pair()
@@ -71,5 +75,7 @@ def test_masked_nan_padding_does_not_poison_chamfer():
     xm[0, 5] = False
     clean = chamfer(np.delete(x, 5, axis=1), y, backend="brute")
     for backend in ("brute", "kdtree"):
-        got = jax.jit(lambda a, b, m: chamfer(a, b, x_mask=m, backend=backend))(_with_nan(x, 0), y, xm)
+        got = jax.jit(lambda a, b, m: chamfer(a, b, x_mask=m, backend=backend))(
+            _with_nan(x, 0), y, xm
+        )
         np.testing.assert_allclose(np.asarray(got), np.asarray(clean), rtol=1e-5)

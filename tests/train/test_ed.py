@@ -121,7 +121,8 @@ def test_resume_is_bit_for_bit(tmp_path, tiny_ed_cfg, tiny_ed_run):
 
 
 def test_refuses_to_resume_a_different_model(tmp_path, tiny_ed_cfg):
-    ed.train_and_evaluate(dataclasses.replace(tiny_ed_cfg, num_steps=2, eval_every=2, ckpt_every=2), tmp_path)
-    other = dataclasses.replace(tiny_ed_cfg, model=dataclasses.replace(tiny_ed_cfg.model, n_coarse=16))
+    short = dataclasses.replace(tiny_ed_cfg, num_steps=2, eval_every=2, ckpt_every=2)
+    ed.train_and_evaluate(short, tmp_path)
+    other = dataclasses.replace(short, model=dataclasses.replace(short.model, n_coarse=16))
     with pytest.raises(ValueError, match="model.n_coarse is 32 there, 16 here"):
         ed.train_and_evaluate(other, tmp_path)

@@ -54,8 +54,14 @@ def _batches():
 
 
 def _spec(n=6, eval_every=3):
-    return loop.LoopSpec(num_steps=n, batch_size=2, ckpt_every=100, eval_every=eval_every, meta={},
-                         postfix=lambda m: {})
+    return loop.LoopSpec(
+        num_steps=n,
+        batch_size=2,
+        ckpt_every=100,
+        eval_every=eval_every,
+        meta={},
+        postfix=lambda m: {},
+    )
 
 
 def _open(workdir, cfg=_Cfg(), **kw):
@@ -64,8 +70,16 @@ def _open(workdir, cfg=_Cfg(), **kw):
 
 def _finished(workdir, cfg=_Cfg()):
     run = _open(workdir, cfg)
-    loop.run_loop(_spec(cfg.steps), run.state, run.start, _step, _batches(), lambda s, k: ({"v": 1.0}, 1.0),
-                  run.ckpts, run.log)
+    loop.run_loop(
+        _spec(cfg.steps),
+        run.state,
+        run.start,
+        _step,
+        _batches(),
+        lambda s, k: ({"v": 1.0}, 1.0),
+        run.ckpts,
+        run.log,
+    )
     run.ckpts.close()
 
 
@@ -107,7 +121,9 @@ def test_sigterm_inside_a_save_lets_it_finish(tmp_path):
     run.ckpts.latest.save = save
     spec = dataclasses.replace(_spec(), ckpt_every=2)
     with pytest.raises(loop.Interrupted) as e:
-        loop.run_loop(spec, run.state, 0, _step, _batches(), lambda s, k: ({}, 0.0), run.ckpts, run.log)
+        loop.run_loop(
+            spec, run.state, 0, _step, _batches(), lambda s, k: ({}, 0.0), run.ckpts, run.log
+        )
     assert e.value.step == 2
     run = _open(tmp_path)
     assert run.start == 2
@@ -126,7 +142,9 @@ def test_sigterm_inside_a_host_callback_is_no_xla_error(tmp_path):
 
     run = _open(tmp_path)
     with pytest.raises(loop.Interrupted) as e:
-        loop.run_loop(_spec(), run.state, 0, step, _batches(), lambda s, k: ({}, 0.0), run.ckpts, run.log)
+        loop.run_loop(
+            _spec(), run.state, 0, step, _batches(), lambda s, k: ({}, 0.0), run.ckpts, run.log
+        )
     assert e.value.step == 1
 
 
@@ -146,16 +164,34 @@ HOLD = textwrap.dedent(
 
 def test_a_second_process_fails_with_one_line(tmp_path):
     env = dict(os.environ, PYTHONPATH=REPO)
-    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(loop.WorkdirInUse, match=f"pid {holder.pid}") as e:
             _open(tmp_path)
         assert "\n" not in str(e.value)
         assert not (tmp_path / "config.json").exists()
-        out = subprocess.run([sys.executable, "-m", "dpcgjax.train.ed", "--config", "tiny", "--workdir", str(tmp_path)],
-                             capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
-        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "in use" in out.stderr
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "dpcgjax.train.ed",
+                "--config",
+                "tiny",
+                "--workdir",
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=300,
+            cwd=tmp_path,
+        )
+        assert (
+            out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "in use" in out.stderr
+        )
     finally:
         holder.kill()
         holder.wait()
@@ -176,7 +212,9 @@ def test_the_lock_is_released_on_close_and_taken_over_within_a_process(tmp_path)
 
 def test_a_torn_last_line_is_dropped_on_resume(tmp_path, capsys):
     path = tmp_path / "metrics.jsonl"
-    path.write_text('{"step": 1, "split": "train"}\n{"step": 2, "split": "train"}\n{"step": 3, "spl')
+    path.write_text(
+        '{"step": 1, "split": "train"}\n{"step": 2, "split": "train"}\n{"step": 3, "spl'
+    )
     log = loop.MetricsLog(path, resume_step=3)
     assert "torn last line" in capsys.readouterr().err
     log.write(3, "train", {"loss": 1.0})
@@ -233,7 +271,9 @@ def test_ed_refuses_another_data_root_on_resume(tmp_path, tiny_ed_cfg):
         ed.train_and_evaluate(short, tmp_path)
     assert spy.call_count == 1  # the loop's evaluation of the last step is the final one
     before = (tmp_path / "config.json").read_bytes()
-    other = dataclasses.replace(short, data=dataclasses.replace(short.data, root=str(tmp_path / "elsewhere")))
+    other = dataclasses.replace(
+        short, data=dataclasses.replace(short.data, root=str(tmp_path / "elsewhere"))
+    )
     with pytest.raises(ValueError, match="data.root"):
         ed.train_and_evaluate(other, tmp_path)
     assert (tmp_path / "config.json").read_bytes() == before
@@ -255,10 +295,13 @@ def test_gan_compare_reuses_the_last_validation(tiny_gan_run):
     assert summary["depth"]["dpcg"]["emd_x10"] == pytest.approx(last_val["emd_x10"])
 
 
-@pytest.mark.parametrize("change, setting", [({"chunk": 16}, "chunk"), ({"feature_loss": "l2"}, "feature_loss"),
-                                             ({"name": "cpu"}, "name")])
-def test_gan_rerun_with_other_settings_is_refused_and_the_run_still_loads(tiny_gan_run, tiny_ed_run, change,
-                                                                           setting):
+@pytest.mark.parametrize(
+    "change, setting",
+    [({"chunk": 16}, "chunk"), ({"feature_loss": "l2"}, "feature_loss"), ({"name": "cpu"}, "name")],
+)
+def test_gan_rerun_with_other_settings_is_refused_and_the_run_still_loads(
+    tiny_gan_run, tiny_ed_run, change, setting
+):
     workdir, summary, _ = tiny_gan_run
     files = {p: (workdir / p).read_bytes() for p in ("config.json", "ed.json", "summary.json")}
     _, cfg = C.preset("tiny")
@@ -318,8 +361,14 @@ def test_a_script_without_main_guard_runs_once(tmp_path):
     script = tmp_path / "train_me.py"
     script.write_text(UNGUARDED)
     env = dict(os.environ, PYTHONPATH=REPO)
-    out = subprocess.run([sys.executable, str(script), str(tmp_path / "data")], capture_output=True, text=True,
-                         env=env, timeout=600, cwd=tmp_path)
+    out = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "data")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("SCRIPT RAN") == 1
     assert (tmp_path / "data" / "PCN.json").exists()
