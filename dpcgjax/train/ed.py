@@ -24,15 +24,11 @@ from dpcgjax import config as C
 from dpcgjax.completion import complete_batch
 from dpcgjax.data.augment import augment_batch
 from dpcgjax.data.pcn import PackedSplit, load_packed
-from dpcgjax.data.pipeline import batch_iterator, steps_per_epoch
+from dpcgjax.data.pipeline import batch_iterator
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.completion import ed_loss
 from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.train import loop, sharding
-
-
-class TrainState(train_state.TrainState):
-    pass
 
 
 def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
@@ -47,20 +43,20 @@ def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
 
 
 def lr_schedule(cfg: C.EDConfig) -> optax.Schedule:
-    """PCN's staircase decay (lr x decay_rate every lr_decay_steps), or a linear warm-up then a
-    cosine decay to lr_min at lr_decay_steps."""
+    """The staircase decay every trainer uses (`loop.lr_schedule`), or a linear warm-up then a
+    cosine decay to lr_min at lr_decay_steps (`lr_kind="cosine"`)."""
     if cfg.lr_kind == "cosine":
         return optax.warmup_cosine_decay_schedule(
             0.0, cfg.lr, max(cfg.warmup_steps, 1), max(cfg.lr_decay_steps, cfg.warmup_steps + 1), cfg.lr_min
         )
-    return optax.exponential_decay(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate, staircase=True)
+    return loop.lr_schedule(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate)
 
 
-def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> TrainState:
+def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainState:
     model = AutoEncoder(cfg.model)
     dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
     params = model.init(rng, dummy)["params"]
-    return TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
+    return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
 
 
 def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
@@ -71,7 +67,7 @@ def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
     base_key = jax.random.key(cfg.seed)
 
     @partial(jax.jit, donate_argnums=(0,))
-    def train_step(state: TrainState, batch: dict):
+    def train_step(state: train_state.TrainState, batch: dict):
         key = jax.random.fold_in(base_key, state.step)  # resumed runs draw the same keys
         alpha = alpha_fn(state.step)
         grad_fn = jax.grad(ed_loss, has_aux=True)
@@ -87,7 +83,7 @@ def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
 def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Iterator[dict]:
     """An endless stream of training batches, deterministic by (seed, step): a resumed run at
     step s sees exactly the batches an uninterrupted run sees from step s."""
-    spe = steps_per_epoch(packed, cfg.batch_size)
+    spe = loop.steps_per_epoch(len(packed), cfg.batch_size)
     epoch, start = divmod(start_step, spe)
     step = start_step
     while True:
@@ -145,10 +141,9 @@ def eval_config(cfg: C.EDConfig) -> EvalConfig:
 def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     """Trains (or resumes) the encoder-decoder in `workdir`; returns the final validation metrics."""
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    _check_config_matches(workdir, cfg)
-    (workdir / "config.json").write_text(C.dumps(cfg))
-
+    run = loop.open_run(workdir, cfg, create_train_state(cfg, jax.random.key(cfg.seed)),
+                        read_config=read_config, extends=("num_steps",), desc="train-ed")
+    ckpts, start, log = run.ckpts, run.start, run.log
     root = resolve_data(cfg)
     train = load_packed(root, "train")
     val = load_packed(root, "val")
@@ -156,19 +151,21 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
 
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
-    ckpts, state, start = loop.resume(workdir, create_train_state(cfg, jax.random.key(cfg.seed)), cfg.keep, "train-ed")
+    state = run.state
     if start == 0 and cfg.init_from:
         state = state.replace(params=init_params(cfg.init_from, state.params))
         print(f"[train-ed] new run from the parameters of {cfg.init_from} (fresh optimiser)")
     state = sharding.replicate(state, mesh)
-    log = loop.MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
 
     step_fn = make_train_step(cfg)
     ecfg = eval_config(cfg)
 
+    last = {}  # the loop's evaluation of the final step is the run's final evaluation
+
     def do_eval(s, step):
         m = evaluate(_predictor(s.params, cfg.model), *val_items, ecfg)
+        last.update(step=step, metrics=m)
         return m, m["emd_x10"]
 
     spec = loop.LoopSpec(
@@ -184,7 +181,10 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
     batches = (sharding.shard_batch(b, mesh) for b in batches_from(train, cfg, start))
     state = loop.run_loop(spec, state, start, step_fn, batches, do_eval, ckpts, log)
     wall = time.perf_counter() - t0
-    final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
+    if last.get("step") == int(state.step):
+        final = last["metrics"]
+    else:  # a finished run, re-opened: the loop ran no step
+        final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
     ckpts.close()
     loop.plot_curves(
         workdir / "metrics.jsonl",
@@ -217,32 +217,16 @@ def _predictor(params, model_cfg: C.ModelConfig):
     return lambda points: complete_batch(params, None, points, model_cfg=model_cfg)["dense"]
 
 
-def _check_config_matches(workdir: pathlib.Path, cfg: C.EDConfig) -> None:
-    """Refuses to resume a run with a different model: the checkpoint would not fit."""
-    path = workdir / "config.json"
-    if path.exists() and loop.has_checkpoint(workdir):
-        old = C.from_dict(C.EDConfig, json.loads(path.read_text()))
-        if old.model != cfg.model:
-            raise ValueError(
-                f"{workdir} holds a run of a different model ({old.name}); pick another --workdir "
-                "or delete it"
-            )
+def read_config(d: dict) -> C.EDConfig:
+    return C.from_dict(C.EDConfig, d)
 
 
 def load_ed(workdir: str | pathlib.Path, which: str = "best"):
     """(params, EDConfig) of a trained encoder-decoder run."""
-    workdir = pathlib.Path(workdir)
-    path = workdir / "config.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{workdir} is not an encoder-decoder run (no config.json); run `make train-ed` first")
-    cfg = C.from_dict(C.EDConfig, json.loads(path.read_text()))
-    state = create_train_state(cfg, jax.random.key(0))
-    ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-    try:
-        state, _ = ckpts.restore(state, which=which)
-    except FileNotFoundError:
-        state, _ = ckpts.restore(state, which="latest")
-    ckpts.close()
+    state, cfg = loop.load_run(
+        workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which=which,
+        what="an encoder-decoder run", hint="run `make train-ed` first",
+    )
     return state.params, cfg
 
 
@@ -271,12 +255,7 @@ def main(argv=None) -> None:
     if args.init_from:
         cfg = dataclasses.replace(cfg, init_from=args.init_from)
     workdir = args.workdir or f"runs/ed-{args.config}"
-    try:
-        summary = train_and_evaluate(cfg, workdir)
-    except KeyboardInterrupt:
-        raise SystemExit(f"\ninterrupted: checkpoint saved in {workdir}; re-run the same command to resume")
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}")
+    summary = loop.cli(lambda: train_and_evaluate(cfg, workdir), workdir, "train-ed")
     v = summary["val"]
     print(f"done: {workdir}  step {summary['step']}  val EMD x10 {v['emd_x10']:.4f}  CD(paper) x1e3 {v['cd_paper_x1e3']:.3f}")
 
