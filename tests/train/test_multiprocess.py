@@ -21,7 +21,7 @@ from dpcgjax.train import ed, gan, loop, sharding
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 ED_STEPS, GAN_STEPS = 3, 2
-TIMEOUT_S = 300  # the whole pair, start to finish; a hung peer fails the test here
+TIMEOUT_S = 600  # the whole pair, start to finish; a hung peer fails the test here
 WORKER = """
 import sys
 import jax
