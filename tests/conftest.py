@@ -20,3 +20,20 @@ def shared_data() -> pathlib.Path:
     if not path.exists():
         pytest.skip("../shared/data is not present")
     return path
+
+
+def pytest_addoption(parser):
+    parser.addoption("--heavy", action="store_true", help="run tests marked heavy (minutes each)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "heavy: minutes-long checks, run with --heavy or DPCGJAX_HEAVY=1")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--heavy") or os.environ.get("DPCGJAX_HEAVY") == "1":
+        return
+    skip = pytest.mark.skip(reason="heavy: pass --heavy or set DPCGJAX_HEAVY=1")
+    for item in items:
+        if "heavy" in item.keywords:
+            item.add_marker(skip)

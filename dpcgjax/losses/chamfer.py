@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dpcgjax import hostcall
+from dpcgjax.losses.checks import blocks, check_batches, check_cloud, is_concrete
 
 VARIANTS = ("paper", "l1", "l2")
 BACKENDS = ("auto", "kdtree", "brute")
@@ -38,31 +39,10 @@ _TILE_ACCEL = (1024, 1 << 25)
 # ----------------------------------------------------------------------------- validation
 
 
-def _is_concrete(a) -> bool:
-    return not isinstance(a, jax.core.Tracer)
-
-
-def _check_cloud(name: str, a) -> jnp.ndarray:
-    """Static checks of one cloud: rank 3, last dim 3, at least one point, float dtype."""
-    concrete = _is_concrete(a)  # before jnp.asarray: inside jit it would stage a constant
-    a = np.asarray(a) if concrete else a
-    if a.ndim != 3:
-        raise ValueError(f"{name} must have shape [B, N, 3] (rank 3), got shape {tuple(a.shape)}")
-    if a.shape[-1] != 3:
-        raise ValueError(f"{name} must have 3 coordinates in its last dim, got shape {tuple(a.shape)}")
-    if a.shape[1] == 0:
-        raise ValueError(f"{name} is an empty cloud (shape {tuple(a.shape)}); need at least one point")
-    if not jnp.issubdtype(a.dtype, jnp.floating):
-        a = a.astype(jnp.float32)
-    if concrete and not bool(np.isfinite(a).all()):
-        raise ValueError(f"{name} contains NaN or inf coordinates; clean the cloud first")
-    return jnp.asarray(a)
-
-
 def _check_mask(name: str, mask, cloud: jnp.ndarray) -> jnp.ndarray | None:
     if mask is None:
         return None
-    concrete = _is_concrete(mask)
+    concrete = is_concrete(mask)
     mask = np.asarray(mask) if concrete else mask
     if mask.shape != cloud.shape[:2]:
         raise ValueError(f"{name} must have shape {tuple(cloud.shape[:2])} ([B, N] of its cloud), "
@@ -83,10 +63,8 @@ def validate_pair(x, y, x_mask=None, y_mask=None):
       ValueError: wrong rank, last dim not 3, batch sizes differ, an empty cloud, a mask of the
         wrong shape or one that masks out a whole cloud, NaN or inf coordinates.
     """
-    x = _check_cloud("x", x)
-    y = _check_cloud("y", y)
-    if x.shape[0] != y.shape[0]:
-        raise ValueError(f"x and y must have the same batch size, got x {tuple(x.shape)} and y {tuple(y.shape)}")
+    x, y = check_cloud("x", x), check_cloud("y", y)
+    check_batches(x, y)
     return x, y, _check_mask("x_mask", x_mask, x), _check_mask("y_mask", y_mask, y)
 
 
@@ -148,12 +126,8 @@ def _tile_shape(n: int, m: int) -> tuple[int, int]:
 
 def _blocks(a, valid, size: int):
     """Split a: [K, 3] and valid: [K] into [K / size, size, ...] blocks; padding is invalid."""
-    n_blocks = -(-a.shape[0] // size)
-    pad = n_blocks * size - a.shape[0]
-    a = jnp.pad(a, ((0, pad), (0, 0))).reshape(n_blocks, size, 3)
-    valid = jnp.pad(valid, (0, pad)).reshape(n_blocks, size)
-    starts = jnp.arange(n_blocks, dtype=jnp.int32) * size
-    return a, valid, starts
+    starts = jnp.arange(-(-a.shape[0] // size), dtype=jnp.int32) * size
+    return blocks(a, size, 0.0), blocks(valid, size, False), starts
 
 
 def _first_min_index(d, d_min, axis: int):

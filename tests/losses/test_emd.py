@@ -132,7 +132,18 @@ def test_tiled_and_dense_paths_agree():
     np.testing.assert_allclose(grad(dict(train, tile_threshold=64, tile_rows=64, tile_cols=128)), grad(train), rtol=1e-3, atol=1e-7)
     _, lo_d, up_d = emd(x, y, return_bounds=True, **opts)
     _, lo_t, up_t = emd(x, y, return_bounds=True, **tiled)
+    np.testing.assert_allclose(np.asarray(lo_t), np.asarray(lo_d), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(up_t), np.asarray(up_d), rtol=1e-4)
+
+
+def test_bounds_come_as_a_typed_result(clouds512):
+    x, y, ref = clouds512
+    out = emd(x[:2], y[:2], return_bounds=True)
+    assert isinstance(out, E.EMDResult)
+    np.testing.assert_allclose(np.asarray(out.value), ref[:2], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(out.lower), np.asarray(out.value))
+    value, lower, upper = out  # still unpacks like the tuple it was
+    assert value.shape == lower.shape == upper.shape == (2,)
 
 
 def test_one_compile_for_repeated_calls():

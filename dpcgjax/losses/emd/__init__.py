@@ -1,0 +1,48 @@
+"""Earth mover's distance (paper eq. 7), exact or certified, and its Sinkhorn training loss.
+
+    EMD(P1, P2) = min_{phi: P1 -> P2 bijective} 1/|P1| sum_x ||x - phi(x)||_2        (eq. 7)
+
+The cost is the Euclidean distance, not its square. With uniform weights 1/N on both clouds
+the optimal transport plan of this cost is a permutation (Birkhoff), so the OT value is eq. 7.
+
+Modules, geometry apart from solvers:
+
+* `options`: `EMDOptions` (frozen), the eval and train presets, epsilon schedules.
+* `kernels`: distances, and the dense or tiled (online, block by block) reductions over the
+  cost: softmin, hardmin (the c-transform), plan gradient and plan cost.
+* `sinkhorn`: log-domain Sinkhorn with epsilon scaling and over-relaxation; the entropic
+  value with its envelope-theorem gradient (the training loss); the batched Sinkhorn EMD.
+* `bounds`: certified readouts of any potentials: the c-transform lower bound and the
+  rounded-plan upper bound.
+* `exact`: scipy's linear_sum_assignment through a host callback.
+* `sparse`: the multiscale, kernel-truncated Sinkhorn (candidate sets on the host).
+* `certified`: the eval solver above the exact size: an auction on candidate edges, and
+  column generation over all N^2 reduced costs, bracketed by a dual and a permutation.
+* `api`: `emd(x, y, mode=..., return_bounds=...)` and its typed result `EMDResult`.
+"""
+
+from dpcgjax.losses.emd.api import EMDResult, emd, validate_pair
+from dpcgjax.losses.emd.bounds import c_transform_bound, rounded_plan_bound
+from dpcgjax.losses.emd.exact import exact_emd
+from dpcgjax.losses.emd.kernels import blockwise, diameter, hardmin, pairwise_dist, softmin
+from dpcgjax.losses.emd.options import (
+    EVAL,
+    METHODS,
+    MODES,
+    PRESETS,
+    READOUTS,
+    TRAIN,
+    EMDOptions,
+    eps_schedule,
+    options_for,
+)
+from dpcgjax.losses.emd.sinkhorn import Potentials, entropic_value, sinkhorn_emd, sinkhorn_potentials
+from dpcgjax.losses.emd.sparse import candidate_sets, coarse_guide, sparse_emd_pair
+
+__all__ = [
+    "EMDOptions", "EMDResult", "EVAL", "TRAIN", "PRESETS", "MODES", "METHODS", "READOUTS",
+    "Potentials", "blockwise", "c_transform_bound", "candidate_sets", "coarse_guide",
+    "diameter", "emd", "entropic_value", "eps_schedule", "exact_emd", "hardmin",
+    "options_for", "pairwise_dist", "rounded_plan_bound", "sinkhorn_emd", "sinkhorn_potentials",
+    "softmin", "sparse_emd_pair", "validate_pair",
+]

@@ -1,0 +1,138 @@
+"""Log-domain Sinkhorn with epsilon scaling, the entropic training loss (envelope-theorem
+gradient) and the batched dense/tiled Sinkhorn EMD."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from dpcgjax.losses.emd.bounds import c_transform_bound, rounded_plan_bound
+from dpcgjax.losses.emd.kernels import diameter, pairwise_dist, plan_grad, softmin, softmin_dense
+from dpcgjax.losses.emd.options import EVAL, EMDOptions, eps_schedule
+
+# ----------------------------------------------------------------------------- Sinkhorn
+
+
+class Potentials(NamedTuple):
+    """Sinkhorn's dual potentials of one pair: f [N] (rows), g [M] (columns) and the final
+    absolute epsilon (scalar) at which they were computed."""
+
+    f: jnp.ndarray
+    g: jnp.ndarray
+    eps: jnp.ndarray
+
+
+def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=None, scale=None):
+    """Log-domain Sinkhorn with epsilon scaling and over-relaxation, for one pair.
+
+    Each sweep at eps_s = schedule[s] * diameter updates
+        f <- (1 - omega) f + omega * softmin_eps(C - g)    (rows)
+        g <- (1 - omega) g + omega * softmin_eps(C^T - f)  (columns)
+    in one `lax.scan`; the last f and g updates are plain, so the column marginals of the
+    returned plan are exact and sum P = 1.
+
+    Args:
+      x: [N, 3]; y: [M, 3]; schedule: [T] relative epsilons (`eps_schedule`).
+      omega: over-relaxation; tiles: None for one dense cost (built once, reused by every
+        sweep), else the block shape of the tiled kernels.
+      init: optional starting potentials (f [N], g [M]).
+      scale: the length the schedule multiplies (default: the pair's diameter).
+    Returns:
+      `Potentials(f [N], g [M], eps)`, eps the final absolute epsilon.
+    """
+    chex.assert_rank([x, y], 2)
+    eps_all = jnp.asarray(schedule, x.dtype) * (diameter(x, y) if scale is None else scale)
+    if tiles is None:
+        cost = pairwise_dist(x, y)
+        rows = lambda g, e: softmin_dense(cost, g, e)
+        cols = lambda f, e: softmin_dense(cost.T, f, e)
+    else:
+        rows = lambda g, e: softmin(x, y, g, e, tiles)
+        cols = lambda f, e: softmin(y, x, f, e, tiles)
+    f, g = (jnp.zeros(x.shape[0], x.dtype), jnp.zeros(y.shape[0], x.dtype)) if init is None else init
+
+    def sweep(carry, eps):
+        f, g = carry
+        f = (1 - omega) * f + omega * rows(g, eps)
+        g = (1 - omega) * g + omega * cols(f, eps)
+        return (f, g), None
+
+    (f, g), _ = lax.scan(sweep, (f, g), eps_all[:-1])
+    eps = eps_all[-1]
+    f = rows(g, eps)
+    return Potentials(f, cols(f, eps), eps)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def entropic_value(x, y, f, g, eps, tiles):
+    """Entropic dual value mean f + mean g of Sinkhorn potentials (the training loss).
+
+    Equals the entropic OT cost when the last update was exact (sum P = 1, as
+    `sinkhorn_potentials` returns). Gradients w.r.t. x and y come from the envelope
+    theorem (`plan_grad`), not from the iterations; f, g and eps get none (stop them).
+    x: [N, 3], y: [N, 3], f, g: [N], eps: scalar -> scalar.
+    """
+    return jnp.mean(f) + jnp.mean(g)
+
+
+def _entropic_fwd(x, y, f, g, eps, tiles):
+    return entropic_value(x, y, f, g, eps, tiles), (x, y, f, g, eps)
+
+
+def _entropic_bwd(tiles, res, ct):
+    x, y, f, g, eps = res
+    gx = plan_grad(x, y, f, g, eps, tiles)
+    gy = plan_grad(y, x, g, f, eps, tiles)
+    return ct * gx, ct * gy, jnp.zeros_like(f), jnp.zeros_like(g), jnp.zeros_like(eps)
+
+
+entropic_value.defvjp(_entropic_fwd, _entropic_bwd)
+
+def _centre(x, y):
+    """Shifts both clouds of a pair by their joint centroid (distances unchanged)."""
+    c = lax.stop_gradient(jnp.concatenate([x, y], axis=0).mean(axis=0))
+    return x - c, y - c
+
+
+def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
+    """Dense or tiled Sinkhorn on one pair -> (value, lower, upper) scalars."""
+    n = x.shape[0]
+    x, y = _centre(x, y)
+    big = n > opts.tile_threshold
+    tiles = (opts.tile_rows, opts.tile_cols) if big else (n, n)
+    f, g, eps = sinkhorn_potentials(
+        lax.stop_gradient(x),
+        lax.stop_gradient(y),
+        eps_schedule(opts),
+        omega=opts.omega,
+        tiles=tiles if big else None,
+        scale=opts.scale,
+    )
+    f, g, eps = lax.stop_gradient((f, g, eps))
+    want_lower = with_bounds or opts.readout == "lower"
+    lower = c_transform_bound(lax.stop_gradient(x), lax.stop_gradient(y), g, tiles) if want_lower else jnp.nan
+    if opts.readout == "lower":
+        value = lower
+    else:
+        value = entropic_value(x, y, f, g, eps, tiles)
+    upper = rounded_plan_bound(lax.stop_gradient(x), lax.stop_gradient(y), f, g, eps, tiles) if with_bounds else jnp.nan
+    return value, lower, upper
+
+
+@functools.partial(jax.jit, static_argnames=("opts", "with_bounds"))
+def sinkhorn_emd(x, y, opts: EMDOptions = EVAL, with_bounds: bool = False):
+    """Batched Sinkhorn EMD, pairs looped with `lax.map` (each pair's cost stays in cache;
+    a vmap over 8 pairs at 2048 was 2.7x slower per pair here).
+
+    Args:
+      x, y: [B, N, 3]; opts: the schedule and readout; with_bounds: also return bounds.
+    Returns:
+      value [B], lower [B], upper [B] (nan where not computed).
+    """
+    return lax.map(lambda p: _sinkhorn_pair(p[0], p[1], opts, with_bounds), (x, y))
+
