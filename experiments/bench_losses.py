@@ -233,7 +233,9 @@ def run_emd(quick: bool = False) -> list[dict]:
         (2048, "eval default (exact LSA callback)", {}),
         (2048, "sparse", {"method": "sparse"}),
         (2048, "dense sinkhorn (lower bound)", {"method": "sinkhorn"}),
+        (2048, "certified (auction + column generation)", {"method": "certified"}),
         (16384, "eval default (sparse)", {}),
+        (16384, "certified (auction + column generation)", {"method": "certified"}),
     ]
     for n, name, options in tqdm(plan, desc="bench_losses emd", unit="case"):
         pairs = 1 if n == 16384 else BATCH

@@ -27,7 +27,9 @@ def pytest_addoption(parser):
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "heavy: minutes-long checks, run with --heavy or DPCGJAX_HEAVY=1")
+    config.addinivalue_line(
+        "markers", "heavy: minutes-long checks, run with --heavy or DPCGJAX_HEAVY=1"
+    )
 
 
 def pytest_collection_modifyitems(config, items):

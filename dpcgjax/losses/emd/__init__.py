@@ -36,7 +36,12 @@ from dpcgjax.losses.emd.options import (
     eps_schedule,
     options_for,
 )
-from dpcgjax.losses.emd.sinkhorn import Potentials, entropic_value, sinkhorn_emd, sinkhorn_potentials
+from dpcgjax.losses.emd.sinkhorn import (
+    Potentials,
+    entropic_value,
+    sinkhorn_emd,
+    sinkhorn_potentials,
+)
 from dpcgjax.losses.emd.sparse import candidate_sets, coarse_guide, sparse_emd_pair
 
 __all__ = [

@@ -47,7 +47,10 @@ def validate_pair(x, y) -> tuple[jnp.ndarray, jnp.ndarray]:
 def _resolve(mode: str, options: dict) -> EMDOptions:
     opts = options_for(mode, **options)
     if mode == "train" and opts.method in ("sparse", "certified", "exact"):
-        raise ValueError(f"mode='train' needs a gradient: method must be 'sinkhorn' or 'auto', got {opts.method!r}")
+        raise ValueError(
+            "mode='train' needs a gradient: method must be 'sinkhorn' or 'auto', "
+            f"got {opts.method!r}"
+        )
     return opts
 
 
@@ -64,8 +67,8 @@ def emd(x, y, *, mode: str = "eval", return_bounds: bool = False, **options):
       **options: any `EMDOptions` field, overriding the mode's preset (e.g. method="sinkhorn",
         eps_end=1e-3, sweeps=20, tile_threshold=1024).
     Returns:
-      [B] EMD values, or an `EMDResult(value, lower, upper)`, each [B], with return_bounds. Eval: the
-      exact value up to `exact_max` points, the certified c-transform lower bound above it.
+      [B] EMD values, or an `EMDResult(value, lower, upper)`, each [B], with return_bounds.
+      Eval: the exact value up to `exact_max` points, the certified c-transform lower bound above it.
       Train: the entropic dual (biased high by the entropy at eps_end; ranks like EMD).
 
     Raises:
