@@ -22,7 +22,8 @@ def exact(x, y):
 
 def test_auction_assignment_is_a_permutation_and_the_bracket_holds():
     x, y = surface_pair("torus", 128, "far", seed=0)
-    out = C.certified_pair(x - x.mean(0), y - x.mean(0), options_for("eval"))
+    x, y = x - x.mean(0), y - x.mean(0)
+    out = C.certified_pair(x, y, options_for("eval"))
     assert sorted(out.perm.tolist()) == list(range(128))
     ref = exact(x, y)
     upper = np.linalg.norm(x.astype(np.float64) - y[out.perm], axis=1).mean()
