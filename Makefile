@@ -23,8 +23,8 @@ test:
 	$(PY) -m pytest
 
 bench:
-	$(PY) -m experiments.bench_losses
-	$(PY) -m experiments.bench_train
+	$(PY) -m benchmarks.bench_losses
+	$(PY) -m benchmarks.bench_train
 
 data:
 	$(PY) -m dpcgjax.data build

@@ -16,10 +16,9 @@ from typing import Sequence
 import jax
 import numpy as np
 from flax import traverse_util
-from tqdm.auto import tqdm
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch
+from dpcgjax.completion import complete_batch, map_batches
 from dpcgjax.data.pipeline import resample
 
 MIN_POINTS = 32
@@ -138,11 +137,9 @@ class Completer:
             inputs.append(resample(pts, self.n_input, np.random.default_rng(seed)))
             frames.append(frame)
         outs = []
-        bs = self.batch_size
-        for start in tqdm(range(0, len(inputs), bs), desc="complete", disable=not progress):
-            chunk = inputs[start : start + bs]
-            padded = np.stack(chunk + [chunk[-1]] * (bs - len(chunk))).astype(np.float32)  # one compile per batch size
-            outs.extend(self._predict(padded)[: len(chunk)])
+        if inputs:
+            batch = np.stack(inputs).astype(np.float32)
+            outs = map_batches(self._predict, batch, self.batch_size, progress=progress, desc="complete")
         return [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)], frames
 
 

@@ -1,15 +1,18 @@
 """The whole of Fig. 1 in one readable place: partial -> encoder -> (G) -> decoder -> dense.
 
 Every experiment, the training pipelines' validation and the user API go through these pure
-functions, never through a copy of the forward pass.
+functions, never through a copy of the forward pass, and batch their clouds with `map_batches`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
 
 from dpcgjax.config import GANConfig, ModelConfig
 from dpcgjax.models.autoencoder import AutoEncoder
@@ -55,3 +58,38 @@ def complete_batch(
     gfv = x if g_params is None else generate(g_params, gan_cfg, x)
     coarse, dense = decode(ed_params, model_cfg, gfv)
     return {"gfv": gfv, "coarse": coarse, "dense": dense}
+
+
+def map_batches(
+    fn: Callable[[np.ndarray], np.ndarray],
+    inputs: np.ndarray,
+    batch_size: int,
+    *,
+    progress: bool = False,
+    desc: str = "",
+) -> np.ndarray:
+    """Applies `fn` to fixed-size batches of `inputs` and concatenates what it returns.
+
+    The last batch is padded by repeating its last item, and the padding is dropped from the
+    output, so a jitted `fn` sees one shape and compiles once per batch size.
+
+    Args:
+      fn: [batch_size, ...] -> [batch_size, ...] (a numpy or jax array).
+      inputs: [K, ...], K >= 1.
+      batch_size: items per call of `fn`.
+      progress: show a tqdm bar over the batches, labelled `desc`.
+
+    Returns:
+      [K, ...] numpy array: row i is fn's output for inputs[i].
+    """
+    if int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    n = len(inputs)
+    if n == 0:
+        raise ValueError("map_batches got no inputs; expected at least one item")
+    out = []
+    for start in tqdm(range(0, n, batch_size), desc=desc, disable=not progress, leave=False):
+        idx = np.arange(start, min(start + batch_size, n))
+        padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
+        out.append(np.asarray(fn(inputs[padded]))[: len(idx)])
+    return np.concatenate(out)

@@ -1,20 +1,26 @@
 """Scoring completions against ground truth: per-category EMD x10 and chamfer.
 
-One place for the evaluation protocol (REFERENCE.md): per-category means first, then the mean
-of those means. Validation in both pipelines and every experiment call `evaluate`.
+One place for the evaluation protocol: per-category means first, then the mean of those
+means. Validation in both pipelines and every experiment call `evaluate`; the masked test
+inputs of the paper's section IV-B come from `masked_inputs`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
-from tqdm.auto import tqdm
 
+from dpcgjax import metrics
+from dpcgjax.completion import map_batches
+from dpcgjax.data.partials import mask_partial, viewpoint_crop
 from dpcgjax.data.pipeline import resample
 from dpcgjax.data.synthetic import CATEGORIES
-from dpcgjax.losses import chamfer, emd
+
+# What `evaluate` reports per item and per category, as `dpcgjax.metrics` names them.
+SCORES = ("emd_x10", "cd_paper_x1e3", "cd_l1_x1e3")
+MASK_METHODS = {"nearest": mask_partial, "viewpoint": viewpoint_crop}
 
 
 @dataclass(frozen=True)
@@ -25,10 +31,17 @@ class EvalConfig:
     seed: int = 0
 
 
-def _subsample(points: np.ndarray, n: int | None, rng: np.random.Generator) -> np.ndarray:
-    if n is None or len(points) <= n:
+def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= n:
         return points
     return points[rng.choice(len(points), n, replace=False)]
+
+
+def emd_points(eval_points: int | None, n_pred: int, n_gt: int) -> int:
+    """Size of the EMD subsets: `eval_points`, capped by both clouds (EMD is a bijection, so
+    both sides need the same size; None means as many as the smaller cloud has)."""
+    cap = min(n_pred, n_gt)
+    return cap if eval_points is None else min(eval_points, cap)
 
 
 def evaluate(
@@ -49,40 +62,59 @@ def evaluate(
       partials: variable-size partial clouds [K_i, 3].
       completes: ground truth clouds [N, 3] each.
       labels: category index (into `CATEGORIES`) per item.
+      cfg: input size, EMD subset size (`emd_points`), batch size and seed.
+
     Returns:
       `{"emd_x10", "cd_paper_x1e3", "cd_l1_x1e3", "per_category": {name: {...}}}`, where the
-      top-level figures are means of the per-category means.
+      top-level figures are means of the per-category means (`metrics.per_category_mean`)
+      and each category also holds its item count `n`.
     """
     rng = np.random.default_rng(cfg.seed)
-    n = len(partials)
     inputs = np.stack([resample(p, cfg.n_input, rng) for p in partials]).astype(np.float32)
-    emds, cd_p, cd_l1 = [], [], []
-    bs = cfg.batch_size
-    for start in tqdm(range(0, n, bs), desc=desc, disable=not progress, leave=False):
-        idx = np.arange(start, min(start + bs, n))
-        padded = np.concatenate([idx, np.full(bs - len(idx), idx[-1])])
-        dense = np.asarray(predict(inputs[padded]))[: len(idx)]
-        gt = np.stack([completes[i] for i in idx]).astype(np.float32)
-        cd_p.append(np.asarray(chamfer(dense, gt, variant="paper")))
-        cd_l1.append(np.asarray(chamfer(dense, gt, variant="l1")))
-        m = cfg.eval_points
-        d_sub = np.stack([_subsample(d, m, rng) for d in dense])
-        g_sub = np.stack([_subsample(g, m if m else len(d), rng) for g, d in zip(gt, dense)])
-        emds.append(np.asarray(emd(d_sub, g_sub)))
-    per_item = {
-        "emd_x10": np.concatenate(emds) * 10.0,
-        "cd_paper_x1e3": np.concatenate(cd_p) * 1e3,
-        "cd_l1_x1e3": np.concatenate(cd_l1) * 1e3,
-    }
-    return summarise(per_item, np.asarray(labels))
+    dense = map_batches(predict, inputs, cfg.batch_size, progress=progress, desc=desc)
+    scores: dict[str, list] = {name: [] for name in SCORES}
+    for start in range(0, len(dense), cfg.batch_size):
+        pred = dense[start : start + cfg.batch_size]
+        gt = np.stack([completes[i] for i in range(start, start + len(pred))]).astype(np.float32)
+        scores["cd_paper_x1e3"].append(np.asarray(metrics.cd_paper_x1e3(pred, gt)))
+        scores["cd_l1_x1e3"].append(np.asarray(metrics.cd_l1_x1e3(pred, gt)))
+        m = emd_points(cfg.eval_points, pred.shape[1], gt.shape[1])
+        # every prediction's subset first, then the ground truths': the rng order of the
+        # committed results
+        pred_sub = np.stack([_subsample(d, m, rng) for d in pred])
+        gt_sub = np.stack([_subsample(g, m, rng) for g in gt])
+        scores["emd_x10"].append(np.asarray(metrics.emd_x10(pred_sub, gt_sub)))
+    per_item = {name: np.concatenate(v) for name, v in scores.items()}
+    return _summarise(per_item, np.asarray(labels))
 
 
-def summarise(per_item: dict[str, np.ndarray], labels: np.ndarray) -> dict:
-    """Per-category means, then the mean of the category means (the field's convention)."""
-    per_cat: dict[str, dict] = {}
-    for c in np.unique(labels):
-        sel = labels == c
-        per_cat[CATEGORIES[int(c)]] = {k: float(v[sel].mean()) for k, v in per_item.items()} | {"n": int(sel.sum())}
-    out = {k: float(np.mean([pc[k] for pc in per_cat.values()])) for k in per_item}
+def _summarise(per_item: dict[str, np.ndarray], labels: np.ndarray) -> dict:
+    """Per-category means in `CATEGORIES` order, then the mean of the category means."""
+    names = [CATEGORIES[int(c)] for c in labels]
+    order = [CATEGORIES[int(c)] for c in np.unique(labels)]
+    out: dict = {}
+    per_cat: dict[str, dict] = {c: {} for c in order}
+    for key, values in per_item.items():
+        by_cat, out[key] = metrics.per_category_mean(values, names)
+        for c in order:
+            per_cat[c][key] = by_cat[c]
+    for c in order:
+        per_cat[c]["n"] = names.count(c)
     out["per_category"] = per_cat
     return out
+
+
+def masked_inputs(completes: Sequence[np.ndarray], ratio: float, seed: int = 0,
+                  method: str = "nearest") -> list[np.ndarray]:
+    """The masking test's inputs (paper IV-B): each ground truth [N, 3] without the
+    round(ratio * N) points nearest a random point (`nearest`), or nearest a random viewpoint
+    (`viewpoint`, PF-Net/PoinTr).
+
+    The rng is seeded by (seed, round(100 * ratio)), so every ratio has its own masks and a
+    ratio such as 0.29 (28.999... * 100) does not share 0.28's.
+    """
+    if method not in MASK_METHODS:
+        raise ValueError(f"method must be one of {sorted(MASK_METHODS)}, got {method!r}")
+    rng = np.random.default_rng([seed, int(round(ratio * 100))])
+    fn = MASK_METHODS[method]
+    return [fn(c, ratio, rng) for c in completes]

@@ -1,7 +1,7 @@
 """Evaluation metrics as the field reports them: CD variants at their scales, EMD x10, F-Score.
 
-Every figure names its variant and scale (REFERENCE.md, "Metrics as the field implements
-them"); tables that mix them are what users of these codebases most often ask about.
+Every figure names its variant and scale: tables that mix them are what users of these
+codebases most often ask about.
 
     name            what                                      used by
     cd_paper_x1e3   (mean sqrt d1 + mean sqrt d2) x 1e3       DPCG-Net eq. (8)
@@ -18,13 +18,13 @@ reverse. Averages over a test set are per category first, then the mean of those
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Callable
+from collections.abc import Callable, Sequence
 
 import chex
 import jax.numpy as jnp
 import numpy as np
 
+from dpcgjax.losses import emd
 from dpcgjax.losses.chamfer import chamfer, masked_mean, nearest_sq_dists, safe_sqrt
 
 # name -> (quantity, chamfer variant or None, scale): the reporting conventions above.
@@ -67,18 +67,16 @@ def emd_x10(pred, gt, **kwargs):
 
     Args:
       pred: [B, N, 3]; gt: [B, N, 3] (equal sizes: EMD is a one-to-one matching).
-      **kwargs: passed to `dpcgjax.losses.emd.emd`.
+      **kwargs: passed to `dpcgjax.losses.emd`.
 
     Returns:
       [B] values.
     """
-    from dpcgjax.losses.emd import emd  # imported late: the EMD module is heavier
-
     return 10.0 * emd(pred, gt, **kwargs)
 
 
 def fscore(pred, gt, threshold: float = 0.01, *, x_mask=None, y_mask=None, backend: str = "auto"):
-    """F-Score@threshold: harmonic mean of precision and recall (REFERENCE.md).
+    """F-Score@threshold: harmonic mean of precision and recall.
 
     precision = share of predicted points whose nearest ground-truth point is closer than
     `threshold` (Euclidean, strict <, as PoinTr's open3d-based code); recall = share of
@@ -109,7 +107,9 @@ def fscore(pred, gt, threshold: float = 0.01, *, x_mask=None, y_mask=None, backe
     return f
 
 
-def per_category_mean(values: Sequence[float], categories: Sequence[str]) -> tuple[dict[str, float], float]:
+def per_category_mean(
+    values: Sequence[float], categories: Sequence[str]
+) -> tuple[dict[str, float], float]:
     """The field's test-set average: mean per category first, then the mean of those means.
 
     Args:
@@ -127,11 +127,16 @@ def per_category_mean(values: Sequence[float], categories: Sequence[str]) -> tup
     if values.ndim != 1:
         raise ValueError(f"values must be a flat [K] list of numbers, got shape {values.shape}")
     if len(values) != len(categories):
-        raise ValueError(f"values and categories must have the same length, got {len(values)} and {len(categories)}")
+        raise ValueError(
+            "values and categories must have the same length, "
+            f"got {len(values)} and {len(categories)}"
+        )
     if len(values) == 0:
         raise ValueError("values is empty; need at least one sample")
     if not np.isfinite(values).all():
-        raise ValueError("values contain NaN or inf; a failed sample should be dropped or fixed, not averaged")
+        raise ValueError(
+            "values contain NaN or inf; a failed sample should be dropped or fixed, not averaged"
+        )
     cats = np.asarray(categories)
     per_cat = {c: float(values[cats == c].mean()) for c in sorted(set(categories))}
     return per_cat, float(np.mean(list(per_cat.values())))

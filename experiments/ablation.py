@@ -15,8 +15,8 @@ from __future__ import annotations
 from tqdm.auto import tqdm
 
 from dpcgjax import config as C
-from dpcgjax.evaluation import EvalConfig, evaluate
-from experiments import common
+from dpcgjax.evaluation import EvalConfig, evaluate, masked_inputs
+from experiments import output, registry
 
 LOSS_COLUMN = {"none": "No", "l1": "With-L1", "l2": "With-L2"}
 
@@ -35,7 +35,7 @@ def check_chunks(chunks, gfv_dim: int) -> None:
 
 
 def run(args) -> dict:
-    runs = common.runs_from(args)
+    runs = registry.runs_from(args)
     ed_cfg, gan_cfg = C.preset(args.config)
     losses = _split(args.losses, str)
     chunks = _split(args.chunks, int) if args.chunks else _default_chunks(gan_cfg.chunk)
@@ -43,12 +43,12 @@ def run(args) -> dict:
     if bad:
         raise ValueError(f"--losses {bad}: expected a comma-separated subset of {','.join(C.FEATURE_LOSSES)}")
     check_chunks(chunks, ed_cfg.model.gfv_dim)
-    partials, completes, labels = common.test_items(runs, args.per_category)
-    inputs = {"depth": partials, "mask80": common.masked(completes, 0.8, seed=args.seed)}
+    partials, completes, labels = registry.test_items(runs, args.per_category)
+    inputs = {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=args.seed)}
     results: dict = {}
     for loss, d in tqdm(variants(losses, chunks, gan_cfg.chunk), desc="ablation runs"):
-        workdir = common.ensure_gan(runs, loss, d, train_missing=not args.no_train, epochs=args.epochs)
-        predict, n_input = common.predictor(runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir)
+        workdir = registry.ensure_gan(runs, loss, d, train_missing=not args.no_train, epochs=args.epochs)
+        predict, n_input = registry.predictor(runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir)
         ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
         results[f"{loss}-d{d}"] = {"feature_loss": loss, "chunk": d, "workdir": str(workdir)} | {
             name: evaluate(predict, x, completes, labels, ecfg, desc=f"{loss} d={d} {name}")["emd_x10"] for name, x in inputs.items()}
@@ -61,18 +61,18 @@ def run(args) -> dict:
         + (f"every variant, the default one included, retrained for {epochs} epochs (`--epochs`; the preset has {gan_cfg.epochs})."
            if epochs != gan_cfg.epochs else f"{epochs} epochs each; (L1, d={gan_cfg.chunk}) is the default DPCG-Net run."),
     ]
-    out = common.out_dir("ablation", args.out)
+    out = output.out_dir("ablation", args.out)
     data = {"losses": losses, "chunks": chunks, "default_chunk": gan_cfg.chunk, "epochs": epochs, "results": results}
-    common.write_results(out, "Ablation of the feature loss and of d (paper Tables V and VI)", tables, data, notes)
+    output.write_results(out, "Ablation of the feature loss and of d (paper Tables V and VI)", tables, data, notes)
     print((out / "table.md").read_text())
     return data
 
 
 def _tables(results, losses, chunks, default_chunk) -> dict:
     rows = (("Depth", "depth"), ("80% Missing", "mask80"))
-    t5 = common.markdown_table(["EMD (x10)"] + [LOSS_COLUMN[x] for x in losses],
+    t5 = output.markdown_table(["EMD (x10)"] + [LOSS_COLUMN[x] for x in losses],
                                [[label] + [results[f"{x}-d{default_chunk}"][key] for x in losses] for label, key in rows], ".4f")
-    t6 = common.markdown_table(["EMD (x10)"] + [f"d={d}" for d in chunks],
+    t6 = output.markdown_table(["EMD (x10)"] + [f"d={d}" for d in chunks],
                                [[label] + [results[f"l1-d{d}"][key] for d in chunks] for label, key in rows], ".4f")
     return {"Table V: feature loss of G": t5, "Table VI: chunk size d of D": t6}
 
@@ -93,11 +93,11 @@ def _split(text: str, kind) -> list:
 
 
 def build_args(argv=None):
-    p = common.base_parser(__doc__.splitlines()[0])
+    p = registry.base_parser(__doc__.splitlines()[0])
     p.add_argument("--losses", default=",".join(LOSS_COLUMN), help="feature losses of Table V")
     p.add_argument("--chunks", default=None, help="d values of Table VI (default: half, the preset's, twice)")
     p.add_argument("--epochs", type=int, default=None, help="GAN epochs of every variant (default: the preset's)")
-    common.add_scoring_args(p)
+    registry.add_scoring_args(p)
     args = p.parse_args(argv)
     if args.epochs is not None and args.epochs < 1:
         raise ValueError(f"--epochs must be a positive integer, got {args.epochs}")
@@ -105,7 +105,7 @@ def build_args(argv=None):
 
 
 def main(argv=None) -> None:
-    common.cli(run, build_args, argv)
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

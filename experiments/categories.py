@@ -1,6 +1,6 @@
 """Table I: EMD x10 per category of every model on depth-view partials (test split, view 0).
 
-    python -m experiments.categories [--config cpu] [--models fc,pcn,...]  (default: every model of common.MODELS)
+    python -m experiments.categories [--config cpu] [--models fc,pcn,...]  (default: every model of registry.MODELS)
 
 The inputs are the back-projected depth views of the test split (one view per model, as
 PCN's test set has), scored against the 16384-point ground truth: per-category means, and the
@@ -9,12 +9,11 @@ mean of those means. Categories are the table's columns, in the paper's order.
 
 from __future__ import annotations
 
-import numpy as np
 from tqdm.auto import tqdm
 
 from dpcgjax.data.synthetic import CATEGORIES
 from dpcgjax.evaluation import EvalConfig, evaluate
-from experiments import common
+from experiments import output, registry
 
 # Table I's column order; the paper calls watercraft "vessel".
 PAPER_ORDER = ("chair", "car", "cabinet", "airplane", "sofa", "lamp", "table", "watercraft")
@@ -22,21 +21,21 @@ COLUMN = {"watercraft": "vessel"}
 
 
 def run(args) -> dict:
-    runs = common.runs_from(args)
-    models = common.parse_models(args.models)
-    partials, completes, labels = common.test_items(runs, args.per_category)
+    runs = registry.runs_from(args)
+    models = registry.parse_models(args.models)
+    partials, completes, labels = registry.test_items(runs, args.per_category)
     results: dict = {}
     firsts: dict = {}
     for model in tqdm(models, desc="models"):
-        predict, n_input = common.predictor(runs, model, train_missing=not args.no_train)
+        predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
         ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
         results[model] = evaluate(predict, partials, completes, labels, ecfg, progress=True, desc=f"{model} depth")
-        firsts[model] = _first_per_category(predict, partials, labels, n_input)
-    out = common.out_dir("categories", args.out)
+        firsts[model] = registry.first_per_category(predict, partials, labels, n_input)
+    out = output.out_dir("categories", args.out)
     cats = present_categories(results[models[0]])
-    table = common.markdown_table(
+    table = output.markdown_table(
         ["Category"] + [COLUMN.get(c, c) for c in cats] + ["mean"],
-        [[common.LABELS[m]] + [results[m]["per_category"][c]["emd_x10"] for c in cats] + [results[m]["emd_x10"]] for m in models],
+        [[registry.LABELS[m]] + [results[m]["per_category"][c]["emd_x10"] for c in cats] + [results[m]["emd_x10"]] for m in models],
     )
     counts = ", ".join(f"{c}: {results[models[0]]['per_category'][c]['n']}" for c in cats)
     notes = [
@@ -45,7 +44,7 @@ def run(args) -> dict:
         f"Inputs: depth view 0 of each test model; EMD x10 on random {args.eval_points}-point subsets of output and ground truth.",
         "Figure: `depth_grid.png` (the first test shape of each category).",
     ]
-    common.write_results(out, "EMD x10 per category on depth partials (paper Table I)",
+    output.write_results(out, "EMD x10 per category on depth partials (paper Table I)",
                          {"Table I: EMD x10 per category (depth partials)": table},
                          {"categories": cats, "results": results}, notes)
     _figure(out / "depth_grid.png", partials, completes, labels, firsts, models)
@@ -58,30 +57,23 @@ def present_categories(result: dict) -> list[str]:
     return [c for c in PAPER_ORDER if c in result["per_category"]]
 
 
-def _first_per_category(predict, partials, labels, n_input) -> dict[int, np.ndarray]:
-    """{item index: dense completion} of the first test shape of each category."""
-    idx = [int(np.flatnonzero(labels == c)[0]) for c in np.unique(labels)]
-    dense = common.complete_all(predict, [partials[i] for i in idx], n_input, batch_size=len(idx))
-    return dict(zip(idx, dense))
-
-
 def _figure(path, partials, completes, labels, firsts, models) -> None:
     from dpcgjax.viz import plot_clouds
 
     idx = sorted(next(iter(firsts.values())))
     rows = [[partials[i]] + [firsts[m][i] for m in models] + [completes[i]] for i in idx]
-    titles = [[f"depth input ({len(partials[i])})"] + [common.LABELS[m] for m in models] + ["ground truth"] for i in idx]
+    titles = [[f"depth input ({len(partials[i])})"] + [registry.LABELS[m] for m in models] + ["ground truth"] for i in idx]
     plot_clouds(rows, titles, path, row_labels=[CATEGORIES[int(labels[i])] for i in idx])
 
 
 def build_args(argv=None):
-    p = common.base_parser(__doc__.splitlines()[0])
-    common.add_scoring_args(p)
+    p = registry.base_parser(__doc__.splitlines()[0])
+    registry.add_scoring_args(p)
     return p.parse_args(argv)
 
 
 def main(argv=None) -> None:
-    common.cli(run, build_args, argv)
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Table VII, Fig. 8: PointNet accuracy on masked partial inputs and on their completions.
 
-    python -m experiments.classification [--config cpu] [--models fc,pcn,...]  (default: every model of common.MODELS)
+    python -m experiments.classification [--config cpu] [--models fc,pcn,...]  (default: every model of registry.MODELS)
 
 The classifier (paper IV-E: shared MLP [64, 128, 256, 1024], max-pool, FC [512, 256, 8]) is
 trained on the complete clouds of the train split (`dpcgjax.train.classifier`, the preset of
@@ -19,11 +19,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dpcgjax.data.pcn import CATEGORIES
+from dpcgjax.evaluation import masked_inputs
 from dpcgjax.train import classifier as clf
-from experiments import common
+from experiments import output, registry
 
 
-def classifier_for(runs: common.Runs, name: str, steps: int | None = None, train_missing: bool = True):
+def classifier_for(runs: registry.Runs, name: str, steps: int | None = None, train_missing: bool = True):
     """(params, ClassifierConfig, training metrics) of `<runs>/classifier-<name>[-s<steps>]`,
     trained on the train split's complete clouds unless that run is finished."""
     from dpcgjax.train.ed import resolve_data
@@ -32,7 +33,7 @@ def classifier_for(runs: common.Runs, name: str, steps: int | None = None, train
     if steps:
         cfg = dataclasses.replace(cfg, steps=steps)
     workdir = runs.root / (f"classifier-{name}" if steps in (None, clf.preset(name).steps) else f"classifier-{name}-s{steps}")
-    if not train_missing and not common.finished(workdir):
+    if not train_missing and not registry.finished(workdir):
         raise FileNotFoundError(f"no finished classifier run in {workdir}; train it with "
                                 f"`python -m dpcgjax.train.classifier --config {name} --workdir {workdir}`")
     params, metrics = clf.train_classifier(cfg, resolve_data(runs.ed_config()), workdir)
@@ -40,33 +41,33 @@ def classifier_for(runs: common.Runs, name: str, steps: int | None = None, train
 
 
 def run(args) -> dict:
-    runs = common.runs_from(args)
-    models = common.parse_models(args.models)
-    ratios = [float(r) for r in args.ratios.split(",")]
+    runs = registry.runs_from(args)
+    models = registry.parse_models(args.models)
+    ratios = registry.parse_ratios(args.ratios)
     params, ccfg, train_metrics = classifier_for(runs, args.classifier or args.config, args.classifier_steps, not args.no_train)
-    _, completes, labels = common.test_items(runs, args.per_category)
-    inputs = {r: common.masked(completes, r, seed=args.seed, method=args.method) for r in ratios}
+    _, completes, labels = registry.test_items(runs, args.per_category)
+    inputs = {r: masked_inputs(completes, r, seed=args.seed, method=args.method) for r in ratios}
 
     def classify(clouds):
         return clf.predict_labels(params, clouds, n_points=ccfg.n_points, batch_size=ccfg.batch_size, seed=args.seed)
 
     predicted = {"ground_truth": {"-": classify(completes)}, "input": {str(r): classify(inputs[r]) for r in ratios}}
     for model in tqdm(models, desc="models"):
-        predict, n_input = common.predictor(runs, model, train_missing=not args.no_train)
+        predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
         predicted[model] = {}
         for r in tqdm(ratios, desc=model, leave=False):
-            dense = common.complete_all(predict, inputs[r], n_input, seed=args.seed)
+            dense = registry.complete_all(predict, inputs[r], n_input, seed=args.seed)
             predicted[model][str(r)] = classify(dense)
     accuracy = {row: {k: float(np.mean(p == labels)) for k, p in by_ratio.items()} for row, by_ratio in predicted.items()}
-    out = common.out_dir("classification", args.out)
+    out = output.out_dir("classification", args.out)
     rows = [["Input"] + [100 * accuracy["input"][str(r)] for r in ratios]]
-    rows += [[common.LABELS[m]] + [100 * accuracy[m][str(r)] for r in ratios] for m in models]
-    table = common.markdown_table(["Missing"] + [f"{int(r * 100)}%" for r in ratios], rows, floatfmt=".2f")
+    rows += [[registry.LABELS[m]] + [100 * accuracy[m][str(r)] for r in ratios] for m in models]
+    table = output.markdown_table(["Missing"] + [f"{int(r * 100)}%" for r in ratios], rows, floatfmt=".2f")
     top = str(max(ratios))
     cm_model = "dpcg" if "dpcg" in models else models[-1]
     cm = clf.confusion_matrix(labels, predicted[cm_model][top], ccfg.n_classes)
     fig = out / "fig8_confusion.png"
-    confusion_figure(fig, cm, f"{common.LABELS[cm_model]}, {int(float(top) * 100)}% missing")
+    confusion_figure(fig, cm, f"{registry.LABELS[cm_model]}, {int(float(top) * 100)}% missing")
     notes = [
         f"Accuracy (%) on the test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
         f"{len(labels)} shapes; preset `{args.config}`.",
@@ -77,7 +78,7 @@ def run(args) -> dict:
     ]
     data = {"ratios": ratios, "accuracy": accuracy, "confusion": {"model": cm_model, "ratio": float(top), "matrix": cm.tolist()},
             "classifier": {k: v for k, v in train_metrics.items() if k != "reloaded"}}
-    common.write_results(out, "Classification of partial and completed clouds (paper Table VII, Fig. 8)",
+    output.write_results(out, "Classification of partial and completed clouds (paper Table VII, Fig. 8)",
                          {"Table VII: classification accuracy (%)": table}, data, notes)
     print((out / "table.md").read_text())
     return data
@@ -112,25 +113,19 @@ def confusion_figure(path: pathlib.Path, matrix: np.ndarray, title: str) -> path
 
 
 def build_args(argv=None):
-    p = common.base_parser(__doc__.splitlines()[0])
-    p.add_argument("--ratios", default=",".join(str(r) for r in common.RATIOS))
-    p.add_argument("--method", default="nearest", choices=("nearest", "viewpoint"))
+    p = registry.base_parser(__doc__.splitlines()[0])
+    registry.add_masking_args(p)
     p.add_argument("--classifier", default=None, choices=sorted(clf.PRESETS),
                    help="classifier preset (default: the one named like --config)")
     p.add_argument("--classifier-steps", type=int, default=None, help="override the classifier's training steps")
-    common.add_scoring_args(p, eval_points=False)
+    registry.add_scoring_args(p, eval_points=False)
     args = p.parse_args(argv)
-    try:
-        ratios = [float(r) for r in args.ratios.split(",")]
-    except ValueError:
-        ratios = []
-    if not ratios or not all(0 < r < 1 for r in ratios):
-        raise ValueError(f"--ratios must be comma-separated fractions in (0, 1), e.g. 0.3,0.5; got {args.ratios!r}")
+    registry.parse_ratios(args.ratios)  # fail before training, not after
     return args
 
 
 def main(argv=None) -> None:
-    common.cli(run, build_args, argv)
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from dpcgjax.data import kitti
 from dpcgjax.data.synthetic import CATEGORIES
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.io import read_points
-from experiments import common
+from experiments import output, registry
 
 DEFAULT_KITTI = pathlib.Path("data/kitti-synthetic")
 ROW = {"partial": "Partial input"}
@@ -73,8 +73,8 @@ def load_tracklets(root: pathlib.Path) -> list[dict]:
 
 
 def run(args) -> dict:
-    runs = common.runs_from(args)
-    models = common.parse_models(args.models)
+    runs = registry.runs_from(args)
+    models = registry.parse_models(args.models)
     synthetic = args.kitti is None
     root = ensure_kitti(synthetic_root(args.tracklets, args.frames, args.kitti_seed), args.tracklets, args.frames,
                         args.kitti_seed) if synthetic else pathlib.Path(args.kitti)
@@ -85,8 +85,8 @@ def run(args) -> dict:
     completed_n: dict[str, np.ndarray] = {}
     fidelity: dict = {}
     for model in tqdm(models, desc="models"):
-        predict, n_input = common.predictor(runs, model, train_missing=not args.no_train)
-        completed_n[model] = common.complete_all(predict, [p for p, _ in normed], n_input, seed=args.seed)
+        predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
+        completed_n[model] = registry.complete_all(predict, [p for p, _ in normed], n_input, seed=args.seed)
         frames[model] = [kitti.denormalize(d, t) for d, (_, t) in zip(completed_n[model], normed)]
         if all(t["complete"] is not None for t in tracklets):
             fidelity[model] = _fidelity(predict, n_input, tracklets, [p for p, _ in normed], args)
@@ -94,13 +94,13 @@ def run(args) -> dict:
     for name, clouds in tqdm(frames.items(), desc="register"):
         pairs[name] = _register(tracklets, clouds, args.icp_iters)
         rows[name] = reg.mean_errors(pairs[name])
-    out = common.out_dir("kitti_registration", args.out)
-    tables = {"Table IV: mean registration error on KITTI cars": common.markdown_table(
+    out = output.out_dir("kitti_registration", args.out)
+    tables = {"Table IV: mean registration error on KITTI cars": output.markdown_table(
         ["Registration", "Rotation error (deg)", "Translation error (m)", "pairs"],
         [[_row_label(n), r["rotation_error_deg"], r["translation_error"], r["pairs"]] for n, r in rows.items()])}
     if fidelity:
-        tables["Completion of the synthetic cars (normalised frame) vs their ground truth"] = common.markdown_table(
-            ["Model", "EMD x10", "CD (eq. 8) x1e3"], [[common.LABELS[m], f["emd_x10"], f["cd_paper_x1e3"]] for m, f in fidelity.items()])
+        tables["Completion of the synthetic cars (normalised frame) vs their ground truth"] = output.markdown_table(
+            ["Model", "EMD x10", "CD (eq. 8) x1e3"], [[registry.LABELS[m], f["emd_x10"], f["cd_paper_x1e3"]] for m, f in fidelity.items()])
     n_pts = [len(c.points) for c in cars]
     gt_motion = [(p["gt_rotation_deg"], p["gt_translation"]) for p in pairs["partial"]]
     notes = [
@@ -116,14 +116,14 @@ def run(args) -> dict:
     data = {"root": str(root), "synthetic": synthetic, "n_cars": len(cars), "points_mean": float(np.mean(n_pts)),
             "results": rows, "fidelity": fidelity,
             "pairs": {n: [{k: v for k, v in p.items() if k not in ("R", "t", "R_gt", "t_gt")} for p in ps] for n, ps in pairs.items()}}
-    common.write_results(out, "Registration on KITTI cars (paper Table IV, Fig. 7)", tables, data, notes)
+    output.write_results(out, "Registration on KITTI cars (paper Table IV, Fig. 7)", tables, data, notes)
     _figures(out, tracklets, normed, completed_n, frames, pairs, models)
     print((out / "table.md").read_text())
     return data
 
 
 def _row_label(name: str) -> str:
-    return ROW.get(name) or f"{common.LABELS[name]} completion"
+    return ROW.get(name) or f"{registry.LABELS[name]} completion"
 
 
 def _register(tracklets: list[dict], clouds: list[np.ndarray], iters: int) -> list[dict]:
@@ -154,7 +154,7 @@ def _figures(out, tracklets, normed, completed_n, frames, pairs, models) -> None
     rows, titles = [], []
     for i, car in enumerate(t0["cars"][:2]):  # the two frames of the registered pair
         rows.append([normed[i][0]] + [completed_n[m][i] for m in models] + ([t0["complete"]] if t0["complete"] is not None else []))
-        titles.append([f"partial ({len(car.points)} points)"] + [common.LABELS[m] for m in models]
+        titles.append([f"partial ({len(car.points)} points)"] + [registry.LABELS[m] for m in models]
                       + (["ground truth"] if t0["complete"] is not None else []))
     plot_clouds(rows, titles, out / "fig7a_completion.png", panel_size=3.0, row_labels=[c.name for c in t0["cars"][:2]])
     panels = [(_row_label(n), frames[n][0], frames[n][1], pairs[n][0]) for n in ["partial", *models]]
@@ -190,7 +190,7 @@ def _pair_figure(path, panels, target_corners) -> None:
 
 
 def build_args(argv=None):
-    p = common.base_parser(__doc__.splitlines()[0])
+    p = registry.base_parser(__doc__.splitlines()[0])
     p.set_defaults(models="ned,dpcg")
     p.add_argument("--kitti", default=None, help="a KITTI folder in PCN's layout (cars/ bboxes/ tracklets/); "
                    "default: the synthetic set, built if missing")
@@ -198,7 +198,7 @@ def build_args(argv=None):
     p.add_argument("--frames", type=int, default=6, help="synthetic set: frames per tracklet")
     p.add_argument("--kitti-seed", type=int, default=0, help="synthetic set: seed")
     p.add_argument("--icp-iters", type=int, default=50)
-    common.add_scoring_args(p)
+    registry.add_scoring_args(p)
     args = p.parse_args(argv)
     if args.kitti is not None and not (pathlib.Path(args.kitti) / "tracklets").is_dir():
         raise FileNotFoundError(f"--kitti {args.kitti}: no tracklets/ folder; expected PCN's KITTI layout (cars/ bboxes/ tracklets/)")
@@ -209,7 +209,7 @@ def build_args(argv=None):
 
 
 def main(argv=None) -> None:
-    common.cli(run, build_args, argv)
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -20,13 +20,13 @@ from typing import Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments import common
+from experiments import output, registry
 from experiments.categories import COLUMN, PAPER_ORDER
 
 EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", "classification")
 
 # The paper's tables (section IV), transcribed from the seed paper; model keys as in
-# common.LABELS ("ned" = N-DPC, "dpcg" = DPCG-Net), categories as in dpcgjax ("watercraft" =
+# registry.LABELS ("ned" = N-DPC, "dpcg" = DPCG-Net), categories as in dpcgjax ("watercraft" =
 # the paper's "vessel"), ratios as fractions.
 PAPER = {
     # Table I: EMD (x10) on ShapeNet, depth partials, per category (no mean column in the paper).
@@ -122,7 +122,7 @@ def claim_lowest(means: dict[str, float], target: str = "dpcg") -> tuple[str, st
     if target not in means or len(means) < 2:
         return MISSING, "needs DPCG-Net and another model"
     best = min(means, key=means.get)
-    detail = ", ".join(f"{common.LABELS.get(m, m)} {v:.3f}" for m, v in sorted(means.items(), key=lambda kv: kv[1]))
+    detail = ", ".join(f"{registry.LABELS.get(m, m)} {v:.3f}" for m, v in sorted(means.items(), key=lambda kv: kv[1]))
     if best == target:
         return HOLDS, detail
     return (PARTLY if "ned" in means and means[target] < means["ned"] else FAILS), detail
@@ -244,12 +244,12 @@ def _cell(ours_v, paper_v, fmt: str = ".3f") -> str:
 
 def _grid(ours_t: dict, paper_t: dict, rows: Sequence, cols: Sequence, row_label, col_label, fmt=".3f") -> str:
     body = [[row_label(r)] + [_cell(ours_t.get(r, {}).get(c), paper_t.get(r, {}).get(c), fmt) for c in cols] for r in rows]
-    return common.markdown_table([""] + [col_label(c) for c in cols], body)
+    return output.markdown_table([""] + [col_label(c) for c in cols], body)
 
 
 def _model_rows(*tables: dict) -> list[str]:
     present = set().union(*(set(t) for t in tables))
-    return [m for m in common.MODELS if m in present]
+    return [m for m in registry.MODELS if m in present]
 
 
 def report(found: dict, preset: str) -> tuple[str, dict]:
@@ -259,7 +259,7 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     paper_verdicts = claims(PAPER)
     cat = lambda c: COLUMN.get(c, c)  # noqa: E731
     pct = lambda r: f"{int(round(r * 100))}%"  # noqa: E731
-    label = lambda m: common.LABELS.get(m, m)  # noqa: E731
+    label = lambda m: registry.LABELS.get(m, m)  # noqa: E731
     sections: dict[str, list[str]] = {}
     if "I" in t:
         cats = [c for c in PAPER_ORDER if c in next(iter(t["I"].values()))]
@@ -341,7 +341,7 @@ def experiment_argv(args, name: str) -> list[str]:
     if name != "classification":
         argv += ["--eval-points", str(args.eval_points)]
     if name == "kitti_registration":
-        models = [m for m in common.parse_models(args.models) if m in ("ned", "dpcg")] or common.parse_models(args.models)
+        models = [m for m in registry.parse_models(args.models) if m in ("ned", "dpcg")] or registry.parse_models(args.models)
         argv[argv.index("--models") + 1] = ",".join(models)
         if args.kitti:
             argv += ["--kitti", args.kitti]
@@ -366,21 +366,21 @@ def run(args) -> dict:
 
 
 def build_args(argv=None):
-    p = common.base_parser(__doc__.splitlines()[0])
+    p = registry.base_parser(__doc__.splitlines()[0])
     p.add_argument("--epochs", type=int, default=None, help="GAN epochs of the ablation's retrains (default: the preset's)")
     p.add_argument("--losses", default=None, help="ablation: feature losses of Table V (default none,l1,l2)")
     p.add_argument("--chunks", default=None, help="ablation: d values of Table VI (default: half, the preset's, twice)")
     p.add_argument("--ratios", default=None, help="missing ratios of Tables II and VII (default 0.3,0.5,0.6,0.8)")
     p.add_argument("--kitti", default=None, help="a real KITTI folder in PCN's layout (default: the synthetic set)")
-    common.add_scoring_args(p)
+    registry.add_scoring_args(p)
     p.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the existing results")
     args = p.parse_args(argv)
-    common.parse_models(args.models)  # fail before hours of work, not after
+    registry.parse_models(args.models)  # fail before hours of work, not after
     return args
 
 
 def main(argv=None) -> None:
-    common.cli(run, build_args, argv)
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

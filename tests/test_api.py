@@ -133,14 +133,14 @@ def test_experiments_use_the_shipped_weights(tmp_path):
     """With no runs, the experiments' N-DPC and DPCG-Net are the shipped weights, not a 45-min training."""
     import json
 
-    from experiments import common
+    from experiments import registry
 
-    runs = common.Runs(preset="cpu", root=tmp_path)
-    assert common.ensure_gan(runs, train_missing=False) == runs.gan_dir()
-    assert common.ensure_ed(runs, train_missing=False) == runs.ed_dir()
+    runs = registry.Runs(preset="cpu", root=tmp_path)
+    assert registry.ensure_gan(runs, train_missing=False) == runs.gan_dir()
+    assert registry.ensure_ed(runs, train_missing=False) == runs.ed_dir()
     assert "imported_from" in json.loads((runs.ed_dir() / "summary.json").read_text())
     # another dataset, or a variant, is never served by the shipped weights
     with pytest.raises(FileNotFoundError):
-        common.ensure_gan(runs, feature_loss="l2", train_missing=False)
-    other = common.Runs(preset="cpu", root=tmp_path / "other", data=str(tmp_path))
-    assert not common.import_shipped(other)
+        registry.ensure_gan(runs, feature_loss="l2", train_missing=False)
+    other = registry.Runs(preset="cpu", root=tmp_path / "other", data=str(tmp_path))
+    assert not registry.import_shipped(other)

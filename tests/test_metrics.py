@@ -74,14 +74,15 @@ def test_reporting_scales_match_reference_definitions():
 
 
 def test_emd_x10_is_ten_times_exact_emd():
-    emd_mod = pytest.importorskip("dpcgjax.losses.emd")
-    if not hasattr(emd_mod, "emd"):
-        pytest.skip("dpcgjax.losses.emd.emd is not written yet")
+    """At 64 points the metric is the exact assignment, so it matches scipy's to float32."""
     rng = np.random.default_rng(5)
-    a, b = rng.normal(size=(2, 1, 64, 3)).astype(np.float32)
-    rows, cols = linear_sum_assignment(cdist(a[0], b[0]))
-    exact = cdist(a[0], b[0])[rows, cols].mean()
-    np.testing.assert_allclose(metrics.emd_x10(a, b), [10 * exact], rtol=2e-2)
+    a, b = rng.normal(size=(2, 2, 64, 3)).astype(np.float32)
+    want = []
+    for x, y in zip(a, b):
+        cost = cdist(x.astype(np.float64), y.astype(np.float64))
+        rows, cols = linear_sum_assignment(cost)
+        want.append(10 * cost[rows, cols].mean())
+    np.testing.assert_allclose(metrics.emd_x10(a, b), want, rtol=1e-6)
 
 
 def test_per_category_mean_averages_categories_first():

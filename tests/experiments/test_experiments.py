@@ -10,9 +10,10 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from dpcgjax.evaluation import EvalConfig, evaluate
-from experiments import ablation, categories, classification, common, kitti_registration, reproduce
+from dpcgjax.evaluation import EvalConfig, evaluate, masked_inputs
+from experiments import ablation, categories, classification, kitti_registration, masking_sweep, registry, reproduce
 
 EVAL_POINTS = 128  # the tiny model outputs 32 x 4 = 128 points
 
@@ -26,8 +27,8 @@ def env(tmp_path_factory):
     root = build(tmp / "data", per_category=3, seed=0, workers=1, categories=("airplane", "car", "chair"), progress=False)
     kitti_root = tmp / "kitti"
     build_kitti(kitti_root, 2, 3, seed=0, progress=False)
-    runs = common.Runs(preset="tiny", root=tmp / "runs", data=str(root))
-    common.ensure_gan(runs)  # trains the tiny N-DPC and its GAN once for every test below
+    runs = registry.Runs(preset="tiny", root=tmp / "runs", data=str(root))
+    registry.ensure_gan(runs)  # trains the tiny N-DPC and its GAN once for every test below
 
     def argv(out: str, eval_points: bool = True) -> list[str]:
         return ["--config", "tiny", "--runs", str(runs.root), "--data", str(root), "--out", str(tmp / out),
@@ -56,11 +57,29 @@ def test_categories_table_i(env):
         assert r["emd_x10"] == pytest.approx(np.mean([v["emd_x10"] for v in r["per_category"].values()]))
     assert results["ned"]["emd_x10"] != results["dpcg"]["emd_x10"]  # G changes the completion
     # the same figure, scored directly on depth view 0 of the test split, for N-DPC
-    partials, completes, labels = common.test_items(env.runs)
-    predict, n_input = common.predictor(env.runs, "ned", train_missing=False)
+    partials, completes, labels = registry.test_items(env.runs)
+    predict, n_input = registry.predictor(env.runs, "ned", train_missing=False)
     direct = evaluate(predict, partials, completes, labels, EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8))
     assert direct["emd_x10"] == pytest.approx(results["ned"]["emd_x10"])
     assert json.loads((out / "results.json").read_text())["categories"] == ["chair", "car", "airplane"]
+
+
+def test_masking_sweep_tables_ii_iii_with_default_eval_points(env):
+    """The default --eval-points (2048) exceeds the tiny model's 128 outputs: EMD then runs on
+    subsets of 128, the same figure as asking for 128."""
+    args = masking_sweep.build_args(env.argv("sweep", eval_points=False) + ["--ratios", "0.5,0.8"])
+    assert args.eval_points > EVAL_POINTS
+    results = masking_sweep.run(args)
+    out = env.tmp / "sweep" / "masking_sweep"
+    _outputs(out, "fig5_grid.png")
+    assert set(results) == {"ned", "dpcg"} and set(results["dpcg"]) == {"0.5", "0.8"}
+    _, completes, labels = registry.test_items(env.runs)
+    predict, n_input = registry.predictor(env.runs, "dpcg", train_missing=False)
+    ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
+    direct = evaluate(predict, masked_inputs(completes, 0.8), completes, labels, ecfg)
+    assert results["dpcg"]["0.8"]["emd_x10"] == pytest.approx(direct["emd_x10"])
+    assert results["dpcg"]["0.8"]["emd_x10"] != results["dpcg"]["0.5"]["emd_x10"]
+    assert "Table III" in (out / "table.md").read_text()
 
 
 def test_kitti_poses_from_boxes_match_pose_files(env, tmp_path):
@@ -83,18 +102,26 @@ def test_kitti_registration_table_iv(env):
     n_pairs = sum(len(t["cars"]) - 1 for t in tracklets)
     assert set(data["results"]) == {"partial", "ned", "dpcg"}
     for row in data["results"].values():
-        assert row["pairs"] == n_pairs and row["rotation_error_deg"] >= 0 and row["translation_error"] >= 0
+        assert row["pairs"] == n_pairs
+    # Table IV's partial row, recomputed: ICP on the raw scans, eq. 9 as the angle of
+    # R_icp R_gt^T (scipy) and eq. 10 as |t_icp - t_gt|, averaged over the pairs
+    pairs = kitti_registration._register(tracklets, [c.points for t in tracklets for c in t["cars"]], 50)
+    angles = [np.degrees(Rotation.from_matrix(p["R"] @ p["R_gt"].T).magnitude()) for p in pairs]
+    shifts = [np.linalg.norm(p["t"] - p["t_gt"]) for p in pairs]
+    assert data["results"]["partial"]["rotation_error_deg"] == pytest.approx(np.mean(angles), abs=1e-6)
+    assert data["results"]["partial"]["translation_error"] == pytest.approx(np.mean(shifts), abs=1e-6)
+    assert np.mean(angles) > 0.1  # ICP on sparse partial scans errs; zero would be a scoring bug
     # the cars really move between frames, so zero error would be a bug, not a result
     assert all(p["gt_translation"] > 0.1 for p in data["pairs"]["partial"])
     assert "Partial input" in (out / "table.md").read_text()
     assert set(data["fidelity"]) == {"ned", "dpcg"}  # the synthetic set has ground truths
     # the completions went back into the sensor frame: near their car's box, not at the origin
     car = tracklets[0]["cars"][0]
-    predict, n_input = common.predictor(env.runs, "dpcg", train_missing=False)
+    predict, n_input = registry.predictor(env.runs, "dpcg", train_missing=False)
     from dpcgjax.data import kitti
 
     pts_n, transform = kitti.normalize(car.points, car.corners)
-    dense = kitti.denormalize(common.complete_all(predict, [pts_n], n_input)[0], transform)
+    dense = kitti.denormalize(registry.complete_all(predict, [pts_n], n_input)[0], transform)
     centre = car.corners.mean(0)
     assert np.linalg.norm(dense.mean(0) - centre) < 0.5 * transform.scale < np.linalg.norm(centre)
 
@@ -120,8 +147,8 @@ def test_classification_table_vii(env):
     from dpcgjax.train.classifier import load_classifier, predict_labels
 
     params, ccfg = load_classifier(env.runs.root / "classifier-tiny")
-    _, completes, labels = common.test_items(env.runs)
-    pred = predict_labels(params, common.masked(completes, 0.8), n_points=ccfg.n_points, batch_size=ccfg.batch_size)
+    _, completes, labels = registry.test_items(env.runs)
+    pred = predict_labels(params, masked_inputs(completes, 0.8), n_points=ccfg.n_points, batch_size=ccfg.batch_size)
     assert acc["input"]["0.8"] == pytest.approx(np.mean(pred == labels))
     assert "| Input |" in (out / "table.md").read_text()
 

@@ -10,7 +10,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses import emd
-from experiments.bench_losses import SHAPES, surface_pair
+from tests.helpers import SHAPES, surface_pair
 
 E = importlib.import_module("dpcgjax.losses.emd")  # the module (the package exports the function)
 

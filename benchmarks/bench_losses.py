@@ -8,9 +8,9 @@ same process; at 16384 on pair 0 only, about 1.5-4 minutes). The metric's defaul
 (`mode="train"`, n=1024, batch 32, forward+grad) and ott-jax's Sinkhorn (Euclidean cost) are
 compared. Peak memory is that of a child process that runs only the case (VmHWM, the
 ru_maxrss of its own image; ru_maxrss itself is in the JSON too).
-The chamfer rows come from `experiments.bench_chamfer.run` when it is importable.
+The chamfer rows come from `benchmarks.bench_chamfer.run` when it is importable.
 
-    python -m experiments.bench_losses [--quick] [--no-chamfer] [--out results/bench_losses.json]
+    python -m benchmarks.bench_losses [--quick] [--no-chamfer] [--out results/bench_losses.json]
 
 --quick skips the exact LSA at 16384, using results/bench_losses_exact16384.json (written by a
 full run), and runs ott-jax on one pair only.
@@ -27,54 +27,14 @@ import time
 
 import numpy as np
 
-SHAPES = ("sphere", "torus", "box")
+from tests.helpers import SHAPES, surface_pair
+
 BATCH = 8
 RESULTS = pathlib.Path("results")
 EXACT_CACHE = RESULTS / "bench_losses_exact16384.json"
 
 
 # ----------------------------------------------------------------------------- shapes
-
-
-def sample_surface(shape: str, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n points uniform by area on a unit-sized surface -> [n, 3] float64."""
-    if shape == "sphere":
-        v = rng.normal(size=(n, 3))
-        return v / np.linalg.norm(v, axis=1, keepdims=True)
-    if shape == "torus":
-        big, small = 0.7, 0.3
-        u, v = rng.uniform(0, 2 * np.pi, (2, 4 * n))
-        # The area element is proportional to R + r cos v: rejection makes the sample uniform.
-        keep = rng.uniform(0, big + small, 4 * n) < big + small * np.cos(v)
-        u, v = u[keep][:n], v[keep][:n]
-        ring = big + small * np.cos(v)
-        return np.stack([ring * np.cos(u), ring * np.sin(u), small * np.sin(v)], axis=1)
-    if shape == "box":
-        half = np.array([0.9, 0.6, 0.4])
-        areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
-        axis = rng.choice(3, size=n, p=areas / areas.sum())
-        pts = rng.uniform(-1, 1, size=(n, 3)) * half
-        pts[np.arange(n), axis] = rng.choice([-1.0, 1.0], size=n) * half[axis]
-        return pts
-    raise ValueError(f"unknown shape {shape!r}; choose one of {SHAPES}")
-
-
-def surface_pair(shape: str, n: int, kind: str, seed: int = 0, shift: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """Two independent n-point samples of one surface -> x, y: [n, 3] float32.
-
-    kind "near": y is the same surface with noise 0.01; "far": y is scaled by 0.9, shifted by
-    shift * (1, 0.5, 0) and has noise 0.02 (the two regimes of REFERENCE.md's EMD table).
-    """
-    if kind not in ("near", "far"):
-        raise ValueError(f"kind must be 'near' or 'far', got {kind!r}")
-    rng = np.random.default_rng(seed)
-    x = sample_surface(shape, n, rng)
-    y = sample_surface(shape, n, rng)
-    if kind == "near":
-        y = y + 0.01 * rng.normal(size=y.shape)
-    else:
-        y = 0.9 * y + shift * np.array([1.0, 0.5, 0.0]) + 0.02 * rng.normal(size=y.shape)
-    return x.astype(np.float32), y.astype(np.float32)
 
 
 def bench_batch(n: int, batch: int = BATCH) -> tuple[np.ndarray, np.ndarray]:
@@ -275,15 +235,15 @@ def run_ott(quick: bool) -> list[dict]:
 
 
 def run_chamfer(quick: bool) -> list[dict]:
-    """The chamfer engineer's rows, when `experiments.bench_chamfer` is importable."""
+    """The chamfer engineer's rows, when `benchmarks.bench_chamfer` is importable."""
     try:
-        from experiments import bench_chamfer
+        from benchmarks import bench_chamfer
     except ImportError as err:
-        return [dict(loss="chamfer", note=f"experiments.bench_chamfer not importable: {err}")]
+        return [dict(loss="chamfer", note=f"benchmarks.bench_chamfer not importable: {err}")]
     try:
         out = bench_chamfer.run(quick=quick)
     except Exception as err:  # their benchmark failing must not lose the EMD rows
-        return [dict(loss="chamfer", note=f"experiments.bench_chamfer.run failed: {err!r}")]
+        return [dict(loss="chamfer", note=f"benchmarks.bench_chamfer.run failed: {err!r}")]
     rows = out.get("rows", list(out.values())) if isinstance(out, dict) else list(out)
     return [dict(loss="chamfer", **r) for r in rows]
 
@@ -315,7 +275,7 @@ def main(argv=None) -> None:
         chamfer_rows = run_chamfer(args.quick)
         rows += chamfer_rows
         try:
-            from experiments import bench_chamfer
+            from benchmarks import bench_chamfer
 
             print("\nchamfer")
             print(bench_chamfer.format_table([{k: v for k, v in r.items() if k != "loss"} for r in chamfer_rows]))

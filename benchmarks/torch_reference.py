@@ -1,5 +1,5 @@
 """A straightforward PyTorch CPU implementation of the N-DPC encoder-decoder and its eq. 1 loss:
-the reference that `experiments.bench_train` times the JAX training step against.
+the reference that `benchmarks.bench_train` times the JAX training step against.
 
 The layer sizes come from the same `ModelConfig` as `dpcgjax.models`, and `load_jax_params`
 copies JAX parameters in, so the two compute the same function (tests check it). Everything

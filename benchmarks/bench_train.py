@@ -1,6 +1,6 @@
 """Benchmark: the encoder-decoder training step (eq. 1) and inference, against a plain PyTorch model.
 
-All in one process, since this machine's speed drifts (REFERENCE.md):
+All in one process, since a shared machine's speed drifts:
 
 * The real ED train step (`dpcgjax.train.ed.make_train_step`: forward, grad, Adam) for the
   `cpu` and `paper` presets: samples/s (median of steps after warm-up) and model FLOPs
@@ -13,13 +13,13 @@ All in one process, since this machine's speed drifts (REFERENCE.md):
       for forward + backward, as MFU is usually quoted; the losses are not in it.
 * Inference: one 16384-point completion (`complete_batch`, `paper` preset, batch 1, ED alone
   and ED + G) and clouds/s of the `cpu` preset at batch 8.
-* The PyTorch reference (`experiments.torch_reference`, a straightforward CPU implementation
+* The PyTorch reference (`benchmarks.torch_reference`, a straightforward CPU implementation
   of the same model and loss), its steps interleaved with the JAX steps: (a) paper sizes at
   batch 4, (b) half width, 1024 inputs, 512 coarse and 2048 dense points at batch 16.
 * For the paper step, where the time goes: encoder, decoder, EMD, chamfer and Adam timed as
   separate jitted pieces on the same shapes.
 
-    python -m experiments.bench_train [--quick] [--skip-torch] [--json PATH]
+    python -m benchmarks.bench_train [--quick] [--skip-torch] [--json PATH]
 
 `--quick` runs the cpu preset only, with few steps and no torch (a smoke run). The results go
 to results/bench_train.json (results/bench_train_quick.json with --quick).
@@ -52,7 +52,7 @@ from dpcgjax.train.ed import create_train_state, make_train_step
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TARGETS = {"paper_mfu": 0.40, "torch_speedup": 5.0, "completion_16384_s": 0.5}
-# Reference figures measured by the issue's author (samples/s of the torch reference).
+# The project brief's figures for the torch reference (samples/s), the targets' baseline.
 ISSUE_TORCH = {"paper_b4": 0.086, "half_b16": 2.3}
 PAPER_BATCH = 4
 
@@ -241,7 +241,7 @@ def bench_vs_torch(name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, 
     here on a quiet machine, and 9 to 17 s under load, when 1 thread took 4 to 9 s), so the
     faster of the two is the reference.
     """
-    from experiments import torch_reference
+    from benchmarks import torch_reference
 
     n_gt = cfg.n_gt or 16384
     batch = make_batch(cfg.batch_size, cfg.data.n_input, n_gt, seed=1)

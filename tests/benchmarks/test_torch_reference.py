@@ -16,7 +16,7 @@ torch = pytest.importorskip("torch")
 
 from dpcgjax import config as C  # noqa: E402
 from dpcgjax.models.autoencoder import AutoEncoder, init_autoencoder  # noqa: E402
-from experiments import torch_reference as T  # noqa: E402
+from benchmarks import torch_reference as T  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")

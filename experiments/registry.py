@@ -1,8 +1,10 @@
-"""What every experiment shares: which runs hold which model, training the missing ones, the
-evaluation items, and writing a table, a JSON file and figures under `results/<name>/`.
+"""Which runs hold which model, training the missing ones, completing the evaluation items,
+and the command line every experiment shares.
 
 Every model is trained by the same two pipelines (`dpcgjax.train.ed`, `dpcgjax.train.gan`)
-with a config switch, and every completion goes through `dpcgjax.completion.complete_batch`.
+with a config switch, and every completion goes through `dpcgjax.completion.complete_batch`
+in fixed-size batches (`dpcgjax.completion.map_batches`). The tables and result files are
+`experiments.output`.
 """
 
 from __future__ import annotations
@@ -11,13 +13,16 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch
+from dpcgjax.completion import complete_batch, map_batches
+from dpcgjax.data.pipeline import resample
+from dpcgjax.evaluation import MASK_METHODS
 from dpcgjax.train import loop
 
 # The paper's rows, in its order (Tables I-III, VII).
@@ -144,22 +149,25 @@ def parse_models(text: str) -> list[str]:
     return models
 
 
-def complete_all(predict: Callable, clouds: Sequence[np.ndarray], n_input: int, batch_size: int = 8, seed: int = 0) -> np.ndarray:
+def complete_all(predict: Callable, clouds: Sequence[np.ndarray], n_input: int, batch_size: int = 8,
+                 seed: int = 0) -> np.ndarray:
     """Completes variable-size clouds [K_i, 3] -> dense [K, N, 3] through `predict` (from
-    `predictor`), resampled to `n_input` and in fixed-size batches (the last padded by
-    repetition) so it compiles once."""
-    from dpcgjax.data.pipeline import resample
-
+    `predictor`): each resampled to `n_input` (one rng from `seed`, in order), then in
+    fixed-size batches so it compiles once."""
     if len(clouds) == 0:
         raise ValueError("complete_all: no clouds to complete; expected at least one [N, 3] array")
     rng = np.random.default_rng(seed)
-    inputs = np.stack([resample(np.asarray(c, np.float32), n_input, rng) for c in clouds]).astype(np.float32)
-    out = []
-    for start in range(0, len(inputs), batch_size):
-        idx = np.arange(start, min(start + batch_size, len(inputs)))
-        padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
-        out.append(np.asarray(predict(inputs[padded]))[: len(idx)])
-    return np.concatenate(out)
+    inputs = np.stack([resample(np.asarray(c, np.float32), n_input, rng) for c in clouds])
+    return map_batches(predict, inputs.astype(np.float32), batch_size)
+
+
+def first_per_category(predict: Callable, partials: Sequence[np.ndarray], labels: np.ndarray,
+                       n_input: int) -> dict[int, np.ndarray]:
+    """{item index: dense completion [N, 3]} of the first item of each category (the figures'
+    rows), completed in one batch."""
+    idx = [int(np.flatnonzero(labels == c)[0]) for c in np.unique(labels)]
+    dense = complete_all(predict, [partials[i] for i in idx], n_input, batch_size=len(idx))
+    return dict(zip(idx, dense))
 
 
 def test_items(runs: Runs, n_per_category: int | None = None):
@@ -174,43 +182,8 @@ def test_items(runs: Runs, n_per_category: int | None = None):
     return partials, completes, labels
 
 
-def masked(completes: np.ndarray, ratio: float, seed: int = 0, method: str = "nearest") -> list[np.ndarray]:
-    """Masking test inputs (paper IV-B): remove the ratio x N points nearest a random point
-    (`nearest`), or nearest a random viewpoint (`viewpoint`, PF-Net/PoinTr)."""
-    from dpcgjax.data.partials import mask_partial, viewpoint_crop
-
-    rng = np.random.default_rng([seed, int(round(ratio * 100))])
-    fn = mask_partial if method == "nearest" else viewpoint_crop
-    return [fn(c, ratio, rng) for c in completes]
-
-
 # ---------------------------------------------------------------------------------------------
-# Output.
-
-
-def markdown_table(headers: Sequence[str], rows: Sequence[Sequence], floatfmt: str = ".3f") -> str:
-    def cell(v):
-        return format(v, floatfmt) if isinstance(v, float) else str(v)
-
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def out_dir(name: str, root: str | pathlib.Path = "results") -> pathlib.Path:
-    path = pathlib.Path(root) / name
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def write_results(path: pathlib.Path, title: str, tables: dict[str, str], data: dict, notes: Sequence[str] = ()) -> None:
-    """`path/table.md` (every table under its heading, then notes) and `path/results.json`."""
-    md = [f"# {title}", ""]
-    for heading, table in tables.items():
-        md += [f"## {heading}", "", table, ""]
-    md += [f"- {n}" for n in notes]
-    (path / "table.md").write_text("\n".join(md) + "\n")
-    (path / "results.json").write_text(json.dumps(data, indent=2, default=float))
+# The command line every experiment shares.
 
 
 def base_parser(description: str) -> argparse.ArgumentParser:
@@ -234,6 +207,26 @@ def add_scoring_args(p: argparse.ArgumentParser, eval_points: bool = True) -> ar
     return p
 
 
+def add_masking_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """`--ratios` and `--method` of the masking test (paper IV-B), shared by the experiments."""
+    p.add_argument("--ratios", default=",".join(str(r) for r in RATIOS),
+                   help="missing ratios, comma-separated fractions in (0, 1)")
+    p.add_argument("--method", default="nearest", choices=sorted(MASK_METHODS),
+                   help="remove the points nearest a random point, or nearest a random viewpoint")
+    return p
+
+
+def parse_ratios(text: str) -> list[float]:
+    """`"0.3,0.5"` -> `[0.3, 0.5]`; ValueError unless every ratio is a fraction in (0, 1)."""
+    try:
+        ratios = [float(r) for r in text.split(",")]
+    except ValueError:
+        ratios = []
+    if not ratios or not all(0 < r < 1 for r in ratios):
+        raise ValueError(f"--ratios must be comma-separated fractions in (0, 1), e.g. 0.3,0.5; got {text!r}")
+    return ratios
+
+
 def runs_from(args) -> Runs:
     return Runs(preset=args.config, root=pathlib.Path(args.runs), data=args.data, baseline_steps=args.baseline_steps)
 
@@ -244,8 +237,6 @@ def finished(workdir: pathlib.Path) -> bool:
 
 def cli(run: Callable, build_args: Callable, argv=None):
     """An experiment's `main`: a user's mistake (a missing run, a bad option) is one line."""
-    import sys
-
     try:
         return run(build_args(argv))
     except (FileNotFoundError, ValueError) as e:

@@ -1,4 +1,4 @@
-"""Helpers of experiments.bench_train: the hand FLOP count against XLA's, the case configs,
+"""Helpers of benchmarks.bench_train: the hand FLOP count against XLA's, the case configs,
 the inputs, the target checks and one real step of the timed train step on `tiny`."""
 
 import dataclasses
@@ -10,7 +10,7 @@ import pytest
 
 from dpcgjax import config as C
 from dpcgjax.models.autoencoder import AutoEncoder
-from experiments import bench_train as B
+from benchmarks import bench_train as B
 
 
 def _xla_forward_flops(cfg: C.ModelConfig, batch: int, n: int) -> float:

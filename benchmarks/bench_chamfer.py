@@ -4,10 +4,10 @@ For each size (2048 and 16384 points a cloud) and each backend of `dpcgjax.losse
 ("kdtree", "brute"), forward and forward+grad (value_and_grad w.r.t. both clouds, jitted)
 are timed against the reference, a plain cKDTree (workers=-1) forward in both directions,
 timed in the same process with its repetitions interleaved with the case's, since this
-machine's speed drifts (REFERENCE.md). Each case runs in its own child process, so its
+machine's speed drifts. Each case runs in its own child process, so its
 peak RSS (ru_maxrss) is its own. A dense [8, 16384, 16384] float32 matrix would be 8.6 GB.
 
-    python -m experiments.bench_chamfer [--quick] [--json out.json]
+    python -m benchmarks.bench_chamfer [--quick] [--json out.json]
 """
 
 from __future__ import annotations
