@@ -42,7 +42,9 @@ def _clouds(n: int, seed: int = 0):
         p = rng.normal(size=(BATCH, n, 3))
         return p / np.linalg.norm(p, axis=-1, keepdims=True)
 
-    return sphere().astype(np.float32), (sphere() + 0.01 * rng.normal(size=(BATCH, n, 3))).astype(np.float32)
+    return sphere().astype(np.float32), (sphere() + 0.01 * rng.normal(size=(BATCH, n, 3))).astype(
+        np.float32
+    )
 
 
 def _ckdtree_forward(x, y) -> None:
@@ -64,7 +66,11 @@ def _case_fn(backend: str, mode: str, x, y):
         return lambda: _ckdtree_forward(x, y)
     if mode == "forward":
         return lambda: chamfer(xj, yj, "paper", backend=backend).block_until_ready()
-    vg = jax.jit(jax.value_and_grad(lambda a, b: chamfer(a, b, "paper", backend=backend).sum(), argnums=(0, 1)))
+    vg = jax.jit(
+        jax.value_and_grad(
+            lambda a, b: chamfer(a, b, "paper", backend=backend).sum(), argnums=(0, 1)
+        )
+    )
     return lambda: jax.block_until_ready(vg(xj, yj))
 
 
@@ -87,9 +93,23 @@ def _child(n: int, backend: str, mode: str, reps: int, queue) -> None:
         ref_times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
     t, ref = statistics.median(times), statistics.median(ref_times)
-    queue.put(dict(n=n, batch=BATCH, backend=backend, mode=mode, reps=reps, time_s=t, time_min_s=min(times),
-                   first_call_s=first, ckdtree_s=ref, ratio_to_ckdtree=t / ref, base_rss_mb=base,
-                   peak_rss_mb=peak, peak_over_base_mb=peak - base))
+    queue.put(
+        dict(
+            n=n,
+            batch=BATCH,
+            backend=backend,
+            mode=mode,
+            reps=reps,
+            time_s=t,
+            time_min_s=min(times),
+            first_call_s=first,
+            ckdtree_s=ref,
+            ratio_to_ckdtree=t / ref,
+            base_rss_mb=base,
+            peak_rss_mb=peak,
+            peak_over_base_mb=peak - base,
+        )
+    )
 
 
 def _run_case(n: int, backend: str, mode: str, reps: int) -> dict:
@@ -102,7 +122,9 @@ def _run_case(n: int, backend: str, mode: str, reps: int) -> dict:
     finally:
         proc.join()
     if proc.exitcode != 0:
-        raise RuntimeError(f"benchmark case n={n} {backend} {mode} exited with code {proc.exitcode}")
+        raise RuntimeError(
+            f"benchmark case n={n} {backend} {mode} exited with code {proc.exitcode}"
+        )
     return result
 
 
@@ -131,8 +153,10 @@ def format_table(results: list[dict]) -> str:
     head = f"{'n':>6} {'backend':>8} {'mode':>13} {'time s':>8} {'cKDTree s':>9} {'ratio':>6} {'peak MB':>8} {'+base MB':>8}"
     rows = [head]
     for r in results:
-        rows.append(f"{r['n']:>6} {r['backend']:>8} {r['mode']:>13} {r['time_s']:>8.3f} {r['ckdtree_s']:>9.3f} "
-                    f"{r['ratio_to_ckdtree']:>6.2f} {r['peak_rss_mb']:>8.0f} {r['peak_over_base_mb']:>8.0f}")
+        rows.append(
+            f"{r['n']:>6} {r['backend']:>8} {r['mode']:>13} {r['time_s']:>8.3f} {r['ckdtree_s']:>9.3f} "
+            f"{r['ratio_to_ckdtree']:>6.2f} {r['peak_rss_mb']:>8.0f} {r['peak_over_base_mb']:>8.0f}"
+        )
     return "\n".join(rows)
 
 
@@ -142,7 +166,9 @@ def main(argv=None) -> None:
     parser.add_argument("--json", help="also write the results to this JSON file")
     args = parser.parse_args(argv)
     results = run(quick=args.quick)
-    print(f"chamfer, batch {BATCH}, unit-sphere clouds; ratio = time / cKDTree forward (same process)")
+    print(
+        f"chamfer, batch {BATCH}, unit-sphere clouds; ratio = time / cKDTree forward (same process)"
+    )
     print(format_table(results))
     if args.json:
         with open(args.json, "w") as f:

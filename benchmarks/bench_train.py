@@ -34,7 +34,7 @@ import os
 import pathlib
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -84,8 +84,14 @@ def half_width(cfg: C.EDConfig) -> C.EDConfig:
     m = cfg.model
     halve = lambda widths: tuple(w // 2 for w in widths)  # noqa: E731
     model = dataclasses.replace(
-        m, enc_mlp1=halve(m.enc_mlp1), enc_mlp2=halve(m.enc_mlp2), coarse_mlp=halve(m.coarse_mlp),
-        local_mlp=halve(m.local_mlp), fold_mlp=halve(m.fold_mlp), n_coarse=512, grid_size=2,
+        m,
+        enc_mlp1=halve(m.enc_mlp1),
+        enc_mlp2=halve(m.enc_mlp2),
+        coarse_mlp=halve(m.coarse_mlp),
+        local_mlp=halve(m.local_mlp),
+        fold_mlp=halve(m.fold_mlp),
+        n_coarse=512,
+        grid_size=2,
     )
     data = dataclasses.replace(cfg.data, n_input=1024)
     return dataclasses.replace(cfg, name="half", model=model, data=data, batch_size=16, n_gt=2048)
@@ -165,7 +171,9 @@ def _timed(fn: Callable[[], object]) -> float:
     return time.perf_counter() - t0
 
 
-def interleaved(cases: dict[str, tuple[Callable[[], object], int]], rounds: int, desc: str) -> dict[str, list[float]]:
+def interleaved(
+    cases: dict[str, tuple[Callable[[], object], int]], rounds: int, desc: str
+) -> dict[str, list[float]]:
     """Times several callables round-robin, so drifts in machine speed hit them alike.
 
     Args:
@@ -192,7 +200,9 @@ class JaxStep:
         self.compiled = make_train_step(cfg).lower(self.state, self.batch).compile()
         self.compile_s = time.perf_counter() - t0
         self.flops_xla = xla_flops(self.compiled)
-        self.flops_model = 3 * forward_matmul_flops(cfg.model, batch["partial"].shape[0], batch["partial"].shape[1])
+        self.flops_model = 3 * forward_matmul_flops(
+            cfg.model, batch["partial"].shape[0], batch["partial"].shape[1]
+        )
         self()  # warm-up
 
     def __call__(self) -> None:
@@ -205,19 +215,43 @@ def step_record(name: str, step: JaxStep, times: list[float], peak: float) -> di
     t = statistics.median(times)
     b = step.batch["partial"].shape[0]
     return dict(
-        case=name, framework="jax", batch=b, n_input=step.batch["partial"].shape[1],
-        n_gt=step.batch["complete"].shape[1], n_dense=step.cfg.model.n_dense, steps=len(times),
-        step_s=t, step_min_s=min(times), samples_per_s=b / t, compile_s=step.compile_s,
-        flops_xla=step.flops_xla, flops_model=step.flops_model, peak_flops=peak,
-        mfu_xla=step.flops_xla / t / peak, mfu_model=step.flops_model / t / peak, times_s=times,
+        case=name,
+        framework="jax",
+        batch=b,
+        n_input=step.batch["partial"].shape[1],
+        n_gt=step.batch["complete"].shape[1],
+        n_dense=step.cfg.model.n_dense,
+        steps=len(times),
+        step_s=t,
+        step_min_s=min(times),
+        samples_per_s=b / t,
+        compile_s=step.compile_s,
+        flops_xla=step.flops_xla,
+        flops_model=step.flops_model,
+        peak_flops=peak,
+        mfu_xla=step.flops_xla / t / peak,
+        mfu_model=step.flops_model / t / peak,
+        times_s=times,
     )
 
 
-def torch_record(name: str, threads: int, batch: dict, times: list[float], issue: float | None) -> dict:
+def torch_record(
+    name: str, threads: int, batch: dict, times: list[float], issue: float | None
+) -> dict:
     t = statistics.median(times)
     b = batch["partial"].shape[0]
-    return dict(case=name, framework="torch", threads=threads, batch=b, steps=len(times), step_s=t,
-                step_min_s=min(times), samples_per_s=b / t, issue_samples_per_s=issue, times_s=times)
+    return dict(
+        case=name,
+        framework="torch",
+        threads=threads,
+        batch=b,
+        steps=len(times),
+        step_s=t,
+        step_min_s=min(times),
+        samples_per_s=b / t,
+        issue_samples_per_s=issue,
+        times_s=times,
+    )
 
 
 # ----------------------------------------------------------------------------- sections
@@ -233,7 +267,9 @@ def bench_step(name: str, cfg: C.EDConfig, batch_size: int, steps: int, peak: Pe
     return step_record(name, step, times, peak.value)
 
 
-def bench_vs_torch(name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, peak: Peak, issue: float) -> list[dict]:
+def bench_vs_torch(
+    name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, peak: Peak, issue: float
+) -> list[dict]:
     """The JAX step and the torch reference on the same batch, interleaved; returns their records.
 
     Torch runs with 1 thread and with one per core, alternately: its OpenMP threads lose
@@ -254,15 +290,19 @@ def bench_vs_torch(name: str, cfg: C.EDConfig, rounds: int, jax_per_round: int, 
     for n in counts:
         cases[f"torch_{n}"] = (lambda n=n: trainer.step(batch, n), 1)
     times = interleaved(cases, rounds, desc=f"vs-torch[{name}]")
-    return [step_record(name, step, times["jax"], peak.value),
-            *(torch_record(name, n, batch, times[f"torch_{n}"], issue) for n in counts)]
+    return [
+        step_record(name, step, times["jax"], peak.value),
+        *(torch_record(name, n, batch, times[f"torch_{n}"], issue) for n in counts),
+    ]
 
 
 class TorchTrainer:
     """The torch reference `Trainer`; each step sets torch's thread count first."""
 
     def __init__(self, module, cfg: C.EDConfig):
-        self.trainer = module.Trainer(cfg.model, lr=cfg.lr, alpha=float(cfg.alpha_values[0]), seed=cfg.seed)
+        self.trainer = module.Trainer(
+            cfg.model, lr=cfg.lr, alpha=float(cfg.alpha_values[0]), seed=cfg.seed
+        )
 
     def step(self, batch: dict, threads: int) -> float:
         import torch
@@ -279,16 +319,27 @@ def bench_inference(name: str, cfg: C.EDConfig, batch_size: int, reps: int, with
     gan_cfg = C.preset(cfg.name)[1] if cfg.name in C.PRESETS else C.GANConfig()
     g_params = None
     if with_g:
-        g_params = Generator(gan_cfg, cfg.model.gfv_dim).init(jax.random.key(1), jnp.zeros((1, cfg.model.gfv_dim)))["params"]
+        g_params = Generator(gan_cfg, cfg.model.gfv_dim).init(
+            jax.random.key(1), jnp.zeros((1, cfg.model.gfv_dim))
+        )["params"]
     run = lambda: complete_batch(  # noqa: E731
         params, g_params, points, model_cfg=cfg.model, gan_cfg=gan_cfg if with_g else None
     )["dense"].block_until_ready()
     first = _timed(run)
     times = interleaved({"infer": (run, 1)}, reps, desc=f"infer[{name}]")["infer"]
     t = statistics.median(times)
-    return dict(case=name, model="ED+G" if with_g else "ED", batch=batch_size, n_input=cfg.data.n_input,
-                n_dense=cfg.model.n_dense, time_s=t, time_min_s=min(times), clouds_per_s=batch_size / t,
-                first_call_s=first, reps=reps)
+    return dict(
+        case=name,
+        model="ED+G" if with_g else "ED",
+        batch=batch_size,
+        n_input=cfg.data.n_input,
+        n_dense=cfg.model.n_dense,
+        time_s=t,
+        time_min_s=min(times),
+        clouds_per_s=batch_size / t,
+        first_call_s=first,
+        reps=reps,
+    )
 
 
 def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
@@ -314,16 +365,22 @@ def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
         return jnp.vdot(coarse, ct_coarse) + jnp.vdot(dense, ct_dense)
 
     def attention_loss(p, feats, ct_feats):
-        return jnp.vdot(SelfAttention().apply({"params": p["encoder"]["attention"]}, feats), ct_feats)
+        return jnp.vdot(
+            SelfAttention().apply({"params": p["encoder"]["attention"]}, feats), ct_feats
+        )
 
     def local_loss(p, coarse, ct_local):
-        return jnp.vdot(LocalFeatures(model).apply({"params": p["decoder"]["local"]}, coarse), ct_local)
+        return jnp.vdot(
+            LocalFeatures(model).apply({"params": p["decoder"]["local"]}, coarse), ct_local
+        )
 
     def fold_loss(p, terms, ct_dense):
         offsets = FoldMLP(tuple(model.fold_mlp)).apply({"params": p["decoder"]["fold"]}, *terms)
         return jnp.vdot(offsets, ct_dense.reshape(offsets.shape))
 
-    feats = jnp.asarray(rng.normal(size=(batch_size, cfg.data.n_input, 2 * model.enc_mlp1[-1])).astype(np.float32))
+    feats = jnp.asarray(
+        rng.normal(size=(batch_size, cfg.data.n_input, 2 * model.enc_mlp1[-1])).astype(np.float32)
+    )
     local = LocalFeatures(model).apply({"params": params["decoder"]["local"]}, out["coarse"])
     grid = grid_2d(model.grid_size, model.grid_size, model.grid_scale)[None, None]
     terms = (grid, local[:, :, None], out["coarse"][:, :, None], out["gfv"][:, None, None])
@@ -334,10 +391,18 @@ def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
         "decoder": (jax.grad(dec_loss), (params, out["gfv"], ct["coarse"], ct["dense"])),
         "  of it: local": (jax.grad(local_loss), (params, out["coarse"], jnp.ones_like(local))),
         "  of it: fold": (jax.grad(fold_loss), (params, terms, ct["dense"])),
-        "emd_coarse": (jax.grad(lambda c, g: emd(c, g, mode="train").mean()),
-                       (out["coarse"], batch["complete"][:, : model.n_coarse])),
-        "chamfer_dense": (jax.grad(lambda d, g: chamfer(d, g, "paper").mean()), (out["dense"], batch["complete"])),
-        "adam": (lambda g, s, p: optax.apply_updates(p, tx.update(g, s, p)[0]), (params, tx.init(params), params)),
+        "emd_coarse": (
+            jax.grad(lambda c, g: emd(c, g, mode="train").mean()),
+            (out["coarse"], batch["complete"][:, : model.n_coarse]),
+        ),
+        "chamfer_dense": (
+            jax.grad(lambda d, g: chamfer(d, g, "paper").mean()),
+            (out["dense"], batch["complete"]),
+        ),
+        "adam": (
+            lambda g, s, p: optax.apply_updates(p, tx.update(g, s, p)[0]),
+            (params, tx.init(params), params),
+        ),
     }
     fns, flops = {}, {}
     for name, (fn, args) in pieces.items():
@@ -346,7 +411,9 @@ def profile_step(cfg: C.EDConfig, batch_size: int, reps: int) -> dict:
         fns[name] = (_bind(compiled, args), 1)
         fns[name][0]()  # warm-up
     times = interleaved(fns, reps, desc=f"profile[{cfg.name}]")
-    return {name: dict(time_s=statistics.median(t), flops_xla=flops[name]) for name, t in times.items()}
+    return {
+        name: dict(time_s=statistics.median(t), flops_xla=flops[name]) for name, t in times.items()
+    }
 
 
 def _bind(compiled, args):
@@ -364,7 +431,9 @@ NOTES = [
 ]
 
 
-def run(quick: bool = False, skip_torch: bool = False, save: Callable[[dict], None] | None = None) -> dict:
+def run(
+    quick: bool = False, skip_torch: bool = False, save: Callable[[dict], None] | None = None
+) -> dict:
     """Runs every section; returns the results (seconds, samples/s, FLOPs, ratios).
 
     Args:
@@ -377,8 +446,17 @@ def run(quick: bool = False, skip_torch: bool = False, save: Callable[[dict], No
     peak.measure()
     cpu, _ = C.preset("cpu")
     paper, _ = C.preset("paper")
-    res = {"quick": quick, "complete": False, "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": [],
-           "torch": [], "inference": [], "profile": {}, "notes": list(NOTES)}
+    res = {
+        "quick": quick,
+        "complete": False,
+        "jax": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "train": [],
+        "torch": [],
+        "inference": [],
+        "profile": {},
+        "notes": list(NOTES),
+    }
 
     def section_done():
         res["peak_flops"], res["peak_samples"] = peak.value, peak.samples
@@ -398,23 +476,31 @@ def run(quick: bool = False, skip_torch: bool = False, save: Callable[[dict], No
             import torch  # noqa: F401
         except ImportError:
             torch_ok = False
-            res["notes"].append("torch is not installed: pip install -e '.[torchref]' (torch==2.13.0, CPU) "
-                                "for the reference comparison")
+            res["notes"].append(
+                "torch is not installed: pip install -e '.[torchref]' (torch==2.13.0, CPU) "
+                "for the reference comparison"
+            )
     if not quick:
         paper_b = dataclasses.replace(paper, batch_size=PAPER_BATCH)
         if torch_ok:
-            for name, cfg, rounds, issue in (("paper", paper_b, 3, ISSUE_TORCH["paper_b4"]),
-                                             ("half", half_width(paper), 5, ISSUE_TORCH["half_b16"])):
-                jax_rec, *torch_recs = bench_vs_torch(name, cfg, rounds=rounds, jax_per_round=2, peak=peak,
-                                                      issue=issue)
+            for name, cfg, rounds, issue in (
+                ("paper", paper_b, 3, ISSUE_TORCH["paper_b4"]),
+                ("half", half_width(paper), 5, ISSUE_TORCH["half_b16"]),
+            ):
+                jax_rec, *torch_recs = bench_vs_torch(
+                    name, cfg, rounds=rounds, jax_per_round=2, peak=peak, issue=issue
+                )
                 res["train"].append(jax_rec)
                 res["torch"] += torch_recs
                 section_done()
         else:
             res["train"].append(bench_step("paper", paper_b, PAPER_BATCH, 5, peak))
         for name, cfg in (("paper", paper_b), ("half", half_width(paper))):
-            res["profile"][name] = dict(batch=cfg.batch_size, peak_flops=peak.measure(),
-                                        parts=profile_step(cfg, cfg.batch_size, reps=3))
+            res["profile"][name] = dict(
+                batch=cfg.batch_size,
+                peak_flops=peak.measure(),
+                parts=profile_step(cfg, cfg.batch_size, reps=3),
+            )
             section_done()
     res["complete"] = True
     section_done()
@@ -431,55 +517,86 @@ def targets(res: dict) -> dict:
     out = {}
     if "paper" in train:
         out["paper_mfu_xla"] = dict(value=train["paper"]["mfu_xla"], target=TARGETS["paper_mfu"])
-        out["paper_mfu_model"] = dict(value=train["paper"]["mfu_model"], target=TARGETS["paper_mfu"])
+        out["paper_mfu_model"] = dict(
+            value=train["paper"]["mfu_model"], target=TARGETS["paper_mfu"]
+        )
     for case, recs in torch.items():
         best = max(recs, key=lambda r: r["samples_per_s"])
-        out[f"torch_speedup_{case}"] = dict(value=train[case]["samples_per_s"] / best["samples_per_s"],
-                                            target=TARGETS["torch_speedup"], torch_threads=best["threads"],
-                                            by_fastest_steps=min(r["step_min_s"] for r in recs) / train[case]["step_min_s"])
+        out[f"torch_speedup_{case}"] = dict(
+            value=train[case]["samples_per_s"] / best["samples_per_s"],
+            target=TARGETS["torch_speedup"],
+            torch_threads=best["threads"],
+            by_fastest_steps=min(r["step_min_s"] for r in recs) / train[case]["step_min_s"],
+        )
     for r in infer:
-        out[f"completion_16384_{r['model']}_s"] = dict(value=r["time_s"], target=TARGETS["completion_16384_s"],
-                                                        lower_is_better=True)
+        out[f"completion_16384_{r['model']}_s"] = dict(
+            value=r["time_s"], target=TARGETS["completion_16384_s"], lower_is_better=True
+        )
     for v in out.values():
-        v["met"] = v["value"] <= v["target"] if v.get("lower_is_better") else v["value"] >= v["target"]
+        v["met"] = (
+            v["value"] <= v["target"] if v.get("lower_is_better") else v["value"] >= v["target"]
+        )
     return out
 
 
 def format_report(res: dict) -> str:
     gf = 1e9
-    lines = [f"float32 matmul peak (best jnp.dot): {res['peak_flops'] / gf:.1f} GFLOP/s "
-             f"(samples {', '.join(f'{s / gf:.0f}' for s in res['peak_samples'])})", "",
-             "ED train step (forward + grad + Adam)",
-             f"{'case':>6} {'fw':>5} {'B':>3} {'step s':>8} {'samples/s':>9} {'GFLOP xla':>9} {'GFLOP mdl':>9} "
-             f"{'MFU xla':>7} {'MFU mdl':>7} {'compile s':>9}"]
+    lines = [
+        f"float32 matmul peak (best jnp.dot): {res['peak_flops'] / gf:.1f} GFLOP/s "
+        f"(samples {', '.join(f'{s / gf:.0f}' for s in res['peak_samples'])})",
+        "",
+        "ED train step (forward + grad + Adam)",
+        f"{'case':>6} {'fw':>5} {'B':>3} {'step s':>8} {'samples/s':>9} {'GFLOP xla':>9} {'GFLOP mdl':>9} "
+        f"{'MFU xla':>7} {'MFU mdl':>7} {'compile s':>9}",
+    ]
     for r in res["train"]:
-        lines.append(f"{r['case']:>6} {'jax':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f} "
-                     f"{r['flops_xla'] / gf:>9.1f} {r['flops_model'] / gf:>9.1f} {r['mfu_xla']:>7.1%} "
-                     f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f}")
+        lines.append(
+            f"{r['case']:>6} {'jax':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f} "
+            f"{r['flops_xla'] / gf:>9.1f} {r['flops_model'] / gf:>9.1f} {r['mfu_xla']:>7.1%} "
+            f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f}"
+        )
     for r in res["torch"]:
-        lines.append(f"{r['case']:>6} {'torch':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f}"
-                     f"   ({r['threads']} thread(s); issue's figure {r['issue_samples_per_s']} samples/s)")
-    lines += ["", "Inference (complete_batch, random weights)",
-              f"{'case':>6} {'model':>5} {'B':>3} {'dense':>6} {'time s':>8} {'clouds/s':>8} {'first call s':>12}"]
+        lines.append(
+            f"{r['case']:>6} {'torch':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f}"
+            f"   ({r['threads']} thread(s); issue's figure {r['issue_samples_per_s']} samples/s)"
+        )
+    lines += [
+        "",
+        "Inference (complete_batch, random weights)",
+        f"{'case':>6} {'model':>5} {'B':>3} {'dense':>6} {'time s':>8} {'clouds/s':>8} {'first call s':>12}",
+    ]
     for r in res["inference"]:
-        lines.append(f"{r['case']:>6} {r['model']:>5} {r['batch']:>3} {r['n_dense']:>6} {r['time_s']:>8.3f} "
-                     f"{r['clouds_per_s']:>8.2f} {r['first_call_s']:>12.1f}")
+        lines.append(
+            f"{r['case']:>6} {r['model']:>5} {r['batch']:>3} {r['n_dense']:>6} {r['time_s']:>8.3f} "
+            f"{r['clouds_per_s']:>8.2f} {r['first_call_s']:>12.1f}"
+        )
     for case, prof in res["profile"].items():
-        lines += ["", f"{case} step by part (batch {prof['batch']}, forward + backward each, separate jits; "
-                      f"% of peak against {prof['peak_flops'] / gf:.0f} GFLOP/s)"]
+        lines += [
+            "",
+            f"{case} step by part (batch {prof['batch']}, forward + backward each, separate jits; "
+            f"% of peak against {prof['peak_flops'] / gf:.0f} GFLOP/s)",
+        ]
         parts = prof["parts"]
         total = sum(p["time_s"] for name, p in parts.items() if not name.startswith(" "))
         for name, p in parts.items():
-            lines.append(f"{name:>20} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
-                         f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla) {p['flops_xla'] / p['time_s'] / prof['peak_flops']:>6.1%}")
+            lines.append(
+                f"{name:>20} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
+                f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla) {p['flops_xla'] / p['time_s'] / prof['peak_flops']:>6.1%}"
+            )
         lines.append(f"{'sum':>20} {total:>8.3f} s (parts not indented)")
     if res["checks"]:
         lines += ["", "Targets"]
         for name, c in res["checks"].items():
             op = "<=" if c.get("lower_is_better") else ">="
-            extra = f"  (fastest steps: {c['by_fastest_steps']:.2f}x)" if "by_fastest_steps" in c else ""
-            lines.append(f"{name:>28} {c['value']:>9.3f} (target {op} {c['target']}) "
-                         f"{'met' if c['met'] else 'MISSED'}{extra}")
+            extra = (
+                f"  (fastest steps: {c['by_fastest_steps']:.2f}x)"
+                if "by_fastest_steps" in c
+                else ""
+            )
+            lines.append(
+                f"{name:>28} {c['value']:>9.3f} (target {op} {c['target']}) "
+                f"{'met' if c['met'] else 'MISSED'}{extra}"
+            )
     lines += ["", *(f"note: {n}" for n in res["notes"])]
     return "\n".join(lines)
 
@@ -488,12 +605,22 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="cpu preset only, few steps, no torch")
     parser.add_argument("--skip-torch", action="store_true", help="leave out the PyTorch reference")
-    parser.add_argument("--json", default=None,
-                        help="results file (default results/bench_train.json, or results/bench_train_quick.json)")
+    parser.add_argument(
+        "--json",
+        default=None,
+        help="results file (default results/bench_train.json, or results/bench_train_quick.json)",
+    )
     args = parser.parse_args(argv)
-    path = pathlib.Path(args.json or REPO / "results" / ("bench_train_quick.json" if args.quick else "bench_train.json"))
+    path = pathlib.Path(
+        args.json
+        or REPO / "results" / ("bench_train_quick.json" if args.quick else "bench_train.json")
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
-    res = run(quick=args.quick, skip_torch=args.skip_torch, save=lambda r: path.write_text(json.dumps(r, indent=2)))
+    res = run(
+        quick=args.quick,
+        skip_torch=args.skip_torch,
+        save=lambda r: path.write_text(json.dumps(r, indent=2)),
+    )
     print(format_report(res))
     print(f"wrote {path}")
 

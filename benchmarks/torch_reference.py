@@ -112,7 +112,9 @@ class Decoder(nn.Module):
         with torch.no_grad():
             idx = torch.cdist(coarse, coarse).topk(self.cfg.local_k, dim=-1, largest=False).indices
         b, m, k = idx.shape
-        neighbours = torch.gather(coarse, 1, idx.reshape(b, m * k, 1).expand(-1, -1, 3)).reshape(b, m, k, 3)
+        neighbours = torch.gather(coarse, 1, idx.reshape(b, m * k, 1).expand(-1, -1, 3)).reshape(
+            b, m, k, 3
+        )
         return self.local(neighbours - coarse[:, :, None, :]).max(dim=2).values
 
     def forward(self, gfv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -124,7 +126,13 @@ class Decoder(nn.Module):
         grid = self.grid.repeat(m, 1)[None].expand(b, -1, -1)
         centres = coarse.repeat_interleave(gg, dim=1)
         feats = torch.cat(
-            [grid, local.repeat_interleave(gg, dim=1), centres, gfv[:, None, :].expand(-1, m * gg, -1)], dim=-1
+            [
+                grid,
+                local.repeat_interleave(gg, dim=1),
+                centres,
+                gfv[:, None, :].expand(-1, m * gg, -1),
+            ],
+            dim=-1,
         )
         return coarse, centres + self.fold(feats)
 
@@ -135,7 +143,9 @@ class NDPC(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         if cfg.decoder != "ndpc":
-            raise ValueError(f"the torch reference implements the 'ndpc' decoder only, got {cfg.decoder!r}")
+            raise ValueError(
+                f"the torch reference implements the 'ndpc' decoder only, got {cfg.decoder!r}"
+            )
         self.encoder = Encoder(cfg)
         self.decoder = Decoder(cfg)
 
@@ -157,7 +167,9 @@ def _chamfer_dense(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
 
 
-def sinkhorn_emd(x: torch.Tensor, y: torch.Tensor, iters: int = SINKHORN_ITERS, eps: float = SINKHORN_EPS):
+def sinkhorn_emd(
+    x: torch.Tensor, y: torch.Tensor, iters: int = SINKHORN_ITERS, eps: float = SINKHORN_EPS
+):
     """Eq. 7 approximated by `iters` log-domain Sinkhorn iterations at fixed eps.
 
     Args:
@@ -192,10 +204,16 @@ class Trainer:
 
     def step(self, partial: np.ndarray, complete: np.ndarray) -> float:
         """One forward + backward + Adam step on partial [B, N, 3], complete [B, G, 3]; returns the loss."""
-        x, gt = torch.from_numpy(np.asarray(partial, np.float32)), torch.from_numpy(np.asarray(complete, np.float32))
+        x, gt = (
+            torch.from_numpy(np.asarray(partial, np.float32)),
+            torch.from_numpy(np.asarray(complete, np.float32)),
+        )
         out = self.model(x)
         idx = torch.randperm(gt.shape[1])[: self.cfg.n_coarse]
-        loss = sinkhorn_emd(out["coarse"], gt[:, idx]).mean() + self.alpha * chamfer(out["dense"], gt).mean()
+        loss = (
+            sinkhorn_emd(out["coarse"], gt[:, idx]).mean()
+            + self.alpha * chamfer(out["dense"], gt).mean()
+        )
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -213,8 +231,12 @@ def load_jax_params(model: NDPC, params) -> NDPC:
     Flax kernels are [in, out]; torch weights are [out, in]. Raises ValueError on a shape mismatch.
     """
     enc, dec = params["encoder"], params["decoder"]
-    pairs = [(model.encoder.mlp1, enc["mlp1"]), (model.encoder.mlp2, enc["mlp2"]),
-             (model.decoder.coarse, dec["coarse"]["mlp"]), (model.decoder.local, dec["local"]["mlp"])]
+    pairs = [
+        (model.encoder.mlp1, enc["mlp1"]),
+        (model.encoder.mlp2, enc["mlp2"]),
+        (model.decoder.coarse, dec["coarse"]["mlp"]),
+        (model.decoder.local, dec["local"]["mlp"]),
+    ]
     for mlp, tree in pairs:
         for i, layer in enumerate(mlp.layers):
             _copy_dense(layer, tree[f"dense_{i}"])
@@ -234,8 +256,10 @@ def load_jax_params(model: NDPC, params) -> NDPC:
 def _copy_dense(layer: nn.Linear, tree) -> None:
     kernel, bias = np.asarray(tree["kernel"]).T, np.asarray(tree["bias"])
     if kernel.shape != tuple(layer.weight.shape) or bias.shape != tuple(layer.bias.shape):
-        raise ValueError(f"parameter shapes {kernel.shape}, {bias.shape} do not fit torch layer "
-                         f"{tuple(layer.weight.shape)}: were the configs the same?")
+        raise ValueError(
+            f"parameter shapes {kernel.shape}, {bias.shape} do not fit torch layer "
+            f"{tuple(layer.weight.shape)}: were the configs the same?"
+        )
     with torch.no_grad():
         layer.weight.copy_(torch.tensor(kernel))
         layer.bias.copy_(torch.tensor(bias))

@@ -19,9 +19,13 @@ from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.models.generator import Generator
 
 
-def encode(ed_params, model_cfg: ModelConfig, points: jnp.ndarray, mask: jnp.ndarray | None = None) -> jnp.ndarray:
+def encode(
+    ed_params, model_cfg: ModelConfig, points: jnp.ndarray, mask: jnp.ndarray | None = None
+) -> jnp.ndarray:
     """points [B, N, 3] (mask [B, N]) -> GFV [B, D]."""
-    return AutoEncoder(model_cfg).apply({"params": ed_params}, points, mask, method=AutoEncoder.encode)
+    return AutoEncoder(model_cfg).apply(
+        {"params": ed_params}, points, mask, method=AutoEncoder.encode
+    )
 
 
 def decode(ed_params, model_cfg: ModelConfig, gfv: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:

@@ -104,8 +104,9 @@ def _summarise(per_item: dict[str, np.ndarray], labels: np.ndarray) -> dict:
     return out
 
 
-def masked_inputs(completes: Sequence[np.ndarray], ratio: float, seed: int = 0,
-                  method: str = "nearest") -> list[np.ndarray]:
+def masked_inputs(
+    completes: Sequence[np.ndarray], ratio: float, seed: int = 0, method: str = "nearest"
+) -> list[np.ndarray]:
     """The masking test's inputs (paper IV-B): each ground truth [N, 3] without the
     round(ratio * N) points nearest a random point (`nearest`), or nearest a random viewpoint
     (`viewpoint`, PF-Net/PoinTr).

@@ -30,8 +30,10 @@ def variants(losses, chunks, default_chunk: int) -> list[tuple[str, int]]:
 def check_chunks(chunks, gfv_dim: int) -> None:
     bad = [d for d in chunks if d < 1 or gfv_dim % d]
     if bad:
-        raise ValueError(f"--chunks {bad}: the discriminator's d must divide the GFV size {gfv_dim} "
-                         f"(e.g. {gfv_dim // 8},{gfv_dim // 4},{gfv_dim // 2})")
+        raise ValueError(
+            f"--chunks {bad}: the discriminator's d must divide the GFV size {gfv_dim} "
+            f"(e.g. {gfv_dim // 8},{gfv_dim // 4},{gfv_dim // 2})"
+        )
 
 
 def run(args) -> dict:
@@ -41,39 +43,68 @@ def run(args) -> dict:
     chunks = _split(args.chunks, int) if args.chunks else _default_chunks(gan_cfg.chunk)
     bad = [x for x in losses if x not in C.FEATURE_LOSSES]
     if bad:
-        raise ValueError(f"--losses {bad}: expected a comma-separated subset of {','.join(C.FEATURE_LOSSES)}")
+        raise ValueError(
+            f"--losses {bad}: expected a comma-separated subset of {','.join(C.FEATURE_LOSSES)}"
+        )
     check_chunks(chunks, ed_cfg.model.gfv_dim)
     partials, completes, labels = registry.test_items(runs, args.per_category)
     inputs = {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=args.seed)}
     results: dict = {}
     for loss, d in tqdm(variants(losses, chunks, gan_cfg.chunk), desc="ablation runs"):
-        workdir = registry.ensure_gan(runs, loss, d, train_missing=not args.no_train, epochs=args.epochs)
-        predict, n_input = registry.predictor(runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir)
-        ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
+        workdir = registry.ensure_gan(
+            runs, loss, d, train_missing=not args.no_train, epochs=args.epochs
+        )
+        predict, n_input = registry.predictor(
+            runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir
+        )
+        ecfg = EvalConfig(
+            n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
+        )
         results[f"{loss}-d{d}"] = {"feature_loss": loss, "chunk": d, "workdir": str(workdir)} | {
-            name: evaluate(predict, x, completes, labels, ecfg, desc=f"{loss} d={d} {name}")["emd_x10"] for name, x in inputs.items()}
+            name: evaluate(predict, x, completes, labels, ecfg, desc=f"{loss} d={d} {name}")[
+                "emd_x10"
+            ]
+            for name, x in inputs.items()
+        }
     tables = _tables(results, losses, chunks, gan_cfg.chunk)
     epochs = args.epochs or gan_cfg.epochs
     notes = [
         f"EMD x10 on the test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
         f"{len(labels)} shapes; `depth`: depth view 0, `80% Missing`: masked ground truths (seed {args.seed}).",
         f"GAN preset `{args.config}` (d = {gan_cfg.chunk} by default, GFV size {ed_cfg.model.gfv_dim}); "
-        + (f"every variant, the default one included, retrained for {epochs} epochs (`--epochs`; the preset has {gan_cfg.epochs})."
-           if epochs != gan_cfg.epochs else f"{epochs} epochs each; (L1, d={gan_cfg.chunk}) is the default DPCG-Net run."),
+        + (
+            f"every variant, the default one included, retrained for {epochs} epochs (`--epochs`; the preset has {gan_cfg.epochs})."
+            if epochs != gan_cfg.epochs
+            else f"{epochs} epochs each; (L1, d={gan_cfg.chunk}) is the default DPCG-Net run."
+        ),
     ]
     out = output.out_dir("ablation", args.out)
-    data = {"losses": losses, "chunks": chunks, "default_chunk": gan_cfg.chunk, "epochs": epochs, "results": results}
-    output.write_results(out, "Ablation of the feature loss and of d (paper Tables V and VI)", tables, data, notes)
+    data = {
+        "losses": losses,
+        "chunks": chunks,
+        "default_chunk": gan_cfg.chunk,
+        "epochs": epochs,
+        "results": results,
+    }
+    output.write_results(
+        out, "Ablation of the feature loss and of d (paper Tables V and VI)", tables, data, notes
+    )
     print((out / "table.md").read_text())
     return data
 
 
 def _tables(results, losses, chunks, default_chunk) -> dict:
     rows = (("Depth", "depth"), ("80% Missing", "mask80"))
-    t5 = output.markdown_table(["EMD (x10)"] + [LOSS_COLUMN[x] for x in losses],
-                               [[label] + [results[f"{x}-d{default_chunk}"][key] for x in losses] for label, key in rows], ".4f")
-    t6 = output.markdown_table(["EMD (x10)"] + [f"d={d}" for d in chunks],
-                               [[label] + [results[f"l1-d{d}"][key] for d in chunks] for label, key in rows], ".4f")
+    t5 = output.markdown_table(
+        ["EMD (x10)"] + [LOSS_COLUMN[x] for x in losses],
+        [[label] + [results[f"{x}-d{default_chunk}"][key] for x in losses] for label, key in rows],
+        ".4f",
+    )
+    t6 = output.markdown_table(
+        ["EMD (x10)"] + [f"d={d}" for d in chunks],
+        [[label] + [results[f"l1-d{d}"][key] for d in chunks] for label, key in rows],
+        ".4f",
+    )
     return {"Table V: feature loss of G": t5, "Table VI: chunk size d of D": t6}
 
 
@@ -95,8 +126,15 @@ def _split(text: str, kind) -> list:
 def build_args(argv=None):
     p = registry.base_parser(__doc__.splitlines()[0])
     p.add_argument("--losses", default=",".join(LOSS_COLUMN), help="feature losses of Table V")
-    p.add_argument("--chunks", default=None, help="d values of Table VI (default: half, the preset's, twice)")
-    p.add_argument("--epochs", type=int, default=None, help="GAN epochs of every variant (default: the preset's)")
+    p.add_argument(
+        "--chunks", default=None, help="d values of Table VI (default: half, the preset's, twice)"
+    )
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="GAN epochs of every variant (default: the preset's)",
+    )
     registry.add_scoring_args(p)
     args = p.parse_args(argv)
     if args.epochs is not None and args.epochs < 1:

@@ -28,14 +28,23 @@ def run(args) -> dict:
     firsts: dict = {}
     for model in tqdm(models, desc="models"):
         predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
-        ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
-        results[model] = evaluate(predict, partials, completes, labels, ecfg, progress=True, desc=f"{model} depth")
+        ecfg = EvalConfig(
+            n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
+        )
+        results[model] = evaluate(
+            predict, partials, completes, labels, ecfg, progress=True, desc=f"{model} depth"
+        )
         firsts[model] = registry.first_per_category(predict, partials, labels, n_input)
     out = output.out_dir("categories", args.out)
     cats = present_categories(results[models[0]])
     table = output.markdown_table(
         ["Category"] + [COLUMN.get(c, c) for c in cats] + ["mean"],
-        [[registry.LABELS[m]] + [results[m]["per_category"][c]["emd_x10"] for c in cats] + [results[m]["emd_x10"]] for m in models],
+        [
+            [registry.LABELS[m]]
+            + [results[m]["per_category"][c]["emd_x10"] for c in cats]
+            + [results[m]["emd_x10"]]
+            for m in models
+        ],
     )
     counts = ", ".join(f"{c}: {results[models[0]]['per_category'][c]['n']}" for c in cats)
     notes = [
@@ -44,9 +53,13 @@ def run(args) -> dict:
         f"Inputs: depth view 0 of each test model; EMD x10 on random {args.eval_points}-point subsets of output and ground truth.",
         "Figure: `depth_grid.png` (the first test shape of each category).",
     ]
-    output.write_results(out, "EMD x10 per category on depth partials (paper Table I)",
-                         {"Table I: EMD x10 per category (depth partials)": table},
-                         {"categories": cats, "results": results}, notes)
+    output.write_results(
+        out,
+        "EMD x10 per category on depth partials (paper Table I)",
+        {"Table I: EMD x10 per category (depth partials)": table},
+        {"categories": cats, "results": results},
+        notes,
+    )
     _figure(out / "depth_grid.png", partials, completes, labels, firsts, models)
     print((out / "table.md").read_text())
     return results
@@ -62,7 +75,12 @@ def _figure(path, partials, completes, labels, firsts, models) -> None:
 
     idx = sorted(next(iter(firsts.values())))
     rows = [[partials[i]] + [firsts[m][i] for m in models] + [completes[i]] for i in idx]
-    titles = [[f"depth input ({len(partials[i])})"] + [registry.LABELS[m] for m in models] + ["ground truth"] for i in idx]
+    titles = [
+        [f"depth input ({len(partials[i])})"]
+        + [registry.LABELS[m] for m in models]
+        + ["ground truth"]
+        for i in idx
+    ]
     plot_clouds(rows, titles, path, row_labels=[CATEGORIES[int(labels[i])] for i in idx])
 
 

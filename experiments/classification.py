@@ -24,7 +24,9 @@ from dpcgjax.train import classifier as clf
 from experiments import output, registry
 
 
-def classifier_for(runs: registry.Runs, name: str, steps: int | None = None, train_missing: bool = True):
+def classifier_for(
+    runs: registry.Runs, name: str, steps: int | None = None, train_missing: bool = True
+):
     """(params, ClassifierConfig, training metrics) of `<runs>/classifier-<name>[-s<steps>]`,
     trained on the train split's complete clouds unless that run is finished."""
     from dpcgjax.train.ed import resolve_data
@@ -32,10 +34,16 @@ def classifier_for(runs: registry.Runs, name: str, steps: int | None = None, tra
     cfg = clf.preset(name)
     if steps:
         cfg = dataclasses.replace(cfg, steps=steps)
-    workdir = runs.root / (f"classifier-{name}" if steps in (None, clf.preset(name).steps) else f"classifier-{name}-s{steps}")
+    workdir = runs.root / (
+        f"classifier-{name}"
+        if steps in (None, clf.preset(name).steps)
+        else f"classifier-{name}-s{steps}"
+    )
     if not train_missing and not registry.finished(workdir):
-        raise FileNotFoundError(f"no finished classifier run in {workdir}; train it with "
-                                f"`python -m dpcgjax.train.classifier --config {name} --workdir {workdir}`")
+        raise FileNotFoundError(
+            f"no finished classifier run in {workdir}; train it with "
+            f"`python -m dpcgjax.train.classifier --config {name} --workdir {workdir}`"
+        )
     params, metrics = clf.train_classifier(cfg, resolve_data(runs.ed_config()), workdir)
     return params, cfg, dict(metrics, workdir=str(workdir))
 
@@ -44,25 +52,37 @@ def run(args) -> dict:
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     ratios = registry.parse_ratios(args.ratios)
-    params, ccfg, train_metrics = classifier_for(runs, args.classifier or args.config, args.classifier_steps, not args.no_train)
+    params, ccfg, train_metrics = classifier_for(
+        runs, args.classifier or args.config, args.classifier_steps, not args.no_train
+    )
     _, completes, labels = registry.test_items(runs, args.per_category)
     inputs = {r: masked_inputs(completes, r, seed=args.seed, method=args.method) for r in ratios}
 
     def classify(clouds):
-        return clf.predict_labels(params, clouds, n_points=ccfg.n_points, batch_size=ccfg.batch_size, seed=args.seed)
+        return clf.predict_labels(
+            params, clouds, n_points=ccfg.n_points, batch_size=ccfg.batch_size, seed=args.seed
+        )
 
-    predicted = {"ground_truth": {"-": classify(completes)}, "input": {str(r): classify(inputs[r]) for r in ratios}}
+    predicted = {
+        "ground_truth": {"-": classify(completes)},
+        "input": {str(r): classify(inputs[r]) for r in ratios},
+    }
     for model in tqdm(models, desc="models"):
         predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
         predicted[model] = {}
         for r in tqdm(ratios, desc=model, leave=False):
             dense = registry.complete_all(predict, inputs[r], n_input, seed=args.seed)
             predicted[model][str(r)] = classify(dense)
-    accuracy = {row: {k: float(np.mean(p == labels)) for k, p in by_ratio.items()} for row, by_ratio in predicted.items()}
+    accuracy = {
+        row: {k: float(np.mean(p == labels)) for k, p in by_ratio.items()}
+        for row, by_ratio in predicted.items()
+    }
     out = output.out_dir("classification", args.out)
     rows = [["Input"] + [100 * accuracy["input"][str(r)] for r in ratios]]
     rows += [[registry.LABELS[m]] + [100 * accuracy[m][str(r)] for r in ratios] for m in models]
-    table = output.markdown_table(["Missing"] + [f"{int(r * 100)}%" for r in ratios], rows, floatfmt=".2f")
+    table = output.markdown_table(
+        ["Missing"] + [f"{int(r * 100)}%" for r in ratios], rows, floatfmt=".2f"
+    )
     top = str(max(ratios))
     cm_model = "dpcg" if "dpcg" in models else models[-1]
     cm = clf.confusion_matrix(labels, predicted[cm_model][top], ccfg.n_classes)
@@ -76,10 +96,19 @@ def run(args) -> dict:
         f"Masking: {args.method}, seed {args.seed}; every cloud is resampled to {ccfg.n_points} points before the classifier.",
         f"Figure: `{fig.name}` (rows: true class, columns: predicted; row percentages).",
     ]
-    data = {"ratios": ratios, "accuracy": accuracy, "confusion": {"model": cm_model, "ratio": float(top), "matrix": cm.tolist()},
-            "classifier": {k: v for k, v in train_metrics.items() if k != "reloaded"}}
-    output.write_results(out, "Classification of partial and completed clouds (paper Table VII, Fig. 8)",
-                         {"Table VII: classification accuracy (%)": table}, data, notes)
+    data = {
+        "ratios": ratios,
+        "accuracy": accuracy,
+        "confusion": {"model": cm_model, "ratio": float(top), "matrix": cm.tolist()},
+        "classifier": {k: v for k, v in train_metrics.items() if k != "reloaded"},
+    }
+    output.write_results(
+        out,
+        "Classification of partial and completed clouds (paper Table VII, Fig. 8)",
+        {"Table VII: classification accuracy (%)": table},
+        data,
+        notes,
+    )
     print((out / "table.md").read_text())
     return data
 
@@ -100,8 +129,15 @@ def confusion_figure(path: pathlib.Path, matrix: np.ndarray, title: str) -> path
     im = ax.imshow(pct, cmap="Blues", vmin=0, vmax=100)
     for i in range(len(used)):
         for j in range(len(used)):
-            ax.text(j, i, f"{pct[i, j]:.0f}%", ha="center", va="center", fontsize=8,
-                    color="white" if pct[i, j] > 60 else "black")
+            ax.text(
+                j,
+                i,
+                f"{pct[i, j]:.0f}%",
+                ha="center",
+                va="center",
+                fontsize=8,
+                color="white" if pct[i, j] > 60 else "black",
+            )
     ax.set_xticks(range(len(used)), names, rotation=45, ha="right", fontsize=8)
     ax.set_yticks(range(len(used)), names, fontsize=8)
     ax.set(xlabel="predicted", ylabel="true", title=title)
@@ -115,9 +151,18 @@ def confusion_figure(path: pathlib.Path, matrix: np.ndarray, title: str) -> path
 def build_args(argv=None):
     p = registry.base_parser(__doc__.splitlines()[0])
     registry.add_masking_args(p)
-    p.add_argument("--classifier", default=None, choices=sorted(clf.PRESETS),
-                   help="classifier preset (default: the one named like --config)")
-    p.add_argument("--classifier-steps", type=int, default=None, help="override the classifier's training steps")
+    p.add_argument(
+        "--classifier",
+        default=None,
+        choices=sorted(clf.PRESETS),
+        help="classifier preset (default: the one named like --config)",
+    )
+    p.add_argument(
+        "--classifier-steps",
+        type=int,
+        default=None,
+        help="override the classifier's training steps",
+    )
     registry.add_scoring_args(p, eval_points=False)
     args = p.parse_args(argv)
     registry.parse_ratios(args.ratios)  # fail before training, not after

@@ -43,7 +43,9 @@ def synthetic_root(n_tracklets: int, n_frames: int, seed: int) -> pathlib.Path:
 def ensure_kitti(root: pathlib.Path, n_tracklets: int, n_frames: int, seed: int) -> pathlib.Path:
     """`root`, with a synthetic KITTI-format set built there first unless one is finished."""
     if not (root / "KITTI.json").exists():
-        print(f"[kitti_registration] building {n_tracklets} tracklets x {n_frames} frames in {root}")
+        print(
+            f"[kitti_registration] building {n_tracklets} tracklets x {n_frames} frames in {root}"
+        )
         kitti.build_kitti(root, n_tracklets, n_frames, seed=seed)
     return root
 
@@ -66,9 +68,18 @@ def load_tracklets(root: pathlib.Path) -> list[dict]:
         else:
             poses = [kitti.transform_from_box(c.corners).pose for c in cars]
         gt = root / "complete" / f"tracklet_{k}.pcd"
-        out.append({"k": k, "cars": cars, "poses": poses, "complete": read_points(gt) if gt.exists() else None})
+        out.append(
+            {
+                "k": k,
+                "cars": cars,
+                "poses": poses,
+                "complete": read_points(gt) if gt.exists() else None,
+            }
+        )
     if not out:
-        raise ValueError(f"{root}: no tracklet has 2 or more frames; registration needs consecutive frames of one car")
+        raise ValueError(
+            f"{root}: no tracklet has 2 or more frames; registration needs consecutive frames of one car"
+        )
     return out
 
 
@@ -76,8 +87,16 @@ def run(args) -> dict:
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     synthetic = args.kitti is None
-    root = ensure_kitti(synthetic_root(args.tracklets, args.frames, args.kitti_seed), args.tracklets, args.frames,
-                        args.kitti_seed) if synthetic else pathlib.Path(args.kitti)
+    root = (
+        ensure_kitti(
+            synthetic_root(args.tracklets, args.frames, args.kitti_seed),
+            args.tracklets,
+            args.frames,
+            args.kitti_seed,
+        )
+        if synthetic
+        else pathlib.Path(args.kitti)
+    )
     tracklets = load_tracklets(root)
     cars = [c for t in tracklets for c in t["cars"]]
     normed = [kitti.normalize(c.points, c.corners) for c in cars]  # [(points_n, transform)]
@@ -86,7 +105,9 @@ def run(args) -> dict:
     fidelity: dict = {}
     for model in tqdm(models, desc="models"):
         predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
-        completed_n[model] = registry.complete_all(predict, [p for p, _ in normed], n_input, seed=args.seed)
+        completed_n[model] = registry.complete_all(
+            predict, [p for p, _ in normed], n_input, seed=args.seed
+        )
         frames[model] = [kitti.denormalize(d, t) for d, (_, t) in zip(completed_n[model], normed)]
         if all(t["complete"] is not None for t in tracklets):
             fidelity[model] = _fidelity(predict, n_input, tracklets, [p for p, _ in normed], args)
@@ -95,28 +116,56 @@ def run(args) -> dict:
         pairs[name] = _register(tracklets, clouds, args.icp_iters)
         rows[name] = reg.mean_errors(pairs[name])
     out = output.out_dir("kitti_registration", args.out)
-    tables = {"Table IV: mean registration error on KITTI cars": output.markdown_table(
-        ["Registration", "Rotation error (deg)", "Translation error (m)", "pairs"],
-        [[_row_label(n), r["rotation_error_deg"], r["translation_error"], r["pairs"]] for n, r in rows.items()])}
+    tables = {
+        "Table IV: mean registration error on KITTI cars": output.markdown_table(
+            ["Registration", "Rotation error (deg)", "Translation error (m)", "pairs"],
+            [
+                [_row_label(n), r["rotation_error_deg"], r["translation_error"], r["pairs"]]
+                for n, r in rows.items()
+            ],
+        )
+    }
     if fidelity:
-        tables["Completion of the synthetic cars (normalised frame) vs their ground truth"] = output.markdown_table(
-            ["Model", "EMD x10", "CD (eq. 8) x1e3"], [[registry.LABELS[m], f["emd_x10"], f["cd_paper_x1e3"]] for m, f in fidelity.items()])
+        tables["Completion of the synthetic cars (normalised frame) vs their ground truth"] = (
+            output.markdown_table(
+                ["Model", "EMD x10", "CD (eq. 8) x1e3"],
+                [
+                    [registry.LABELS[m], f["emd_x10"], f["cd_paper_x1e3"]]
+                    for m, f in fidelity.items()
+                ],
+            )
+        )
     n_pts = [len(c.points) for c in cars]
     gt_motion = [(p["gt_rotation_deg"], p["gt_translation"]) for p in pairs["partial"]]
     notes = [
         f"{'Synthetic KITTI-format set (spinning-LiDAR scans of synthetic cars)' if (root / 'poses').is_dir() else 'KITTI cars'} at `{root}`: "
         f"{len(tracklets)} tracklets, {len(cars)} car scans of {np.mean(n_pts):.0f} points on average (min {min(n_pts)}, max {max(n_pts)}).",
-        "Ground-truth motion from " + ("the pose files." if (root / "poses").is_dir() else "the boxes (no pose files)."),
+        "Ground-truth motion from "
+        + ("the pose files." if (root / "poses").is_dir() else "the boxes (no pose files)."),
         f"Ground-truth motion between frames: {np.mean([g[0] for g in gt_motion]):.2f} deg and {np.mean([g[1] for g in gt_motion]):.2f} m on average.",
         f"Point-to-point ICP after centroid alignment, at most {args.icp_iters} iterations; preset `{args.config}`.",
         "Figures: `fig7a_completion.png` (a pair of frames of one car before and after completion), `fig7b_registration.png` (a registered pair).",
     ]
     if fidelity:
-        notes.insert(-1, f"Completion fidelity: EMD x10 on random {args.eval_points}-point subsets, CD on the full clouds.")
-    data = {"root": str(root), "synthetic": synthetic, "n_cars": len(cars), "points_mean": float(np.mean(n_pts)),
-            "results": rows, "fidelity": fidelity,
-            "pairs": {n: [{k: v for k, v in p.items() if k not in ("R", "t", "R_gt", "t_gt")} for p in ps] for n, ps in pairs.items()}}
-    output.write_results(out, "Registration on KITTI cars (paper Table IV, Fig. 7)", tables, data, notes)
+        notes.insert(
+            -1,
+            f"Completion fidelity: EMD x10 on random {args.eval_points}-point subsets, CD on the full clouds.",
+        )
+    data = {
+        "root": str(root),
+        "synthetic": synthetic,
+        "n_cars": len(cars),
+        "points_mean": float(np.mean(n_pts)),
+        "results": rows,
+        "fidelity": fidelity,
+        "pairs": {
+            n: [{k: v for k, v in p.items() if k not in ("R", "t", "R_gt", "t_gt")} for p in ps]
+            for n, ps in pairs.items()
+        },
+    }
+    output.write_results(
+        out, "Registration on KITTI cars (paper Table IV, Fig. 7)", tables, data, notes
+    )
     _figures(out, tracklets, normed, completed_n, frames, pairs, models)
     print((out / "table.md").read_text())
     return data
@@ -131,7 +180,7 @@ def _register(tracklets: list[dict], clouds: list[np.ndarray], iters: int) -> li
     out, i = [], 0
     for t in tracklets:
         n = len(t["cars"])
-        for p in reg.register_tracklet(clouds[i:i + n], t["poses"], iters=iters):
+        for p in reg.register_tracklet(clouds[i : i + n], t["poses"], iters=iters):
             out.append(dict(p, tracklet=t["k"]))
         i += n
     return out
@@ -153,11 +202,26 @@ def _figures(out, tracklets, normed, completed_n, frames, pairs, models) -> None
     t0 = tracklets[0]
     rows, titles = [], []
     for i, car in enumerate(t0["cars"][:2]):  # the two frames of the registered pair
-        rows.append([normed[i][0]] + [completed_n[m][i] for m in models] + ([t0["complete"]] if t0["complete"] is not None else []))
-        titles.append([f"partial ({len(car.points)} points)"] + [registry.LABELS[m] for m in models]
-                      + (["ground truth"] if t0["complete"] is not None else []))
-    plot_clouds(rows, titles, out / "fig7a_completion.png", panel_size=3.0, row_labels=[c.name for c in t0["cars"][:2]])
-    panels = [(_row_label(n), frames[n][0], frames[n][1], pairs[n][0]) for n in ["partial", *models]]
+        rows.append(
+            [normed[i][0]]
+            + [completed_n[m][i] for m in models]
+            + ([t0["complete"]] if t0["complete"] is not None else [])
+        )
+        titles.append(
+            [f"partial ({len(car.points)} points)"]
+            + [registry.LABELS[m] for m in models]
+            + (["ground truth"] if t0["complete"] is not None else [])
+        )
+    plot_clouds(
+        rows,
+        titles,
+        out / "fig7a_completion.png",
+        panel_size=3.0,
+        row_labels=[c.name for c in t0["cars"][:2]],
+    )
+    panels = [
+        (_row_label(n), frames[n][0], frames[n][1], pairs[n][0]) for n in ["partial", *models]
+    ]
     _pair_figure(out / "fig7b_registration.png", panels, tracklets[0]["cars"][1].corners)
 
 
@@ -182,7 +246,10 @@ def _pair_figure(path, panels, target_corners) -> None:
         ax.set_box_aspect((1, 1, 1))
         ax.view_init(**VIEW)
         ax.set_axis_off()
-        ax.set_title(f"{title}\nRE {pair['rotation_error_deg']:.2f} deg, TE {pair['translation_error']:.3f} m", fontsize=8)
+        ax.set_title(
+            f"{title}\nRE {pair['rotation_error_deg']:.2f} deg, TE {pair['translation_error']:.3f} m",
+            fontsize=8,
+        )
     fig.suptitle("frame k registered by ICP (red) onto frame k+1 (blue)", fontsize=9)
     fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.85, wspace=0.0)
     fig.savefig(path, dpi=110)
@@ -192,8 +259,12 @@ def _pair_figure(path, panels, target_corners) -> None:
 def build_args(argv=None):
     p = registry.base_parser(__doc__.splitlines()[0])
     p.set_defaults(models="ned,dpcg")
-    p.add_argument("--kitti", default=None, help="a KITTI folder in PCN's layout (cars/ bboxes/ tracklets/); "
-                   "default: the synthetic set, built if missing")
+    p.add_argument(
+        "--kitti",
+        default=None,
+        help="a KITTI folder in PCN's layout (cars/ bboxes/ tracklets/); "
+        "default: the synthetic set, built if missing",
+    )
     p.add_argument("--tracklets", type=int, default=8, help="synthetic set: cars (tracklets)")
     p.add_argument("--frames", type=int, default=6, help="synthetic set: frames per tracklet")
     p.add_argument("--kitti-seed", type=int, default=0, help="synthetic set: seed")
@@ -201,10 +272,14 @@ def build_args(argv=None):
     registry.add_scoring_args(p)
     args = p.parse_args(argv)
     if args.kitti is not None and not (pathlib.Path(args.kitti) / "tracklets").is_dir():
-        raise FileNotFoundError(f"--kitti {args.kitti}: no tracklets/ folder; expected PCN's KITTI layout (cars/ bboxes/ tracklets/)")
+        raise FileNotFoundError(
+            f"--kitti {args.kitti}: no tracklets/ folder; expected PCN's KITTI layout (cars/ bboxes/ tracklets/)"
+        )
     if min(args.tracklets, args.frames) < 1 or (args.kitti is None and args.frames < 2):
-        raise ValueError(f"--tracklets must be >= 1 and --frames >= 2 (registration pairs consecutive frames), "
-                         f"got {args.tracklets} and {args.frames}")
+        raise ValueError(
+            f"--tracklets must be >= 1 and --frames >= 2 (registration pairs consecutive frames), "
+            f"got {args.tracklets} and {args.frames}"
+        )
     return args
 
 

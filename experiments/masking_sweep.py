@@ -26,11 +26,23 @@ def run(args) -> dict:
     figure_rows: dict = {}
     for model in tqdm(models, desc="models"):
         predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
-        ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
+        ecfg = EvalConfig(
+            n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
+        )
         results[model] = {}
         for r in ratios:
-            results[model][str(r)] = evaluate(predict, inputs[r], completes, labels, ecfg, progress=True, desc=f"{model} {int(r * 100)}%")
-        figure_rows[model] = registry.first_per_category(predict, inputs[max(ratios)], labels, n_input)
+            results[model][str(r)] = evaluate(
+                predict,
+                inputs[r],
+                completes,
+                labels,
+                ecfg,
+                progress=True,
+                desc=f"{model} {int(r * 100)}%",
+            )
+        figure_rows[model] = registry.first_per_category(
+            predict, inputs[max(ratios)], labels, n_input
+        )
     out = output.out_dir("masking_sweep", args.out)
     tables = _tables(results, models, ratios)
     notes = [
@@ -38,8 +50,22 @@ def run(args) -> dict:
         f"EMD x10 on random {args.eval_points}-point subsets of output and ground truth; CD = paper eq. 8 x1e3 on the full clouds.",
         f"Masking: {args.method}, seed {args.seed}.",
     ]
-    output.write_results(out, "Masking test (paper Tables II and III)", tables, {"ratios": ratios, "results": results}, notes)
-    _figure(out / "fig5_grid.png", inputs[max(ratios)], completes, labels, figure_rows, models, max(ratios))
+    output.write_results(
+        out,
+        "Masking test (paper Tables II and III)",
+        tables,
+        {"ratios": ratios, "results": results},
+        notes,
+    )
+    _figure(
+        out / "fig5_grid.png",
+        inputs[max(ratios)],
+        completes,
+        labels,
+        figure_rows,
+        models,
+        max(ratios),
+    )
     print((out / "table.md").read_text())
     return results
 
@@ -58,9 +84,18 @@ def _tables(results, models, ratios) -> dict:
     cats = [c for c in CATEGORIES if c in results[models[0]][top]["per_category"]]
     t3 = output.markdown_table(
         ["Category"] + cats + ["mean"],
-        [[label[m]] + [results[m][top]["per_category"][c]["emd_x10"] for c in cats] + [results[m][top]["emd_x10"]] for m in models],
+        [
+            [label[m]]
+            + [results[m][top]["per_category"][c]["emd_x10"] for c in cats]
+            + [results[m][top]["emd_x10"]]
+            for m in models
+        ],
     )
-    return {"Table II: EMD x10 by missing ratio": t2, "CD (paper eq. 8) x1e3 by missing ratio": cd, f"Table III: EMD x10 per category at {int(float(top) * 100)}% missing": t3}
+    return {
+        "Table II: EMD x10 by missing ratio": t2,
+        "CD (paper eq. 8) x1e3 by missing ratio": cd,
+        f"Table III: EMD x10 per category at {int(float(top) * 100)}% missing": t3,
+    }
 
 
 def _figure(path, partials, completes, labels, rows_by_model, models, ratio):
@@ -68,7 +103,12 @@ def _figure(path, partials, completes, labels, rows_by_model, models, ratio):
 
     idx = sorted(next(iter(rows_by_model.values())))
     rows = [[partials[i]] + [rows_by_model[m][i] for m in models] + [completes[i]] for i in idx]
-    titles = [[f"input ({int(ratio * 100)}% missing)"] + [registry.LABELS[m] for m in models] + ["ground truth"] for _ in idx]
+    titles = [
+        [f"input ({int(ratio * 100)}% missing)"]
+        + [registry.LABELS[m] for m in models]
+        + ["ground truth"]
+        for _ in idx
+    ]
     plot_clouds(rows, titles, path, row_labels=[CATEGORIES[int(labels[i])] for i in idx])
 
 

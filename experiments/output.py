@@ -26,8 +26,9 @@ def out_dir(name: str, root: str | pathlib.Path = "results") -> pathlib.Path:
     return path
 
 
-def write_results(path: pathlib.Path, title: str, tables: dict[str, str], data: dict,
-                  notes: Sequence[str] = ()) -> None:
+def write_results(
+    path: pathlib.Path, title: str, tables: dict[str, str], data: dict, notes: Sequence[str] = ()
+) -> None:
     """`path/table.md` (every table under its heading, then notes) and `path/results.json`."""
     md = [f"# {title}", ""]
     for heading, table in tables.items():

@@ -27,7 +27,14 @@ from dpcgjax.train import loop
 
 # The paper's rows, in its order (Tables I-III, VII).
 MODELS = ("fc", "folding", "topnet", "pcn", "ned", "dpcg")
-LABELS = {"fc": "FC", "folding": "Folding", "topnet": "TopNet", "pcn": "PCN", "ned": "N-DPC", "dpcg": "DPCG-Net (ours)"}
+LABELS = {
+    "fc": "FC",
+    "folding": "Folding",
+    "topnet": "TopNet",
+    "pcn": "PCN",
+    "ned": "N-DPC",
+    "dpcg": "DPCG-Net (ours)",
+}
 RATIOS = (0.3, 0.5, 0.6, 0.8)
 
 
@@ -48,7 +55,9 @@ class Runs:
         suffix = "" if self.baseline_steps in (None, steps) else f"-s{self.baseline_steps}"
         return self.root / f"ed-{self.preset}-{decoder}{suffix}"
 
-    def gan_dir(self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None) -> pathlib.Path:
+    def gan_dir(
+        self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None
+    ) -> pathlib.Path:
         _, gan_cfg = C.preset(self.preset)
         default_chunk = gan_cfg.chunk
         # a shortened (or lengthened) retrain never shares a folder with the preset's run
@@ -80,10 +89,17 @@ def import_shipped(runs: Runs) -> bool:
     ed_dir, gan_dir = runs.ed_dir(), runs.gan_dir()
     if (ed_dir / "summary.json").exists() and (gan_dir / "summary.json").exists():
         return "imported_from" in json.loads((ed_dir / "summary.json").read_text())
-    if runs.data or not weights.exists() or loop.has_checkpoint(ed_dir) or loop.has_checkpoint(gan_dir):
+    if (
+        runs.data
+        or not weights.exists()
+        or loop.has_checkpoint(ed_dir)
+        or loop.has_checkpoint(gan_dir)
+    ):
         return False
-    print(f"[experiments] using the shipped weights {weights} as {ed_dir} and {gan_dir} "
-          f"(delete both folders and run `make train-gan CONFIG={runs.preset}` to train your own)")
+    print(
+        f"[experiments] using the shipped weights {weights} as {ed_dir} and {gan_dir} "
+        f"(delete both folders and run `make train-gan CONFIG={runs.preset}` to train your own)"
+    )
     weights_to_runs(weights, ed_dir, gan_dir)
     return True
 
@@ -97,14 +113,23 @@ def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> 
         return workdir
     if not (workdir / "summary.json").exists():
         if not train_missing:
-            raise FileNotFoundError(f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config {runs.preset}" + (f" --decoder {decoder}" if decoder != "ndpc" else "") + f" --workdir {workdir}`")
+            raise FileNotFoundError(
+                f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config {runs.preset}"
+                + (f" --decoder {decoder}" if decoder != "ndpc" else "")
+                + f" --workdir {workdir}`"
+            )
         print(f"[experiments] training {decoder} in {workdir}")
         ed.train_and_evaluate(runs.ed_config(decoder), workdir)
     return workdir
 
 
-def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, train_missing: bool = True,
-               epochs: int | None = None) -> pathlib.Path:
+def ensure_gan(
+    runs: Runs,
+    feature_loss: str = "l1",
+    chunk: int | None = None,
+    train_missing: bool = True,
+    epochs: int | None = None,
+) -> pathlib.Path:
     """The workdir of a finished GAN run (feature loss, chunk d, epochs; None = the preset's),
     training it (and the N-DPC encoder-decoder it freezes) if needed."""
     from dpcgjax.train import gan
@@ -115,15 +140,23 @@ def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, t
     if not (workdir / "summary.json").exists():
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         if not train_missing:
-            raise FileNotFoundError(f"no finished GAN run in {workdir}; train it with `make train-gan CONFIG={runs.preset}`")
+            raise FileNotFoundError(
+                f"no finished GAN run in {workdir}; train it with `make train-gan CONFIG={runs.preset}`"
+            )
         _, cfg = C.preset(runs.preset)
-        cfg = dataclasses.replace(cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs)
-        print(f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) in {workdir}")
+        cfg = dataclasses.replace(
+            cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs
+        )
+        print(
+            f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) in {workdir}"
+        )
         gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
     return workdir
 
 
-def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None) -> tuple[Callable, int]:
+def predictor(
+    runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None
+) -> tuple[Callable, int]:
     """(predict [B, n_input, 3] -> dense [B, K, 3], n_input) for one of MODELS."""
     from dpcgjax.train.ed import load_ed
     from dpcgjax.train.gan import load_gan
@@ -132,10 +165,14 @@ def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathl
     ed_params, ed_cfg = load_ed(ensure_ed(runs, decoder, train_missing))
     g_params, gan_cfg = None, None
     if model == "dpcg":
-        g_params, gan_cfg = load_gan(gan_dir or ensure_gan(runs, train_missing=train_missing), ed_cfg.model.gfv_dim)
+        g_params, gan_cfg = load_gan(
+            gan_dir or ensure_gan(runs, train_missing=train_missing), ed_cfg.model.gfv_dim
+        )
 
     def predict(points):
-        return complete_batch(ed_params, g_params, points, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]
+        return complete_batch(ed_params, g_params, points, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)[
+            "dense"
+        ]
 
     return predict, ed_cfg.data.n_input
 
@@ -145,12 +182,19 @@ def parse_models(text: str) -> list[str]:
     models = [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in models if m not in LABELS]
     if bad or not models:
-        raise ValueError(f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of {','.join(LABELS)}")
+        raise ValueError(
+            f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of {','.join(LABELS)}"
+        )
     return models
 
 
-def complete_all(predict: Callable, clouds: Sequence[np.ndarray], n_input: int, batch_size: int = 8,
-                 seed: int = 0) -> np.ndarray:
+def complete_all(
+    predict: Callable,
+    clouds: Sequence[np.ndarray],
+    n_input: int,
+    batch_size: int = 8,
+    seed: int = 0,
+) -> np.ndarray:
     """Completes variable-size clouds [K_i, 3] -> dense [K, N, 3] through `predict` (from
     `predictor`): each resampled to `n_input` (one rng from `seed`, in order), then in
     fixed-size batches so it compiles once."""
@@ -161,8 +205,9 @@ def complete_all(predict: Callable, clouds: Sequence[np.ndarray], n_input: int, 
     return map_batches(predict, inputs.astype(np.float32), batch_size)
 
 
-def first_per_category(predict: Callable, partials: Sequence[np.ndarray], labels: np.ndarray,
-                       n_input: int) -> dict[int, np.ndarray]:
+def first_per_category(
+    predict: Callable, partials: Sequence[np.ndarray], labels: np.ndarray, n_input: int
+) -> dict[int, np.ndarray]:
     """{item index: dense completion [N, 3]} of the first item of each category (the figures'
     rows), completed in one batch."""
     idx = [int(np.flatnonzero(labels == c)[0]) for c in np.unique(labels)]
@@ -188,31 +233,59 @@ def test_items(runs: Runs, n_per_category: int | None = None):
 
 def base_parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
-    p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS), help="preset of the runs to use (or train)")
+    p.add_argument(
+        "--config",
+        default="cpu",
+        choices=sorted(C.PRESETS),
+        help="preset of the runs to use (or train)",
+    )
     p.add_argument("--runs", default="runs", help="folder of the training runs")
-    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset root in PCN layout (default: the embedded synthetic set)",
+    )
     p.add_argument("--out", default="results", help="results folder")
-    p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(LABELS))
-    p.add_argument("--per-category", type=int, default=None, help="test shapes per category (default: all)")
+    p.add_argument(
+        "--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(LABELS)
+    )
+    p.add_argument(
+        "--per-category", type=int, default=None, help="test shapes per category (default: all)"
+    )
     p.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
-    p.add_argument("--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders")
+    p.add_argument(
+        "--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders"
+    )
     return p
 
 
-def add_scoring_args(p: argparse.ArgumentParser, eval_points: bool = True) -> argparse.ArgumentParser:
+def add_scoring_args(
+    p: argparse.ArgumentParser, eval_points: bool = True
+) -> argparse.ArgumentParser:
     """`--eval-points` (EMD subset size) and `--seed` (resampling, subsets, masks), shared by the experiments."""
     if eval_points:
-        p.add_argument("--eval-points", type=int, default=2048, help="EMD on random subsets of this size")
-    p.add_argument("--seed", type=int, default=0, help="seed of the input resampling, EMD subsets and masks")
+        p.add_argument(
+            "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
+        )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the input resampling, EMD subsets and masks"
+    )
     return p
 
 
 def add_masking_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """`--ratios` and `--method` of the masking test (paper IV-B), shared by the experiments."""
-    p.add_argument("--ratios", default=",".join(str(r) for r in RATIOS),
-                   help="missing ratios, comma-separated fractions in (0, 1)")
-    p.add_argument("--method", default="nearest", choices=sorted(MASK_METHODS),
-                   help="remove the points nearest a random point, or nearest a random viewpoint")
+    p.add_argument(
+        "--ratios",
+        default=",".join(str(r) for r in RATIOS),
+        help="missing ratios, comma-separated fractions in (0, 1)",
+    )
+    p.add_argument(
+        "--method",
+        default="nearest",
+        choices=sorted(MASK_METHODS),
+        help="remove the points nearest a random point, or nearest a random viewpoint",
+    )
     return p
 
 
@@ -223,12 +296,19 @@ def parse_ratios(text: str) -> list[float]:
     except ValueError:
         ratios = []
     if not ratios or not all(0 < r < 1 for r in ratios):
-        raise ValueError(f"--ratios must be comma-separated fractions in (0, 1), e.g. 0.3,0.5; got {text!r}")
+        raise ValueError(
+            f"--ratios must be comma-separated fractions in (0, 1), e.g. 0.3,0.5; got {text!r}"
+        )
     return ratios
 
 
 def runs_from(args) -> Runs:
-    return Runs(preset=args.config, root=pathlib.Path(args.runs), data=args.data, baseline_steps=args.baseline_steps)
+    return Runs(
+        preset=args.config,
+        root=pathlib.Path(args.runs),
+        data=args.data,
+        baseline_steps=args.baseline_steps,
+    )
 
 
 def finished(workdir: pathlib.Path) -> bool:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 import json
 import pathlib
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -31,12 +31,66 @@ EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", 
 PAPER = {
     # Table I: EMD (x10) on ShapeNet, depth partials, per category (no mean column in the paper).
     "I": {
-        "fc": {"chair": 1.897, "car": 1.573, "cabinet": 2.147, "airplane": 0.736, "sofa": 1.915, "lamp": 2.406, "table": 1.611, "watercraft": 1.418},
-        "folding": {"chair": 2.749, "car": 1.613, "cabinet": 1.787, "airplane": 1.406, "sofa": 2.224, "lamp": 3.208, "table": 1.757, "watercraft": 1.855},
-        "topnet": {"chair": 1.217, "car": 0.643, "cabinet": 0.918, "airplane": 0.712, "sofa": 1.189, "lamp": 2.19, "table": 0.827, "watercraft": 1.037},
-        "pcn": {"chair": 0.681, "car": 0.550, "cabinet": 0.707, "airplane": 0.388, "sofa": 0.724, "lamp": 0.846, "table": 0.601, "watercraft": 0.627},
-        "ned": {"chair": 0.638, "car": 0.531, "cabinet": 0.646, "airplane": 0.385, "sofa": 0.622, "lamp": 0.841, "table": 0.572, "watercraft": 0.605},
-        "dpcg": {"chair": 0.655, "car": 0.547, "cabinet": 0.611, "airplane": 0.392, "sofa": 0.597, "lamp": 0.868, "table": 0.576, "watercraft": 0.646},
+        "fc": {
+            "chair": 1.897,
+            "car": 1.573,
+            "cabinet": 2.147,
+            "airplane": 0.736,
+            "sofa": 1.915,
+            "lamp": 2.406,
+            "table": 1.611,
+            "watercraft": 1.418,
+        },
+        "folding": {
+            "chair": 2.749,
+            "car": 1.613,
+            "cabinet": 1.787,
+            "airplane": 1.406,
+            "sofa": 2.224,
+            "lamp": 3.208,
+            "table": 1.757,
+            "watercraft": 1.855,
+        },
+        "topnet": {
+            "chair": 1.217,
+            "car": 0.643,
+            "cabinet": 0.918,
+            "airplane": 0.712,
+            "sofa": 1.189,
+            "lamp": 2.19,
+            "table": 0.827,
+            "watercraft": 1.037,
+        },
+        "pcn": {
+            "chair": 0.681,
+            "car": 0.550,
+            "cabinet": 0.707,
+            "airplane": 0.388,
+            "sofa": 0.724,
+            "lamp": 0.846,
+            "table": 0.601,
+            "watercraft": 0.627,
+        },
+        "ned": {
+            "chair": 0.638,
+            "car": 0.531,
+            "cabinet": 0.646,
+            "airplane": 0.385,
+            "sofa": 0.622,
+            "lamp": 0.841,
+            "table": 0.572,
+            "watercraft": 0.605,
+        },
+        "dpcg": {
+            "chair": 0.655,
+            "car": 0.547,
+            "cabinet": 0.611,
+            "airplane": 0.392,
+            "sofa": 0.597,
+            "lamp": 0.868,
+            "table": 0.576,
+            "watercraft": 0.646,
+        },
     },
     # Table II: EMD (x10) on the masking test, by missing ratio.
     "II": {
@@ -49,19 +103,88 @@ PAPER = {
     },
     # Table III: EMD (x10) per category at 80 % missing, with the mean.
     "III": {
-        "fc": {"chair": 2.309, "car": 1.635, "cabinet": 2.476, "airplane": 0.994, "sofa": 2.048, "lamp": 2.759, "table": 1.918, "watercraft": 1.733, "mean": 1.984},
-        "folding": {"chair": 3.164, "car": 2.104, "cabinet": 2.519, "airplane": 1.945, "sofa": 2.645, "lamp": 3.352, "table": 2.335, "watercraft": 2.182, "mean": 2.531},
-        "topnet": {"chair": 1.973, "car": 1.098, "cabinet": 1.682, "airplane": 1.317, "sofa": 1.228, "lamp": 2.753, "table": 1.22, "watercraft": 1.577, "mean": 1.606},
-        "pcn": {"chair": 1.246, "car": 0.701, "cabinet": 1.178, "airplane": 0.706, "sofa": 0.836, "lamp": 1.69, "table": 1.011, "watercraft": 1.028, "mean": 1.049},
-        "ned": {"chair": 1.112, "car": 0.718, "cabinet": 0.838, "airplane": 0.675, "sofa": 0.739, "lamp": 1.595, "table": 0.846, "watercraft": 0.962, "mean": 0.936},
-        "dpcg": {"chair": 0.982, "car": 0.636, "cabinet": 0.668, "airplane": 0.595, "sofa": 0.665, "lamp": 1.553, "table": 0.787, "watercraft": 0.871, "mean": 0.845},
+        "fc": {
+            "chair": 2.309,
+            "car": 1.635,
+            "cabinet": 2.476,
+            "airplane": 0.994,
+            "sofa": 2.048,
+            "lamp": 2.759,
+            "table": 1.918,
+            "watercraft": 1.733,
+            "mean": 1.984,
+        },
+        "folding": {
+            "chair": 3.164,
+            "car": 2.104,
+            "cabinet": 2.519,
+            "airplane": 1.945,
+            "sofa": 2.645,
+            "lamp": 3.352,
+            "table": 2.335,
+            "watercraft": 2.182,
+            "mean": 2.531,
+        },
+        "topnet": {
+            "chair": 1.973,
+            "car": 1.098,
+            "cabinet": 1.682,
+            "airplane": 1.317,
+            "sofa": 1.228,
+            "lamp": 2.753,
+            "table": 1.22,
+            "watercraft": 1.577,
+            "mean": 1.606,
+        },
+        "pcn": {
+            "chair": 1.246,
+            "car": 0.701,
+            "cabinet": 1.178,
+            "airplane": 0.706,
+            "sofa": 0.836,
+            "lamp": 1.69,
+            "table": 1.011,
+            "watercraft": 1.028,
+            "mean": 1.049,
+        },
+        "ned": {
+            "chair": 1.112,
+            "car": 0.718,
+            "cabinet": 0.838,
+            "airplane": 0.675,
+            "sofa": 0.739,
+            "lamp": 1.595,
+            "table": 0.846,
+            "watercraft": 0.962,
+            "mean": 0.936,
+        },
+        "dpcg": {
+            "chair": 0.982,
+            "car": 0.636,
+            "cabinet": 0.668,
+            "airplane": 0.595,
+            "sofa": 0.665,
+            "lamp": 1.553,
+            "table": 0.787,
+            "watercraft": 0.871,
+            "mean": 0.845,
+        },
     },
     # Table IV: mean registration error on KITTI cars (rotation error in degrees, translation error).
-    "IV": {"partial": {"rotation": 14.09, "translation": 7.11}, "dpcg": {"rotation": 7.36, "translation": 4.88}},
+    "IV": {
+        "partial": {"rotation": 14.09, "translation": 7.11},
+        "dpcg": {"rotation": 7.36, "translation": 4.88},
+    },
     # Table V: EMD (x10) with no feature loss, L1 (the default) and L2 in G's loss.
-    "V": {"depth": {"none": 0.685, "l1": 0.611, "l2": 0.632}, "mask80": {"none": 1.070, "l1": 0.845, "l2": 0.881}},
+    "V": {
+        "depth": {"none": 0.685, "l1": 0.611, "l2": 0.632},
+        "mask80": {"none": 1.070, "l1": 0.845, "l2": 0.881},
+    },
     # Table VI: EMD (x10) for the discriminator's chunk size d (depth: the four-digit values in brackets).
-    "VI": {"depth": {64: 0.6121, 128: 0.6113, 256: 0.6119}, "mask80": {64: 0.850, 128: 0.845, 256: 0.861}},
+    "VI": {
+        "depth": {64: 0.6121, 128: 0.6113, 256: 0.6119},
+        "mask80": {64: 0.850, 128: 0.845, 256: 0.861},
+    },
     # Table VII: classification accuracy (%) of the masked input and of each model's completion.
     "VII": {
         "input": {0.3: 87.17, 0.5: 70.75, 0.6: 61.50, 0.8: 44.67},
@@ -108,7 +231,9 @@ def claim_gain_grows(ned: dict[float, float], dpcg: dict[float, float]) -> tuple
     return (PARTLY if gain[-1] > gain[0] else FAILS), detail + ", gain not monotone"
 
 
-def claim_comparable(ned_mean: float | None, dpcg_mean: float | None, tol: float = 0.05) -> tuple[str, str]:
+def claim_comparable(
+    ned_mean: float | None, dpcg_mean: float | None, tol: float = 0.05
+) -> tuple[str, str]:
     """Table I: on depth partials DPCG-Net is about as good as N-DPC (no more than `tol` worse)."""
     if ned_mean is None or dpcg_mean is None:
         return MISSING, "needs N-DPC and DPCG-Net"
@@ -122,19 +247,26 @@ def claim_lowest(means: dict[str, float], target: str = "dpcg") -> tuple[str, st
     if target not in means or len(means) < 2:
         return MISSING, "needs DPCG-Net and another model"
     best = min(means, key=means.get)
-    detail = ", ".join(f"{registry.LABELS.get(m, m)} {v:.3f}" for m, v in sorted(means.items(), key=lambda kv: kv[1]))
+    detail = ", ".join(
+        f"{registry.LABELS.get(m, m)} {v:.3f}"
+        for m, v in sorted(means.items(), key=lambda kv: kv[1])
+    )
     if best == target:
         return HOLDS, detail
     return (PARTLY if "ned" in means and means[target] < means["ned"] else FAILS), detail
 
 
-def claim_beats_input(input_acc: dict[float, float], model_acc: dict[float, float]) -> tuple[str, str]:
+def claim_beats_input(
+    input_acc: dict[float, float], model_acc: dict[float, float]
+) -> tuple[str, str]:
     """(b) Completion lifts classification accuracy over the raw partial input, at every ratio."""
     ratios = sorted(set(input_acc) & set(model_acc))
     if not ratios:
         return MISSING, "needs the input and DPCG-Net accuracies"
     wins = [model_acc[r] > input_acc[r] for r in ratios]
-    detail = ", ".join(f"{int(round(r * 100))}%: {input_acc[r]:.1f} -> {model_acc[r]:.1f}" for r in ratios)
+    detail = ", ".join(
+        f"{int(round(r * 100))}%: {input_acc[r]:.1f} -> {model_acc[r]:.1f}" for r in ratios
+    )
     return (HOLDS if all(wins) else PARTLY if any(wins) else FAILS), detail
 
 
@@ -143,8 +275,10 @@ def claim_cuts_error(partial: dict[str, float], completed: dict[str, float]) -> 
     if not partial or not completed:
         return MISSING, "needs the partial and DPCG-Net registrations"
     cut = [completed[k] < partial[k] for k in ("rotation", "translation")]
-    detail = (f"rotation {partial['rotation']:.2f} -> {completed['rotation']:.2f} deg, "
-              f"translation {partial['translation']:.3f} -> {completed['translation']:.3f}")
+    detail = (
+        f"rotation {partial['rotation']:.2f} -> {completed['rotation']:.2f} deg, "
+        f"translation {partial['translation']:.3f} -> {completed['translation']:.3f}"
+    )
     return (HOLDS if all(cut) else PARTLY if any(cut) else FAILS), detail
 
 
@@ -154,7 +288,10 @@ def claim_best(rows: dict[str, dict], target, name=str) -> tuple[str, str]:
     if not rows:
         return MISSING, f"needs {name(target)} and another variant"
     wins = [min(v, key=v.get) == target for v in rows.values()]
-    detail = "; ".join(f"{row}: " + ", ".join(f"{name(k)} {x:.4f}" for k, x in v.items()) for row, v in rows.items())
+    detail = "; ".join(
+        f"{row}: " + ", ".join(f"{name(k)} {x:.4f}" for k, x in v.items())
+        for row, v in rows.items()
+    )
     return (HOLDS if all(wins) else PARTLY if any(wins) else FAILS), detail
 
 
@@ -180,24 +317,54 @@ def ours(found: dict) -> dict:
     t: dict = {}
     if (m := found.get("masking_sweep")) is not None:
         res = m["results"]
-        t["II"] = {model: _by_ratio({r: v["emd_x10"] for r, v in by_r.items()}) for model, by_r in res.items()}
+        t["II"] = {
+            model: _by_ratio({r: v["emd_x10"] for r, v in by_r.items()})
+            for model, by_r in res.items()
+        }
         top = str(max(float(r) for r in next(iter(res.values()))))
-        t["III"] = {model: {c: x["emd_x10"] for c, x in by_r[top]["per_category"].items()} | {"mean": by_r[top]["emd_x10"]}
-                    for model, by_r in res.items() if top in by_r}
+        t["III"] = {
+            model: {c: x["emd_x10"] for c, x in by_r[top]["per_category"].items()}
+            | {"mean": by_r[top]["emd_x10"]}
+            for model, by_r in res.items()
+            if top in by_r
+        }
     if (c := found.get("categories")) is not None:
-        t["I"] = {model: {k: x["emd_x10"] for k, x in r["per_category"].items()} | {"mean": r["emd_x10"]}
-                  for model, r in c["results"].items()}
+        t["I"] = {
+            model: {k: x["emd_x10"] for k, x in r["per_category"].items()} | {"mean": r["emd_x10"]}
+            for model, r in c["results"].items()
+        }
     if (k := found.get("kitti_registration")) is not None:
-        t["IV"] = {model: {"rotation": r["rotation_error_deg"], "translation": r["translation_error"]} for model, r in k["results"].items()}
+        t["IV"] = {
+            model: {"rotation": r["rotation_error_deg"], "translation": r["translation_error"]}
+            for model, r in k["results"].items()
+        }
     if (a := found.get("ablation")) is not None:
         res, d0 = a["results"], a["default_chunk"]
-        t["V"] = {row: {v["feature_loss"]: v[row] for v in res.values() if v["chunk"] == d0} for row in ("depth", "mask80")}
+        t["V"] = {
+            row: {v["feature_loss"]: v[row] for v in res.values() if v["chunk"] == d0}
+            for row in ("depth", "mask80")
+        }
         # chunk sizes scaled to the paper's (half / default / twice -> 64 / 128 / 256)
-        t["VI"] = {row: {v["chunk"] * PAPER_D // d0: v[row] for v in res.values() if v["feature_loss"] == "l1"} for row in ("depth", "mask80")}
-        t["VI_d"] = {v["chunk"] * PAPER_D // d0: v["chunk"] for v in res.values() if v["feature_loss"] == "l1"}
+        t["VI"] = {
+            row: {
+                v["chunk"] * PAPER_D // d0: v[row]
+                for v in res.values()
+                if v["feature_loss"] == "l1"
+            }
+            for row in ("depth", "mask80")
+        }
+        t["VI_d"] = {
+            v["chunk"] * PAPER_D // d0: v["chunk"]
+            for v in res.values()
+            if v["feature_loss"] == "l1"
+        }
         t["epochs"] = a.get("epochs")
     if (c := found.get("classification")) is not None:
-        t["VII"] = {row: {float(r): 100 * x for r, x in by_r.items()} for row, by_r in c["accuracy"].items() if row != "ground_truth"}
+        t["VII"] = {
+            row: {float(r): 100 * x for r, x in by_r.items()}
+            for row, by_r in c["accuracy"].items()
+            if row != "ground_truth"
+        }
     return t
 
 
@@ -215,7 +382,9 @@ def claims(t: dict) -> dict[str, tuple[str, str]]:
         "II": claim_gain_grows(ii.get("ned", {}), ii.get("dpcg", {})),
         "III": claim_lowest({m: _mean(v) for m, v in t.get("III", {}).items()}),
         "IV": claim_cuts_error(iv.get("partial", {}), iv.get("dpcg", {})),
-        "V": claim_best(t.get("V", {}), "l1", lambda k: {"none": "No", "l1": "L1", "l2": "L2"}.get(k, k)),
+        "V": claim_best(
+            t.get("V", {}), "l1", lambda k: {"none": "No", "l1": "L1", "l2": "L2"}.get(k, k)
+        ),
         "VI": claim_best(t.get("VI", {}), PAPER_D, lambda k: f"d={t.get('VI_d', {}).get(k, k)}"),
         "VII": claim_beats_input(vii.get("input", {}), vii.get("dpcg", {})),
     }
@@ -242,8 +411,14 @@ def _cell(ours_v, paper_v, fmt: str = ".3f") -> str:
     return f"{a} / {b}"
 
 
-def _grid(ours_t: dict, paper_t: dict, rows: Sequence, cols: Sequence, row_label, col_label, fmt=".3f") -> str:
-    body = [[row_label(r)] + [_cell(ours_t.get(r, {}).get(c), paper_t.get(r, {}).get(c), fmt) for c in cols] for r in rows]
+def _grid(
+    ours_t: dict, paper_t: dict, rows: Sequence, cols: Sequence, row_label, col_label, fmt=".3f"
+) -> str:
+    body = [
+        [row_label(r)]
+        + [_cell(ours_t.get(r, {}).get(c), paper_t.get(r, {}).get(c), fmt) for c in cols]
+        for r in rows
+    ]
     return output.markdown_table([""] + [col_label(c) for c in cols], body)
 
 
@@ -264,54 +439,122 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     if "I" in t:
         cats = [c for c in PAPER_ORDER if c in next(iter(t["I"].values()))]
         ours_rows = [m for m in _model_rows(t["I"]) if m in t["I"]]
-        sections["I"] = [_grid(t["I"], PAPER["I"], ours_rows, cats + ["mean"], label, lambda c: cat(c)),
-                         "", "![depth partials and completions](categories/depth_grid.png)"]
+        sections["I"] = [
+            _grid(t["I"], PAPER["I"], ours_rows, cats + ["mean"], label, lambda c: cat(c)),
+            "",
+            "![depth partials and completions](categories/depth_grid.png)",
+        ]
     if "II" in t:
         ratios = sorted(next(iter(t["II"].values())))
         rows = [m for m in _model_rows(t["II"]) if m in t["II"]]
-        sections["II"] = [_grid(t["II"], PAPER["II"], rows, ratios, label, pct),
-                          "", "![Fig. 5: completions at 80% missing](masking_sweep/fig5_grid.png)"]
+        sections["II"] = [
+            _grid(t["II"], PAPER["II"], rows, ratios, label, pct),
+            "",
+            "![Fig. 5: completions at 80% missing](masking_sweep/fig5_grid.png)",
+        ]
         if "III" in t:
             cats = [c for c in PAPER_ORDER if c in next(iter(t["III"].values()))]
-            sections["III"] = [_grid(t["III"], PAPER["III"], [m for m in rows if m in t["III"]], cats + ["mean"], label, cat)]
+            sections["III"] = [
+                _grid(
+                    t["III"],
+                    PAPER["III"],
+                    [m for m in rows if m in t["III"]],
+                    cats + ["mean"],
+                    label,
+                    cat,
+                )
+            ]
     if "IV" in t:
         names = {"partial": "Partial input", "dpcg": "DPCG-Net completion (paper: complete input)"}
-        sections["IV"] = [_grid(t["IV"], PAPER["IV"], list(t["IV"]), ["rotation", "translation"],
-                                lambda k: names.get(k, f"{label(k)} completion"),
-                                {"rotation": "Rotation error (deg)", "translation": "Translation error"}.get, ".2f"),
-                          "", "Our translation error is in metres (the synthetic scans are metric).", "",
-                          "![Fig. 7a: a car before and after completion](kitti_registration/fig7a_completion.png)", "",
-                          "![Fig. 7b: a registered pair](kitti_registration/fig7b_registration.png)"]
+        sections["IV"] = [
+            _grid(
+                t["IV"],
+                PAPER["IV"],
+                list(t["IV"]),
+                ["rotation", "translation"],
+                lambda k: names.get(k, f"{label(k)} completion"),
+                {"rotation": "Rotation error (deg)", "translation": "Translation error"}.get,
+                ".2f",
+            ),
+            "",
+            "Our translation error is in metres (the synthetic scans are metric).",
+            "",
+            "![Fig. 7a: a car before and after completion](kitti_registration/fig7a_completion.png)",
+            "",
+            "![Fig. 7b: a registered pair](kitti_registration/fig7b_registration.png)",
+        ]
     if "V" in t:
         losses = [x for x in ("none", "l1", "l2") if x in t["V"]["depth"]]
         rows_v = {"depth": "Depth", "mask80": "80% Missing"}
-        sections["V"] = [_grid(t["V"], PAPER["V"], list(rows_v), losses, rows_v.get, {"none": "No", "l1": "With-L1", "l2": "With-L2"}.get, ".4f")]
+        sections["V"] = [
+            _grid(
+                t["V"],
+                PAPER["V"],
+                list(rows_v),
+                losses,
+                rows_v.get,
+                {"none": "No", "l1": "With-L1", "l2": "With-L2"}.get,
+                ".4f",
+            )
+        ]
         ds = sorted(t["VI"]["depth"])
-        sections["VI"] = [_grid(t["VI"], PAPER["VI"], list(rows_v), ds, rows_v.get, lambda d: f"d={t['VI_d'][d]} (paper {d})", ".4f")]
+        sections["VI"] = [
+            _grid(
+                t["VI"],
+                PAPER["VI"],
+                list(rows_v),
+                ds,
+                rows_v.get,
+                lambda d: f"d={t['VI_d'][d]} (paper {d})",
+                ".4f",
+            )
+        ]
         if t.get("epochs"):
             sections["V"] += ["", f"GAN retrains of {t['epochs']} epochs each."]
     if "VII" in t:
         ratios = sorted(t["VII"]["input"])
         rows = ["input"] + [m for m in _model_rows(t["VII"]) if m in t["VII"]]
-        sections["VII"] = [_grid(t["VII"], PAPER["VII"], rows, ratios, lambda m: "Input" if m == "input" else label(m), pct, ".2f"),
-                           "", "![Fig. 8: confusion matrix of DPCG-Net at 80% missing](classification/fig8_confusion.png)"]
+        sections["VII"] = [
+            _grid(
+                t["VII"],
+                PAPER["VII"],
+                rows,
+                ratios,
+                lambda m: "Input" if m == "input" else label(m),
+                pct,
+                ".2f",
+            ),
+            "",
+            "![Fig. 8: confusion matrix of DPCG-Net at 80% missing](classification/fig8_confusion.png)",
+        ]
     lines = [
-        f"# Reproduction report (preset `{preset}`)", "",
+        f"# Reproduction report (preset `{preset}`)",
+        "",
         "Every cell is **ours / paper**. Our numbers come from this repository's runs of the preset above on its own "
         "data (by default the embedded synthetic benchmark and synthetic KITTI-format scans, not ShapeNet/KITTI), so "
         "absolute values are not comparable with the paper's; the claims below compare models within our runs. "
         "EMD is x10 as in the paper. The verdicts are computed from the numbers by `experiments/reproduce.py`; "
-        "each is also checked against the paper's own tables (last column).", "",
-        "## Claims", "",
-        "| Table | Claim | Here | Detail | Paper's own numbers |", "|---|---|---|---|---|",
+        "each is also checked against the paper's own tables (last column).",
+        "",
+        "## Claims",
+        "",
+        "| Table | Claim | Here | Detail | Paper's own numbers |",
+        "|---|---|---|---|---|",
     ]
-    lines += [f"| {k} | {CLAIM_TEXT[k]} | **{v[0]}** | {v[1]} | {paper_verdicts[k][0]} |" for k, v in verdicts.items()]
+    lines += [
+        f"| {k} | {CLAIM_TEXT[k]} | **{v[0]}** | {v[1]} | {paper_verdicts[k][0]} |"
+        for k, v in verdicts.items()
+    ]
     lines.append("")
     for key, heading in HEADINGS.items():
         lines += [f"## {heading}", ""]
         lines += sections.get(key, ["Not run yet: `python -m experiments.reproduce` runs it."])
         lines += ["", f"Claim: {CLAIM_TEXT[key]}: **{verdicts[key][0]}** ({verdicts[key][1]}).", ""]
-    lines += ["Per-experiment details (notes, CD, per-pair errors): `" + "`, `".join(f"{n}/table.md" for n in EXPERIMENTS) + "`."]
+    lines += [
+        "Per-experiment details (notes, CD, per-pair errors): `"
+        + "`, `".join(f"{n}/table.md" for n in EXPERIMENTS)
+        + "`."
+    ]
     return "\n".join(lines) + "\n", verdicts
 
 
@@ -328,7 +571,16 @@ def write_report(out: pathlib.Path, preset: str) -> pathlib.Path:
 
 def experiment_argv(args, name: str) -> list[str]:
     """The command line that `name.build_args` gets from reproduce's arguments."""
-    argv = ["--config", args.config, "--runs", args.runs, "--out", args.out, "--models", args.models]
+    argv = [
+        "--config",
+        args.config,
+        "--runs",
+        args.runs,
+        "--out",
+        args.out,
+        "--models",
+        args.models,
+    ]
     if args.data:
         argv += ["--data", args.data]
     if args.per_category:
@@ -341,7 +593,9 @@ def experiment_argv(args, name: str) -> list[str]:
     if name != "classification":
         argv += ["--eval-points", str(args.eval_points)]
     if name == "kitti_registration":
-        models = [m for m in registry.parse_models(args.models) if m in ("ned", "dpcg")] or registry.parse_models(args.models)
+        models = [
+            m for m in registry.parse_models(args.models) if m in ("ned", "dpcg")
+        ] or registry.parse_models(args.models)
         argv[argv.index("--models") + 1] = ",".join(models)
         if args.kitti:
             argv += ["--kitti", args.kitti]
@@ -367,13 +621,36 @@ def run(args) -> dict:
 
 def build_args(argv=None):
     p = registry.base_parser(__doc__.splitlines()[0])
-    p.add_argument("--epochs", type=int, default=None, help="GAN epochs of the ablation's retrains (default: the preset's)")
-    p.add_argument("--losses", default=None, help="ablation: feature losses of Table V (default none,l1,l2)")
-    p.add_argument("--chunks", default=None, help="ablation: d values of Table VI (default: half, the preset's, twice)")
-    p.add_argument("--ratios", default=None, help="missing ratios of Tables II and VII (default 0.3,0.5,0.6,0.8)")
-    p.add_argument("--kitti", default=None, help="a real KITTI folder in PCN's layout (default: the synthetic set)")
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="GAN epochs of the ablation's retrains (default: the preset's)",
+    )
+    p.add_argument(
+        "--losses", default=None, help="ablation: feature losses of Table V (default none,l1,l2)"
+    )
+    p.add_argument(
+        "--chunks",
+        default=None,
+        help="ablation: d values of Table VI (default: half, the preset's, twice)",
+    )
+    p.add_argument(
+        "--ratios",
+        default=None,
+        help="missing ratios of Tables II and VII (default 0.3,0.5,0.6,0.8)",
+    )
+    p.add_argument(
+        "--kitti",
+        default=None,
+        help="a real KITTI folder in PCN's layout (default: the synthetic set)",
+    )
     registry.add_scoring_args(p)
-    p.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the existing results")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="only rewrite REPORT.md from the existing results",
+    )
     args = p.parse_args(argv)
     registry.parse_models(args.models)  # fail before hours of work, not after
     return args

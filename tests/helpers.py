@@ -33,8 +33,9 @@ def sample_surface(shape: str, n: int, rng: np.random.Generator) -> np.ndarray:
     raise ValueError(f"unknown shape {shape!r}; choose one of {SHAPES}")
 
 
-def surface_pair(shape: str, n: int, kind: str, seed: int = 0,
-                 shift: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def surface_pair(
+    shape: str, n: int, kind: str, seed: int = 0, shift: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
     """Two independent n-point samples of one surface -> x, y: [n, 3] float32.
 
     kind "near": y is the same surface with noise 0.01; "far": y is scaled by 0.9, shifted by

@@ -61,7 +61,13 @@ def test_evaluate_matches_exact_references_per_category():
     k = 64
     partials, completes, labels = items(7, k)
     predict = make_predict(k)
-    got = evaluate(predict, partials, completes, labels, EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=3))
+    got = evaluate(
+        predict,
+        partials,
+        completes,
+        labels,
+        EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=3),
+    )
     dense = [template(k) + p.max(0) for p in partials]
     emd = np.array([10 * exact_emd(d, g) for d, g in zip(dense, completes)])
     cd = np.array([1e3 * chamfer_paper(d, g) for d, g in zip(dense, completes)])
@@ -71,7 +77,9 @@ def test_evaluate_matches_exact_references_per_category():
         assert got["per_category"][name]["n"] == sel.sum()
         assert got["per_category"][name]["emd_x10"] == pytest.approx(emd[sel].mean(), rel=1e-5)
         assert got["per_category"][name]["cd_paper_x1e3"] == pytest.approx(cd[sel].mean(), rel=1e-5)
-        assert got["per_category"][name]["cd_l1_x1e3"] == pytest.approx(cd[sel].mean() / 2, rel=1e-5)
+        assert got["per_category"][name]["cd_l1_x1e3"] == pytest.approx(
+            cd[sel].mean() / 2, rel=1e-5
+        )
     assert list(got["per_category"]) == [CATEGORIES[c] for c in (0, 2, 5)]  # CATEGORIES order
     means = [emd[labels == c].mean() for c in (0, 2, 5)]
     assert got["emd_x10"] == pytest.approx(np.mean(means), rel=1e-5)  # a mean of category means
@@ -85,7 +93,13 @@ def test_evaluate_with_eval_points_above_the_output_size():
     predict = make_predict(64)
     cfg = EvalConfig(n_input=N_INPUT, eval_points=2048, batch_size=4, seed=1)
     got = evaluate(predict, partials, completes, labels, cfg)
-    want = evaluate(predict, partials, completes, labels, EvalConfig(n_input=N_INPUT, eval_points=64, batch_size=4, seed=1))
+    want = evaluate(
+        predict,
+        partials,
+        completes,
+        labels,
+        EvalConfig(n_input=N_INPUT, eval_points=64, batch_size=4, seed=1),
+    )
     assert got == want
     assert emd_points(2048, 64, 200) == 64 and emd_points(None, 300, 200) == 200
     assert emd_points(32, 64, 200) == 32
@@ -95,10 +109,24 @@ def test_evaluate_batches_pad_to_one_shape():
     k = 32
     partials, completes, labels = items(7, k)
     calls = []
-    a = evaluate(make_predict(k, calls), partials, completes, labels, EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=3))
+    a = evaluate(
+        make_predict(k, calls),
+        partials,
+        completes,
+        labels,
+        EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=3),
+    )
     assert calls == [(3, N_INPUT, 3)] * 3  # 7 items: 3 + 3 + 1 padded to 3
-    b = evaluate(make_predict(k), partials, completes, labels, EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=8))
-    assert flat(a) == pytest.approx(flat(b), rel=1e-6)  # without subsets the batch size changes nothing
+    b = evaluate(
+        make_predict(k),
+        partials,
+        completes,
+        labels,
+        EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=8),
+    )
+    assert flat(a) == pytest.approx(
+        flat(b), rel=1e-6
+    )  # without subsets the batch size changes nothing
 
 
 def test_map_batches_pads_drops_padding_and_compiles_once():

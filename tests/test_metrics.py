@@ -107,4 +107,3 @@ def test_per_category_mean_averages_categories_first():
 def test_per_category_mean_rejects_bad_input(values, cats, match):
     with pytest.raises(ValueError, match=match):
         metrics.per_category_mean(values, cats)
-

@@ -14,9 +14,9 @@ from scipy.spatial.distance import cdist
 
 torch = pytest.importorskip("torch")
 
-from dpcgjax import config as C  # noqa: E402
-from dpcgjax.models.autoencoder import AutoEncoder, init_autoencoder  # noqa: E402
-from benchmarks import torch_reference as T  # noqa: E402
+from benchmarks import torch_reference as T
+from dpcgjax import config as C
+from dpcgjax.models.autoencoder import AutoEncoder, init_autoencoder
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -49,7 +49,9 @@ def test_forward_matches_jax_model(tiny):
     with torch.no_grad():
         out = model(torch.from_numpy(x))
     for key in ("gfv", "coarse", "dense"):
-        np.testing.assert_allclose(out[key].numpy(), np.asarray(ref[key]), atol=2e-5, rtol=1e-4, err_msg=key)
+        np.testing.assert_allclose(
+            out[key].numpy(), np.asarray(ref[key]), atol=2e-5, rtol=1e-4, err_msg=key
+        )
 
 
 def test_load_rejects_other_config(tiny):
@@ -65,7 +67,9 @@ def test_only_ndpc_decoder():
 
 
 def _chamfer_ckdtree(x, y):
-    return np.array([cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean() for a, b in zip(x, y)])
+    return np.array(
+        [cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean() for a, b in zip(x, y)]
+    )
 
 
 @pytest.mark.parametrize("pair_entries", [T.CHAMFER_PAIR_ENTRIES, 16])

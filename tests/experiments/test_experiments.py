@@ -13,7 +13,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dpcgjax.evaluation import EvalConfig, evaluate, masked_inputs
-from experiments import ablation, categories, classification, kitti_registration, masking_sweep, registry, reproduce
+from experiments import (
+    ablation,
+    categories,
+    classification,
+    kitti_registration,
+    masking_sweep,
+    registry,
+    reproduce,
+)
 
 EVAL_POINTS = 128  # the tiny model outputs 32 x 4 = 128 points
 
@@ -24,15 +32,32 @@ def env(tmp_path_factory):
     from dpcgjax.data.kitti import build_kitti
 
     tmp = tmp_path_factory.mktemp("experiments")
-    root = build(tmp / "data", per_category=3, seed=0, workers=1, categories=("airplane", "car", "chair"), progress=False)
+    root = build(
+        tmp / "data",
+        per_category=3,
+        seed=0,
+        workers=1,
+        categories=("airplane", "car", "chair"),
+        progress=False,
+    )
     kitti_root = tmp / "kitti"
     build_kitti(kitti_root, 2, 3, seed=0, progress=False)
     runs = registry.Runs(preset="tiny", root=tmp / "runs", data=str(root))
     registry.ensure_gan(runs)  # trains the tiny N-DPC and its GAN once for every test below
 
     def argv(out: str, eval_points: bool = True) -> list[str]:
-        return ["--config", "tiny", "--runs", str(runs.root), "--data", str(root), "--out", str(tmp / out),
-                "--models", "ned,dpcg"] + (["--eval-points", str(EVAL_POINTS)] if eval_points else [])
+        return [
+            "--config",
+            "tiny",
+            "--runs",
+            str(runs.root),
+            "--data",
+            str(root),
+            "--out",
+            str(tmp / out),
+            "--models",
+            "ned,dpcg",
+        ] + (["--eval-points", str(EVAL_POINTS)] if eval_points else [])
 
     return SimpleNamespace(tmp=tmp, root=root, kitti=kitti_root, runs=runs, argv=argv)
 
@@ -54,14 +79,26 @@ def test_categories_table_i(env):
     for r in results.values():
         assert set(r["per_category"]) == {"airplane", "car", "chair"}
         assert all(v["n"] == 1 and v["emd_x10"] > 0 for v in r["per_category"].values())
-        assert r["emd_x10"] == pytest.approx(np.mean([v["emd_x10"] for v in r["per_category"].values()]))
+        assert r["emd_x10"] == pytest.approx(
+            np.mean([v["emd_x10"] for v in r["per_category"].values()])
+        )
     assert results["ned"]["emd_x10"] != results["dpcg"]["emd_x10"]  # G changes the completion
     # the same figure, scored directly on depth view 0 of the test split, for N-DPC
     partials, completes, labels = registry.test_items(env.runs)
     predict, n_input = registry.predictor(env.runs, "ned", train_missing=False)
-    direct = evaluate(predict, partials, completes, labels, EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8))
+    direct = evaluate(
+        predict,
+        partials,
+        completes,
+        labels,
+        EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8),
+    )
     assert direct["emd_x10"] == pytest.approx(results["ned"]["emd_x10"])
-    assert json.loads((out / "results.json").read_text())["categories"] == ["chair", "car", "airplane"]
+    assert json.loads((out / "results.json").read_text())["categories"] == [
+        "chair",
+        "car",
+        "airplane",
+    ]
 
 
 def test_masking_sweep_tables_ii_iii_with_default_eval_points(env):
@@ -95,7 +132,9 @@ def test_kitti_poses_from_boxes_match_pose_files(env, tmp_path):
 
 
 def test_kitti_registration_table_iv(env):
-    data = kitti_registration.run(kitti_registration.build_args(env.argv("results") + ["--kitti", str(env.kitti)]))
+    data = kitti_registration.run(
+        kitti_registration.build_args(env.argv("results") + ["--kitti", str(env.kitti)])
+    )
     out = env.tmp / "results" / "kitti_registration"
     _outputs(out, "fig7a_completion.png", "fig7b_registration.png")
     tracklets = kitti_registration.load_tracklets(env.kitti)
@@ -105,11 +144,17 @@ def test_kitti_registration_table_iv(env):
         assert row["pairs"] == n_pairs
     # Table IV's partial row, recomputed: ICP on the raw scans, eq. 9 as the angle of
     # R_icp R_gt^T (scipy) and eq. 10 as |t_icp - t_gt|, averaged over the pairs
-    pairs = kitti_registration._register(tracklets, [c.points for t in tracklets for c in t["cars"]], 50)
+    pairs = kitti_registration._register(
+        tracklets, [c.points for t in tracklets for c in t["cars"]], 50
+    )
     angles = [np.degrees(Rotation.from_matrix(p["R"] @ p["R_gt"].T).magnitude()) for p in pairs]
     shifts = [np.linalg.norm(p["t"] - p["t_gt"]) for p in pairs]
-    assert data["results"]["partial"]["rotation_error_deg"] == pytest.approx(np.mean(angles), abs=1e-6)
-    assert data["results"]["partial"]["translation_error"] == pytest.approx(np.mean(shifts), abs=1e-6)
+    assert data["results"]["partial"]["rotation_error_deg"] == pytest.approx(
+        np.mean(angles), abs=1e-6
+    )
+    assert data["results"]["partial"]["translation_error"] == pytest.approx(
+        np.mean(shifts), abs=1e-6
+    )
     assert np.mean(angles) > 0.1  # ICP on sparse partial scans errs; zero would be a scoring bug
     # the cars really move between frames, so zero error would be a bug, not a result
     assert all(p["gt_translation"] > 0.1 for p in data["pairs"]["partial"])
@@ -132,7 +177,9 @@ def test_kitti_bad_folder_raises(env, tmp_path):
 
 
 def test_classification_table_vii(env):
-    args = classification.build_args(env.argv("results", eval_points=False) + ["--ratios", "0.5,0.8"])
+    args = classification.build_args(
+        env.argv("results", eval_points=False) + ["--ratios", "0.5,0.8"]
+    )
     data = classification.run(args)
     out = env.tmp / "results" / "classification"
     _outputs(out, "fig8_confusion.png")
@@ -148,7 +195,9 @@ def test_classification_table_vii(env):
 
     params, ccfg = load_classifier(env.runs.root / "classifier-tiny")
     _, completes, labels = registry.test_items(env.runs)
-    pred = predict_labels(params, masked_inputs(completes, 0.8), n_points=ccfg.n_points, batch_size=ccfg.batch_size)
+    pred = predict_labels(
+        params, masked_inputs(completes, 0.8), n_points=ccfg.n_points, batch_size=ccfg.batch_size
+    )
     assert acc["input"]["0.8"] == pytest.approx(np.mean(pred == labels))
     assert "| Input |" in (out / "table.md").read_text()
 
@@ -172,9 +221,13 @@ def test_ablation_checks_inputs(env):
         ablation.run(ablation.build_args(env.argv("results") + ["--chunks", "48"]))
     with pytest.raises(ValueError, match="--losses"):
         ablation.run(ablation.build_args(env.argv("results") + ["--losses", "l3"]))
-    assert env.runs.gan_dir("l1", None, epochs=1) != env.runs.gan_dir()  # a shortened retrain never reuses the full run
+    assert (
+        env.runs.gan_dir("l1", None, epochs=1) != env.runs.gan_dir()
+    )  # a shortened retrain never reuses the full run
     longer = dataclasses.replace(env.runs, baseline_steps=7)
-    assert longer.ed_dir("fc") != env.runs.ed_dir("fc")  # nor does a baseline trained for other steps
+    assert longer.ed_dir("fc") != env.runs.ed_dir(
+        "fc"
+    )  # nor does a baseline trained for other steps
     assert longer.ed_dir() == env.runs.ed_dir()  # N-DPC is not a baseline
 
 
@@ -186,9 +239,21 @@ def test_paper_tables_satisfy_paper_claims():
 
 
 def test_claims_can_fail():
-    assert reproduce.claim_gain_grows({0.3: 1.0, 0.8: 1.0}, {0.3: 0.9, 0.8: 1.0})[0] == reproduce.FAILS
-    assert reproduce.claim_gain_grows({0.3: 1.0, 0.5: 1.0, 0.8: 1.0}, {0.3: 1.0, 0.5: 0.8, 0.8: 0.9})[0] == reproduce.PARTLY
-    assert reproduce.claim_cuts_error({"rotation": 5, "translation": 1}, {"rotation": 6, "translation": 0.5})[0] == reproduce.PARTLY
+    assert (
+        reproduce.claim_gain_grows({0.3: 1.0, 0.8: 1.0}, {0.3: 0.9, 0.8: 1.0})[0] == reproduce.FAILS
+    )
+    assert (
+        reproduce.claim_gain_grows({0.3: 1.0, 0.5: 1.0, 0.8: 1.0}, {0.3: 1.0, 0.5: 0.8, 0.8: 0.9})[
+            0
+        ]
+        == reproduce.PARTLY
+    )
+    assert (
+        reproduce.claim_cuts_error(
+            {"rotation": 5, "translation": 1}, {"rotation": 6, "translation": 0.5}
+        )[0]
+        == reproduce.PARTLY
+    )
     assert reproduce.claim_beats_input({0.8: 50.0}, {0.8: 40.0})[0] == reproduce.FAILS
     assert reproduce.claim_best({"depth": {"none": 0.5, "l1": 0.6}}, "l1")[0] == reproduce.FAILS
     assert reproduce.claim_comparable(0.6, 0.7)[0] == reproduce.FAILS
@@ -197,7 +262,16 @@ def test_claims_can_fail():
 
 
 def test_reproduce_writes_report(env):
-    argv = env.argv("repro") + ["--kitti", str(env.kitti), "--losses", "none,l1", "--chunks", "32,64", "--ratios", "0.3,0.8"]
+    argv = env.argv("repro") + [
+        "--kitti",
+        str(env.kitti),
+        "--losses",
+        "none,l1",
+        "--chunks",
+        "32,64",
+        "--ratios",
+        "0.3,0.8",
+    ]
     result = reproduce.run(reproduce.build_args(argv))
     out = env.tmp / "repro"
     text = (out / "REPORT.md").read_text()
