@@ -150,11 +150,15 @@ def run(quick: bool = False) -> list[dict]:
 
 
 def format_table(results: list[dict]) -> str:
-    head = f"{'n':>6} {'backend':>8} {'mode':>13} {'time s':>8} {'cKDTree s':>9} {'ratio':>6} {'peak MB':>8} {'+base MB':>8}"
+    head = (
+        f"{'n':>6} {'backend':>8} {'mode':>13} {'time s':>8} {'cKDTree s':>9} {'ratio':>6} "
+        f"{'peak MB':>8} {'+base MB':>8}"
+    )
     rows = [head]
     for r in results:
         rows.append(
-            f"{r['n']:>6} {r['backend']:>8} {r['mode']:>13} {r['time_s']:>8.3f} {r['ckdtree_s']:>9.3f} "
+            f"{r['n']:>6} {r['backend']:>8} {r['mode']:>13} {r['time_s']:>8.3f} "
+            f"{r['ckdtree_s']:>9.3f} "
             f"{r['ratio_to_ckdtree']:>6.2f} {r['peak_rss_mb']:>8.0f} {r['peak_over_base_mb']:>8.0f}"
         )
     return "\n".join(rows)

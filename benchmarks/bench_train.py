@@ -1,4 +1,4 @@
-"""Benchmark: the encoder-decoder training step (eq. 1) and inference, against a plain PyTorch model.
+"""Benchmark: the encoder-decoder training step (eq. 1) and inference, against plain PyTorch.
 
 All in one process, since a shared machine's speed drifts:
 
@@ -80,7 +80,8 @@ def make_batch(batch: int, n_input: int, n_gt: int, seed: int = 0) -> dict:
 
 
 def half_width(cfg: C.EDConfig) -> C.EDConfig:
-    """Case (b): every layer half as wide, 1024 inputs, 512 coarse and 2048 dense points (2x2 grid)."""
+    """Case (b): every layer half as wide, 1024 inputs, 512 coarse and 2048 dense points (2x2
+    grid)."""
     m = cfg.model
     halve = lambda widths: tuple(w // 2 for w in widths)  # noqa: E731
     model = dataclasses.replace(
@@ -190,7 +191,7 @@ def interleaved(
 
 
 class JaxStep:
-    """The real ED train step on a fixed batch, compiled once ahead of time; calling it runs one step."""
+    """The real ED train step on a fixed batch, compiled once ahead of time; a call runs a step."""
 
     def __init__(self, cfg: C.EDConfig, batch: dict):
         self.cfg = cfg
@@ -424,9 +425,11 @@ def _bind(compiled, args):
 
 
 NOTES = [
-    "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) and omits "
+    "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) and "
+    "omits "
     "custom calls (chamfer's cKDTree kNN is a pure_callback): a lower bound on the step's work",
-    "flops_model = 3 x the network's forward matmul FLOPs (forward_matmul_flops); losses not included",
+    "flops_model = 3 x the network's forward matmul FLOPs (forward_matmul_flops); losses not "
+    "included",
     "weights are random: times do not depend on them except through the kNN searches",
 ]
 
@@ -546,24 +549,28 @@ def format_report(res: dict) -> str:
         f"(samples {', '.join(f'{s / gf:.0f}' for s in res['peak_samples'])})",
         "",
         "ED train step (forward + grad + Adam)",
-        f"{'case':>6} {'fw':>5} {'B':>3} {'step s':>8} {'samples/s':>9} {'GFLOP xla':>9} {'GFLOP mdl':>9} "
+        f"{'case':>6} {'fw':>5} {'B':>3} {'step s':>8} {'samples/s':>9} {'GFLOP xla':>9} "
+        f"{'GFLOP mdl':>9} "
         f"{'MFU xla':>7} {'MFU mdl':>7} {'compile s':>9}",
     ]
     for r in res["train"]:
         lines.append(
-            f"{r['case']:>6} {'jax':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f} "
+            f"{r['case']:>6} {'jax':>5} {r['batch']:>3} {r['step_s']:>8.3f} "
+            f"{r['samples_per_s']:>9.3f} "
             f"{r['flops_xla'] / gf:>9.1f} {r['flops_model'] / gf:>9.1f} {r['mfu_xla']:>7.1%} "
             f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f}"
         )
     for r in res["torch"]:
         lines.append(
-            f"{r['case']:>6} {'torch':>5} {r['batch']:>3} {r['step_s']:>8.3f} {r['samples_per_s']:>9.3f}"
+            f"{r['case']:>6} {'torch':>5} {r['batch']:>3} {r['step_s']:>8.3f} "
+            f"{r['samples_per_s']:>9.3f}"
             f"   ({r['threads']} thread(s); issue's figure {r['issue_samples_per_s']} samples/s)"
         )
     lines += [
         "",
         "Inference (complete_batch, random weights)",
-        f"{'case':>6} {'model':>5} {'B':>3} {'dense':>6} {'time s':>8} {'clouds/s':>8} {'first call s':>12}",
+        f"{'case':>6} {'model':>5} {'B':>3} {'dense':>6} {'time s':>8} {'clouds/s':>8} "
+        f"{'first call s':>12}",
     ]
     for r in res["inference"]:
         lines.append(
@@ -581,7 +588,8 @@ def format_report(res: dict) -> str:
         for name, p in parts.items():
             lines.append(
                 f"{name:>20} {p['time_s']:>8.3f} s {p['time_s'] / total:>6.1%}   "
-                f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla) {p['flops_xla'] / p['time_s'] / prof['peak_flops']:>6.1%}"
+                f"{p['flops_xla'] / gf:>8.1f} GFLOP (xla) "
+                f"{p['flops_xla'] / p['time_s'] / prof['peak_flops']:>6.1%}"
             )
         lines.append(f"{'sum':>20} {total:>8.3f} s (parts not indented)")
     if res["checks"]:

@@ -12,8 +12,9 @@ else is written the plain way, as a PyTorch user would:
   tensor before the first layer (the JAX decoder factorises that layer instead);
 * chamfer (eq. 8): `torch.cdist` and a min in both directions. Above `CHAMFER_PAIR_ENTRIES`
   entries a pair, the batch is looped over pairs: a [4, 16384, 16384] cdist and its
-  autograd intermediates would need about 13 GB (3.2 GB a pair), the loop peaks at about 7 GB. (Activation
-  checkpointing of each pair kept 4 GB less but made the step 1.6x slower, so it is not used);
+  autograd intermediates would need about 13 GB (3.2 GB a pair), the loop peaks at about 7 GB.
+  (Activation checkpointing of each pair kept 4 GB less but made the step 1.6x slower, so it is
+  not used);
 * EMD (eq. 7): a 20-iteration log-domain Sinkhorn at a fixed epsilon on the coarse points, its
   loss the transport cost <P, C>, differentiated by autograd through the iterations.
 
@@ -156,7 +157,10 @@ class NDPC(nn.Module):
 
 
 def chamfer(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Eq. 8, mean(d(x, y)) + mean(d(y, x)) with Euclidean nearest distances: [B, N, 3], [B, M, 3] -> [B]."""
+    """Eq. 8, mean(d(x, y)) + mean(d(y, x)) with Euclidean nearest distances.
+
+    [B, N, 3], [B, M, 3] -> [B].
+    """
     if x.shape[1] * y.shape[1] <= CHAMFER_PAIR_ENTRIES:
         return _chamfer_dense(x, y)
     return torch.cat([_chamfer_dense(x[i : i + 1], y[i : i + 1]) for i in range(x.shape[0])])
@@ -190,7 +194,8 @@ def sinkhorn_emd(
 
 
 class Trainer:
-    """Eq. 1 training of `NDPC(cfg)` with Adam: EMD(coarse, M random GT points) + alpha CD(dense, GT).
+    """Eq. 1 training of `NDPC(cfg)` with Adam: EMD(coarse, M random GT points) + alpha CD(dense,
+    GT).
 
     Attributes:
       model: the NDPC module; opt: its Adam optimiser.
@@ -203,7 +208,8 @@ class Trainer:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=lr)
 
     def step(self, partial: np.ndarray, complete: np.ndarray) -> float:
-        """One forward + backward + Adam step on partial [B, N, 3], complete [B, G, 3]; returns the loss."""
+        """One forward + backward + Adam step on partial [B, N, 3], complete [B, G, 3]; returns
+        the loss."""
         x, gt = (
             torch.from_numpy(np.asarray(partial, np.float32)),
             torch.from_numpy(np.asarray(complete, np.float32)),

@@ -139,7 +139,9 @@ class Completer:
         outs = []
         if inputs:
             batch = np.stack(inputs).astype(np.float32)
-            outs = map_batches(self._predict, batch, self.batch_size, progress=progress, desc="complete")
+            outs = map_batches(
+                self._predict, batch, self.batch_size, progress=progress, desc="complete"
+            )
         return [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)], frames
 
 

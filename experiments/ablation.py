@@ -69,11 +69,15 @@ def run(args) -> dict:
     tables = _tables(results, losses, chunks, gan_cfg.chunk)
     epochs = args.epochs or gan_cfg.epochs
     notes = [
-        f"EMD x10 on the test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
-        f"{len(labels)} shapes; `depth`: depth view 0, `80% Missing`: masked ground truths (seed {args.seed}).",
-        f"GAN preset `{args.config}` (d = {gan_cfg.chunk} by default, GFV size {ed_cfg.model.gfv_dim}); "
+        "EMD x10 on the test split of the "
+        f"{'embedded synthetic benchmark' if args.data is None else args.data}, "
+        f"{len(labels)} shapes; `depth`: depth view 0, `80% Missing`: masked ground truths (seed "
+        f"{args.seed}).",
+        f"GAN preset `{args.config}` (d = {gan_cfg.chunk} by default, GFV size "
+        f"{ed_cfg.model.gfv_dim}); "
         + (
-            f"every variant, the default one included, retrained for {epochs} epochs (`--epochs`; the preset has {gan_cfg.epochs})."
+            f"every variant, the default one included, retrained for {epochs} epochs (`--epochs`; "
+            f"the preset has {gan_cfg.epochs})."
             if epochs != gan_cfg.epochs
             else f"{epochs} epochs each; (L1, d={gan_cfg.chunk}) is the default DPCG-Net run."
         ),

@@ -1,6 +1,8 @@
 """Table I: EMD x10 per category of every model on depth-view partials (test split, view 0).
 
-    python -m experiments.categories [--config cpu] [--models fc,pcn,...]  (default: every model of registry.MODELS)
+    python -m experiments.categories [--config cpu] [--models fc,pcn,...]
+
+`--models` defaults to every model of `registry.MODELS`.
 
 The inputs are the back-projected depth views of the test split (one view per model, as
 PCN's test set has), scored against the 16384-point ground truth: per-category means, and the
@@ -48,9 +50,11 @@ def run(args) -> dict:
     )
     counts = ", ".join(f"{c}: {results[models[0]]['per_category'][c]['n']}" for c in cats)
     notes = [
-        f"Test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, {len(labels)} shapes "
+        f"Test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
+        f"{len(labels)} shapes "
         f"({counts}); preset `{args.config}`.",
-        f"Inputs: depth view 0 of each test model; EMD x10 on random {args.eval_points}-point subsets of output and ground truth.",
+        f"Inputs: depth view 0 of each test model; EMD x10 on random {args.eval_points}-point "
+        "subsets of output and ground truth.",
         "Figure: `depth_grid.png` (the first test shape of each category).",
     ]
     output.write_results(

@@ -1,6 +1,8 @@
 """Table VII, Fig. 8: PointNet accuracy on masked partial inputs and on their completions.
 
-    python -m experiments.classification [--config cpu] [--models fc,pcn,...]  (default: every model of registry.MODELS)
+    python -m experiments.classification [--config cpu] [--models fc,pcn,...]
+
+`--models` defaults to every model of `registry.MODELS`.
 
 The classifier (paper IV-E: shared MLP [64, 128, 256, 1024], max-pool, FC [512, 256, 8]) is
 trained on the complete clouds of the train split (`dpcgjax.train.classifier`, the preset of
@@ -89,11 +91,14 @@ def run(args) -> dict:
     fig = out / "fig8_confusion.png"
     confusion_figure(fig, cm, f"{registry.LABELS[cm_model]}, {int(float(top) * 100)}% missing")
     notes = [
-        f"Accuracy (%) on the test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
+        "Accuracy (%) on the test split of the "
+        f"{'embedded synthetic benchmark' if args.data is None else args.data}, "
         f"{len(labels)} shapes; preset `{args.config}`.",
-        f"Classifier `{ccfg.name}` ({ccfg.steps} steps, {ccfg.n_points} points per cloud) in `{train_metrics['workdir']}`; "
+        f"Classifier `{ccfg.name}` ({ccfg.steps} steps, {ccfg.n_points} points per cloud) in "
+        f"`{train_metrics['workdir']}`; "
         f"accuracy on the complete test clouds {100 * accuracy['ground_truth']['-']:.2f}%.",
-        f"Masking: {args.method}, seed {args.seed}; every cloud is resampled to {ccfg.n_points} points before the classifier.",
+        f"Masking: {args.method}, seed {args.seed}; every cloud is resampled to {ccfg.n_points} "
+        "points before the classifier.",
         f"Figure: `{fig.name}` (rows: true class, columns: predicted; row percentages).",
     ]
     data = {

@@ -30,6 +30,7 @@ from experiments import output, registry
 
 DEFAULT_KITTI = pathlib.Path("data/kitti-synthetic")
 ROW = {"partial": "Partial input"}
+SYNTHETIC_NAME = "Synthetic KITTI-format set (spinning-LiDAR scans of synthetic cars)"
 MIN_POINTS = 3  # fewest points of a scan that ICP can register
 
 
@@ -51,7 +52,8 @@ def ensure_kitti(root: pathlib.Path, n_tracklets: int, n_frames: int, seed: int)
 
 
 def load_tracklets(root: pathlib.Path) -> list[dict]:
-    """Tracklets of >= 2 frames: `{"k", "cars" [KittiCar], "poses" [[4, 4]], "complete" [G, 3] | None}`.
+    """Tracklets of >= 2 frames, each
+    `{"k", "cars" [KittiCar], "poses" [[4, 4]], "complete" [G, 3] | None}`.
 
     Scans of fewer than `MIN_POINTS` points are left out (their tracklet skips that frame).
 
@@ -78,7 +80,8 @@ def load_tracklets(root: pathlib.Path) -> list[dict]:
         )
     if not out:
         raise ValueError(
-            f"{root}: no tracklet has 2 or more frames; registration needs consecutive frames of one car"
+            f"{root}: no tracklet has 2 or more frames; registration needs consecutive frames of "
+            "one car"
         )
     return out
 
@@ -138,18 +141,23 @@ def run(args) -> dict:
     n_pts = [len(c.points) for c in cars]
     gt_motion = [(p["gt_rotation_deg"], p["gt_translation"]) for p in pairs["partial"]]
     notes = [
-        f"{'Synthetic KITTI-format set (spinning-LiDAR scans of synthetic cars)' if (root / 'poses').is_dir() else 'KITTI cars'} at `{root}`: "
-        f"{len(tracklets)} tracklets, {len(cars)} car scans of {np.mean(n_pts):.0f} points on average (min {min(n_pts)}, max {max(n_pts)}).",
+        f"{SYNTHETIC_NAME if (root / 'poses').is_dir() else 'KITTI cars'} at `{root}`: "
+        f"{len(tracklets)} tracklets, {len(cars)} car scans of {np.mean(n_pts):.0f} points on "
+        f"average (min {min(n_pts)}, max {max(n_pts)}).",
         "Ground-truth motion from "
         + ("the pose files." if (root / "poses").is_dir() else "the boxes (no pose files)."),
-        f"Ground-truth motion between frames: {np.mean([g[0] for g in gt_motion]):.2f} deg and {np.mean([g[1] for g in gt_motion]):.2f} m on average.",
-        f"Point-to-point ICP after centroid alignment, at most {args.icp_iters} iterations; preset `{args.config}`.",
-        "Figures: `fig7a_completion.png` (a pair of frames of one car before and after completion), `fig7b_registration.png` (a registered pair).",
+        f"Ground-truth motion between frames: {np.mean([g[0] for g in gt_motion]):.2f} deg and "
+        f"{np.mean([g[1] for g in gt_motion]):.2f} m on average.",
+        f"Point-to-point ICP after centroid alignment, at most {args.icp_iters} iterations; preset "
+        f"`{args.config}`.",
+        "Figures: `fig7a_completion.png` (a pair of frames of one car before and after "
+        "completion), `fig7b_registration.png` (a registered pair).",
     ]
     if fidelity:
         notes.insert(
             -1,
-            f"Completion fidelity: EMD x10 on random {args.eval_points}-point subsets, CD on the full clouds.",
+            f"Completion fidelity: EMD x10 on random {args.eval_points}-point subsets, CD on the "
+            "full clouds.",
         )
     data = {
         "root": str(root),
@@ -176,7 +184,8 @@ def _row_label(name: str) -> str:
 
 
 def _register(tracklets: list[dict], clouds: list[np.ndarray], iters: int) -> list[dict]:
-    """ICP over every consecutive pair of every tracklet; `clouds` follow the tracklets' cars in order."""
+    """ICP over every consecutive pair of every tracklet; `clouds` follow the tracklets' cars in
+    order."""
     out, i = [], 0
     for t in tracklets:
         n = len(t["cars"])
@@ -196,7 +205,8 @@ def _fidelity(predict, n_input, tracklets, partials_n, args) -> dict:
 
 
 def _figures(out, tracklets, normed, completed_n, frames, pairs, models) -> None:
-    """Fig. 7: (a) the first pair of the first tracklet before and after completion; (b) that pair registered."""
+    """Fig. 7: (a) the first pair of the first tracklet before and after completion; (b) that
+    pair registered."""
     from dpcgjax.viz import plot_clouds
 
     t0 = tracklets[0]
@@ -247,7 +257,8 @@ def _pair_figure(path, panels, target_corners) -> None:
         ax.view_init(**VIEW)
         ax.set_axis_off()
         ax.set_title(
-            f"{title}\nRE {pair['rotation_error_deg']:.2f} deg, TE {pair['translation_error']:.3f} m",
+            f"{title}\nRE {pair['rotation_error_deg']:.2f} deg, "
+            f"TE {pair['translation_error']:.3f} m",
             fontsize=8,
         )
     fig.suptitle("frame k registered by ICP (red) onto frame k+1 (blue)", fontsize=9)
@@ -273,7 +284,8 @@ def build_args(argv=None):
     args = p.parse_args(argv)
     if args.kitti is not None and not (pathlib.Path(args.kitti) / "tracklets").is_dir():
         raise FileNotFoundError(
-            f"--kitti {args.kitti}: no tracklets/ folder; expected PCN's KITTI layout (cars/ bboxes/ tracklets/)"
+            f"--kitti {args.kitti}: no tracklets/ folder; expected PCN's KITTI layout (cars/ "
+            "bboxes/ tracklets/)"
         )
     if min(args.tracklets, args.frames) < 1 or (args.kitti is None and args.frames < 2):
         raise ValueError(

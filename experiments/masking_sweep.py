@@ -1,6 +1,8 @@
 """Tables II and III, Fig. 5: EMD x10 (and CD) of every model at 30/50/60/80 % missing.
 
-    python -m experiments.masking_sweep [--config cpu] [--models fc,pcn,...]  (default: every model of registry.MODELS)
+    python -m experiments.masking_sweep [--config cpu] [--models fc,pcn,...]
+
+`--models` defaults to every model of `registry.MODELS`.
 
 Masked inputs: a random point of the 16384-point ground truth and the ratio x 16384 points
 nearest it are removed (paper IV-B); `--method viewpoint` crops nearest a random viewpoint
@@ -46,8 +48,10 @@ def run(args) -> dict:
     out = output.out_dir("masking_sweep", args.out)
     tables = _tables(results, models, ratios)
     notes = [
-        f"Test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, {len(labels)} shapes; preset `{args.config}`.",
-        f"EMD x10 on random {args.eval_points}-point subsets of output and ground truth; CD = paper eq. 8 x1e3 on the full clouds.",
+        f"Test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
+        f"{len(labels)} shapes; preset `{args.config}`.",
+        f"EMD x10 on random {args.eval_points}-point subsets of output and ground truth; CD = "
+        "paper eq. 8 x1e3 on the full clouds.",
         f"Masking: {args.method}, seed {args.seed}.",
     ]
     output.write_results(

@@ -40,7 +40,8 @@ RATIOS = (0.3, 0.5, 0.6, 0.8)
 
 @dataclass(frozen=True)
 class Runs:
-    """Where the runs of a preset live: `runs/ed-<preset>[-<decoder>]`, `runs/gan-<preset>[-<variant>]`."""
+    """Where the runs of a preset live: `runs/ed-<preset>[-<decoder>]` and
+    `runs/gan-<preset>[-<variant>]`."""
 
     preset: str = "cpu"
     root: pathlib.Path = pathlib.Path("runs")
@@ -114,7 +115,8 @@ def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> 
     if not (workdir / "summary.json").exists():
         if not train_missing:
             raise FileNotFoundError(
-                f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config {runs.preset}"
+                f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config "
+                f"{runs.preset}"
                 + (f" --decoder {decoder}" if decoder != "ndpc" else "")
                 + f" --workdir {workdir}`"
             )
@@ -141,14 +143,16 @@ def ensure_gan(
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         if not train_missing:
             raise FileNotFoundError(
-                f"no finished GAN run in {workdir}; train it with `make train-gan CONFIG={runs.preset}`"
+                f"no finished GAN run in {workdir}; train it with `make train-gan "
+                f"CONFIG={runs.preset}`"
             )
         _, cfg = C.preset(runs.preset)
         cfg = dataclasses.replace(
             cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs
         )
         print(
-            f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) in {workdir}"
+            f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) "
+            f"in {workdir}"
         )
         gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
     return workdir
@@ -183,7 +187,8 @@ def parse_models(text: str) -> list[str]:
     bad = [m for m in models if m not in LABELS]
     if bad or not models:
         raise ValueError(
-            f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of {','.join(LABELS)}"
+            f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of "
+            f"{','.join(LABELS)}"
         )
     return models
 
@@ -216,7 +221,8 @@ def first_per_category(
 
 
 def test_items(runs: Runs, n_per_category: int | None = None):
-    """(depth partials (view 0) [K_i, 3] each, completes [M, G, 3], labels [M]) of the test split."""
+    """(depth partials (view 0) [K_i, 3] each, completes [M, G, 3], labels [M]) of the test
+    split."""
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.train.ed import resolve_data, validation_items
 
@@ -262,7 +268,8 @@ def base_parser(description: str) -> argparse.ArgumentParser:
 def add_scoring_args(
     p: argparse.ArgumentParser, eval_points: bool = True
 ) -> argparse.ArgumentParser:
-    """`--eval-points` (EMD subset size) and `--seed` (resampling, subsets, masks), shared by the experiments."""
+    """`--eval-points` (EMD subset size) and `--seed` (resampling, subsets, masks), shared by
+    the experiments."""
     if eval_points:
         p.add_argument(
             "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
@@ -321,4 +328,4 @@ def cli(run: Callable, build_args: Callable, argv=None):
         return run(build_args(argv))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(2) from None

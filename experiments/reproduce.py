@@ -170,7 +170,8 @@ PAPER = {
             "mean": 0.845,
         },
     },
-    # Table IV: mean registration error on KITTI cars (rotation error in degrees, translation error).
+    # Table IV: mean registration error on KITTI cars (rotation error in degrees, translation
+    # error).
     "IV": {
         "partial": {"rotation": 14.09, "translation": 7.11},
         "dpcg": {"rotation": 7.36, "translation": 4.88},
@@ -180,7 +181,8 @@ PAPER = {
         "depth": {"none": 0.685, "l1": 0.611, "l2": 0.632},
         "mask80": {"none": 1.070, "l1": 0.845, "l2": 0.881},
     },
-    # Table VI: EMD (x10) for the discriminator's chunk size d (depth: the four-digit values in brackets).
+    # Table VI: EMD (x10) for the discriminator's chunk size d (depth: the four-digit values in
+    # brackets).
     "VI": {
         "depth": {64: 0.6121, 128: 0.6113, 256: 0.6119},
         "mask80": {64: 0.850, 128: 0.845, 256: 0.861},
@@ -238,7 +240,10 @@ def claim_comparable(
     if ned_mean is None or dpcg_mean is None:
         return MISSING, "needs N-DPC and DPCG-Net"
     rel = (dpcg_mean - ned_mean) / ned_mean
-    detail = f"mean EMD x10 DPCG-Net {dpcg_mean:.3f} vs N-DPC {ned_mean:.3f} ({_pct(rel)}; within +{100 * tol:.0f}% counts as comparable)"
+    detail = (
+        f"mean EMD x10 DPCG-Net {dpcg_mean:.3f} vs N-DPC {ned_mean:.3f} ({_pct(rel)}; "
+        f"within +{100 * tol:.0f}% counts as comparable)"
+    )
     return (HOLDS if rel <= tol else FAILS), detail
 
 
@@ -397,7 +402,9 @@ CLAIM_TEXT = {
     "IV": "(c) Completion cuts the ICP rotation and translation errors",
     "V": "(d) The L1 feature loss beats none and L2",
     "VI": "(e) The paper's d (128; here the preset's default) is best",
-    "VII": "(b) DPCG-Net's completion lifts classification accuracy over the raw input at every ratio",
+    "VII": (
+        "(b) DPCG-Net's completion lifts classification accuracy over the raw input at every ratio"
+    ),
 }
 
 
@@ -479,7 +486,8 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
             "",
             "Our translation error is in metres (the synthetic scans are metric).",
             "",
-            "![Fig. 7a: a car before and after completion](kitti_registration/fig7a_completion.png)",
+            "![Fig. 7a: a car before and after "
+            "completion](kitti_registration/fig7a_completion.png)",
             "",
             "![Fig. 7b: a registered pair](kitti_registration/fig7b_registration.png)",
         ]
@@ -525,15 +533,17 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
                 ".2f",
             ),
             "",
-            "![Fig. 8: confusion matrix of DPCG-Net at 80% missing](classification/fig8_confusion.png)",
+            "![Fig. 8: confusion matrix of DPCG-Net at 80% "
+            "missing](classification/fig8_confusion.png)",
         ]
     lines = [
         f"# Reproduction report (preset `{preset}`)",
         "",
-        "Every cell is **ours / paper**. Our numbers come from this repository's runs of the preset above on its own "
-        "data (by default the embedded synthetic benchmark and synthetic KITTI-format scans, not ShapeNet/KITTI), so "
-        "absolute values are not comparable with the paper's; the claims below compare models within our runs. "
-        "EMD is x10 as in the paper. The verdicts are computed from the numbers by `experiments/reproduce.py`; "
+        "Every cell is **ours / paper**. Our numbers come from this repository's runs of the "
+        "preset above on its own data (by default the embedded synthetic benchmark and synthetic "
+        "KITTI-format scans, not ShapeNet/KITTI), so absolute values are not comparable with the "
+        "paper's; the claims below compare models within our runs. EMD is x10 as in the paper. "
+        "The verdicts are computed from the numbers by `experiments/reproduce.py`; "
         "each is also checked against the paper's own tables (last column).",
         "",
         "## Claims",
