@@ -25,7 +25,7 @@ DEMO = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / 
 
 def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):
     """(depth partials, 80 %-masked inputs, completes [M, G, 3], labels [M]) of the test split."""
-    from experiments.common import masked
+    from dpcgjax.evaluation import masked_inputs as masked
     from dpcgjax.data.build import ensure_dataset
     from dpcgjax.train.ed import validation_items
 

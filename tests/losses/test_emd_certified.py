@@ -11,7 +11,7 @@ from scipy.spatial.distance import cdist
 from dpcgjax.losses import emd
 from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
-from experiments.bench_losses import surface_pair
+from tests.helpers import surface_pair
 
 
 def exact(x, y):

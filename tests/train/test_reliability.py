@@ -326,7 +326,7 @@ def test_gan_reads_the_data_root_from_its_ed_run(tiny_ed_run, tiny_root):
 
 
 def test_one_mask_seed_rule():
-    from experiments.common import masked
+    from dpcgjax.evaluation import masked_inputs as masked
 
     completes = np.random.default_rng(0).normal(size=(2, 500, 3)).astype(np.float32)
     for ratio in (0.29, 0.57, 0.58, 0.8):

@@ -1,8 +1,10 @@
-"""What every experiment shares: which runs hold which model, training the missing ones, the
-evaluation items, and writing a table, a JSON file and figures under `results/<name>/`.
+"""Which runs hold which model, training the missing ones, completing the evaluation items,
+and the command line every experiment shares.
 
 Every model is trained by the same two pipelines (`dpcgjax.train.ed`, `dpcgjax.train.gan`)
-with a config switch, and every completion goes through `dpcgjax.completion.complete_batch`.
+with a config switch, and every completion goes through `dpcgjax.completion.complete_batch`
+in fixed-size batches (`dpcgjax.completion.map_batches`). The tables and result files are
+`experiments.output`.
 """
 
 from __future__ import annotations
@@ -11,24 +13,35 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch
+from dpcgjax.completion import complete_batch, map_batches
+from dpcgjax.data.pipeline import resample
+from dpcgjax.evaluation import MASK_METHODS
 from dpcgjax.train import loop
 
 # The paper's rows, in its order (Tables I-III, VII).
 MODELS = ("fc", "folding", "topnet", "pcn", "ned", "dpcg")
-LABELS = {"fc": "FC", "folding": "Folding", "topnet": "TopNet", "pcn": "PCN", "ned": "N-DPC", "dpcg": "DPCG-Net (ours)"}
+LABELS = {
+    "fc": "FC",
+    "folding": "Folding",
+    "topnet": "TopNet",
+    "pcn": "PCN",
+    "ned": "N-DPC",
+    "dpcg": "DPCG-Net (ours)",
+}
 RATIOS = (0.3, 0.5, 0.6, 0.8)
 
 
 @dataclass(frozen=True)
 class Runs:
-    """Where the runs of a preset live: `runs/ed-<preset>[-<decoder>]`, `runs/gan-<preset>[-<variant>]`."""
+    """Where the runs of a preset live: `runs/ed-<preset>[-<decoder>]` and
+    `runs/gan-<preset>[-<variant>]`."""
 
     preset: str = "cpu"
     root: pathlib.Path = pathlib.Path("runs")
@@ -43,7 +56,9 @@ class Runs:
         suffix = "" if self.baseline_steps in (None, steps) else f"-s{self.baseline_steps}"
         return self.root / f"ed-{self.preset}-{decoder}{suffix}"
 
-    def gan_dir(self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None) -> pathlib.Path:
+    def gan_dir(
+        self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None
+    ) -> pathlib.Path:
         _, gan_cfg = C.preset(self.preset)
         default_chunk = gan_cfg.chunk
         # a shortened (or lengthened) retrain never shares a folder with the preset's run
@@ -75,10 +90,17 @@ def import_shipped(runs: Runs) -> bool:
     ed_dir, gan_dir = runs.ed_dir(), runs.gan_dir()
     if (ed_dir / "summary.json").exists() and (gan_dir / "summary.json").exists():
         return "imported_from" in json.loads((ed_dir / "summary.json").read_text())
-    if runs.data or not weights.exists() or loop.has_checkpoint(ed_dir) or loop.has_checkpoint(gan_dir):
+    if (
+        runs.data
+        or not weights.exists()
+        or loop.has_checkpoint(ed_dir)
+        or loop.has_checkpoint(gan_dir)
+    ):
         return False
-    print(f"[experiments] using the shipped weights {weights} as {ed_dir} and {gan_dir} "
-          f"(delete both folders and run `make train-gan CONFIG={runs.preset}` to train your own)")
+    print(
+        f"[experiments] using the shipped weights {weights} as {ed_dir} and {gan_dir} "
+        f"(delete both folders and run `make train-gan CONFIG={runs.preset}` to train your own)"
+    )
     weights_to_runs(weights, ed_dir, gan_dir)
     return True
 
@@ -92,14 +114,24 @@ def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> 
         return workdir
     if not (workdir / "summary.json").exists():
         if not train_missing:
-            raise FileNotFoundError(f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config {runs.preset}" + (f" --decoder {decoder}" if decoder != "ndpc" else "") + f" --workdir {workdir}`")
+            raise FileNotFoundError(
+                f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config "
+                f"{runs.preset}"
+                + (f" --decoder {decoder}" if decoder != "ndpc" else "")
+                + f" --workdir {workdir}`"
+            )
         print(f"[experiments] training {decoder} in {workdir}")
         ed.train_and_evaluate(runs.ed_config(decoder), workdir)
     return workdir
 
 
-def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, train_missing: bool = True,
-               epochs: int | None = None) -> pathlib.Path:
+def ensure_gan(
+    runs: Runs,
+    feature_loss: str = "l1",
+    chunk: int | None = None,
+    train_missing: bool = True,
+    epochs: int | None = None,
+) -> pathlib.Path:
     """The workdir of a finished GAN run (feature loss, chunk d, epochs; None = the preset's),
     training it (and the N-DPC encoder-decoder it freezes) if needed."""
     from dpcgjax.train import gan
@@ -110,15 +142,25 @@ def ensure_gan(runs: Runs, feature_loss: str = "l1", chunk: int | None = None, t
     if not (workdir / "summary.json").exists():
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         if not train_missing:
-            raise FileNotFoundError(f"no finished GAN run in {workdir}; train it with `make train-gan CONFIG={runs.preset}`")
+            raise FileNotFoundError(
+                f"no finished GAN run in {workdir}; train it with `make train-gan "
+                f"CONFIG={runs.preset}`"
+            )
         _, cfg = C.preset(runs.preset)
-        cfg = dataclasses.replace(cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs)
-        print(f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) in {workdir}")
+        cfg = dataclasses.replace(
+            cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs
+        )
+        print(
+            f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) "
+            f"in {workdir}"
+        )
         gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
     return workdir
 
 
-def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None) -> tuple[Callable, int]:
+def predictor(
+    runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None
+) -> tuple[Callable, int]:
     """(predict [B, n_input, 3] -> dense [B, K, 3], n_input) for one of MODELS."""
     from dpcgjax.train.ed import load_ed
     from dpcgjax.train.gan import load_gan
@@ -127,10 +169,14 @@ def predictor(runs: Runs, model: str, train_missing: bool = True, gan_dir: pathl
     ed_params, ed_cfg = load_ed(ensure_ed(runs, decoder, train_missing))
     g_params, gan_cfg = None, None
     if model == "dpcg":
-        g_params, gan_cfg = load_gan(gan_dir or ensure_gan(runs, train_missing=train_missing), ed_cfg.model.gfv_dim)
+        g_params, gan_cfg = load_gan(
+            gan_dir or ensure_gan(runs, train_missing=train_missing), ed_cfg.model.gfv_dim
+        )
 
     def predict(points):
-        return complete_batch(ed_params, g_params, points, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]
+        return complete_batch(ed_params, g_params, points, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)[
+            "dense"
+        ]
 
     return predict, ed_cfg.data.n_input
 
@@ -140,30 +186,43 @@ def parse_models(text: str) -> list[str]:
     models = [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in models if m not in LABELS]
     if bad or not models:
-        raise ValueError(f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of {','.join(LABELS)}")
+        raise ValueError(
+            f"--models: unknown model(s) {bad or text!r}; expected a comma-separated subset of "
+            f"{','.join(LABELS)}"
+        )
     return models
 
 
-def complete_all(predict: Callable, clouds: Sequence[np.ndarray], n_input: int, batch_size: int = 8, seed: int = 0) -> np.ndarray:
+def complete_all(
+    predict: Callable,
+    clouds: Sequence[np.ndarray],
+    n_input: int,
+    batch_size: int = 8,
+    seed: int = 0,
+) -> np.ndarray:
     """Completes variable-size clouds [K_i, 3] -> dense [K, N, 3] through `predict` (from
-    `predictor`), resampled to `n_input` and in fixed-size batches (the last padded by
-    repetition) so it compiles once."""
-    from dpcgjax.data.pipeline import resample
-
+    `predictor`): each resampled to `n_input` (one rng from `seed`, in order), then in
+    fixed-size batches so it compiles once."""
     if len(clouds) == 0:
         raise ValueError("complete_all: no clouds to complete; expected at least one [N, 3] array")
     rng = np.random.default_rng(seed)
-    inputs = np.stack([resample(np.asarray(c, np.float32), n_input, rng) for c in clouds]).astype(np.float32)
-    out = []
-    for start in range(0, len(inputs), batch_size):
-        idx = np.arange(start, min(start + batch_size, len(inputs)))
-        padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
-        out.append(np.asarray(predict(inputs[padded]))[: len(idx)])
-    return np.concatenate(out)
+    inputs = np.stack([resample(np.asarray(c, np.float32), n_input, rng) for c in clouds])
+    return map_batches(predict, inputs.astype(np.float32), batch_size)
+
+
+def first_per_category(
+    predict: Callable, partials: Sequence[np.ndarray], labels: np.ndarray, n_input: int
+) -> dict[int, np.ndarray]:
+    """{item index: dense completion [N, 3]} of the first item of each category (the figures'
+    rows), completed in one batch."""
+    idx = [int(np.flatnonzero(labels == c)[0]) for c in np.unique(labels)]
+    dense = complete_all(predict, [partials[i] for i in idx], n_input, batch_size=len(idx))
+    return dict(zip(idx, dense))
 
 
 def test_items(runs: Runs, n_per_category: int | None = None):
-    """(depth partials (view 0) [K_i, 3] each, completes [M, G, 3], labels [M]) of the test split."""
+    """(depth partials (view 0) [K_i, 3] each, completes [M, G, 3], labels [M]) of the test
+    split."""
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.train.ed import resolve_data, validation_items
 
@@ -174,69 +233,89 @@ def test_items(runs: Runs, n_per_category: int | None = None):
     return partials, completes, labels
 
 
-def masked(completes: np.ndarray, ratio: float, seed: int = 0, method: str = "nearest") -> list[np.ndarray]:
-    """Masking test inputs (paper IV-B): remove the ratio x N points nearest a random point
-    (`nearest`), or nearest a random viewpoint (`viewpoint`, PF-Net/PoinTr)."""
-    from dpcgjax.data.partials import mask_partial, viewpoint_crop
-    from dpcgjax.train.gan import mask_rng
-
-    rng = mask_rng(seed, ratio)
-    fn = mask_partial if method == "nearest" else viewpoint_crop
-    return [fn(c, ratio, rng) for c in completes]
-
-
 # ---------------------------------------------------------------------------------------------
-# Output.
-
-
-def markdown_table(headers: Sequence[str], rows: Sequence[Sequence], floatfmt: str = ".3f") -> str:
-    def cell(v):
-        return format(v, floatfmt) if isinstance(v, float) else str(v)
-
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def out_dir(name: str, root: str | pathlib.Path = "results") -> pathlib.Path:
-    path = pathlib.Path(root) / name
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def write_results(path: pathlib.Path, title: str, tables: dict[str, str], data: dict, notes: Sequence[str] = ()) -> None:
-    """`path/table.md` (every table under its heading, then notes) and `path/results.json`."""
-    md = [f"# {title}", ""]
-    for heading, table in tables.items():
-        md += [f"## {heading}", "", table, ""]
-    md += [f"- {n}" for n in notes]
-    (path / "table.md").write_text("\n".join(md) + "\n")
-    (path / "results.json").write_text(json.dumps(data, indent=2, default=float))
+# The command line every experiment shares.
 
 
 def base_parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
-    p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS), help="preset of the runs to use (or train)")
+    p.add_argument(
+        "--config",
+        default="cpu",
+        choices=sorted(C.PRESETS),
+        help="preset of the runs to use (or train)",
+    )
     p.add_argument("--runs", default="runs", help="folder of the training runs")
-    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset root in PCN layout (default: the embedded synthetic set)",
+    )
     p.add_argument("--out", default="results", help="results folder")
-    p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(LABELS))
-    p.add_argument("--per-category", type=int, default=None, help="test shapes per category (default: all)")
+    p.add_argument(
+        "--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(LABELS)
+    )
+    p.add_argument(
+        "--per-category", type=int, default=None, help="test shapes per category (default: all)"
+    )
     p.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
-    p.add_argument("--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders")
+    p.add_argument(
+        "--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders"
+    )
     return p
 
 
-def add_scoring_args(p: argparse.ArgumentParser, eval_points: bool = True) -> argparse.ArgumentParser:
-    """`--eval-points` (EMD subset size) and `--seed` (resampling, subsets, masks), shared by the experiments."""
+def add_scoring_args(
+    p: argparse.ArgumentParser, eval_points: bool = True
+) -> argparse.ArgumentParser:
+    """`--eval-points` (EMD subset size) and `--seed` (resampling, subsets, masks), shared by
+    the experiments."""
     if eval_points:
-        p.add_argument("--eval-points", type=int, default=2048, help="EMD on random subsets of this size")
-    p.add_argument("--seed", type=int, default=0, help="seed of the input resampling, EMD subsets and masks")
+        p.add_argument(
+            "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
+        )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the input resampling, EMD subsets and masks"
+    )
     return p
+
+
+def add_masking_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """`--ratios` and `--method` of the masking test (paper IV-B), shared by the experiments."""
+    p.add_argument(
+        "--ratios",
+        default=",".join(str(r) for r in RATIOS),
+        help="missing ratios, comma-separated fractions in (0, 1)",
+    )
+    p.add_argument(
+        "--method",
+        default="nearest",
+        choices=sorted(MASK_METHODS),
+        help="remove the points nearest a random point, or nearest a random viewpoint",
+    )
+    return p
+
+
+def parse_ratios(text: str) -> list[float]:
+    """`"0.3,0.5"` -> `[0.3, 0.5]`; ValueError unless every ratio is a fraction in (0, 1)."""
+    try:
+        ratios = [float(r) for r in text.split(",")]
+    except ValueError:
+        ratios = []
+    if not ratios or not all(0 < r < 1 for r in ratios):
+        raise ValueError(
+            f"--ratios must be comma-separated fractions in (0, 1), e.g. 0.3,0.5; got {text!r}"
+        )
+    return ratios
 
 
 def runs_from(args) -> Runs:
-    return Runs(preset=args.config, root=pathlib.Path(args.runs), data=args.data, baseline_steps=args.baseline_steps)
+    return Runs(
+        preset=args.config,
+        root=pathlib.Path(args.runs),
+        data=args.data,
+        baseline_steps=args.baseline_steps,
+    )
 
 
 def finished(workdir: pathlib.Path) -> bool:
@@ -245,10 +324,8 @@ def finished(workdir: pathlib.Path) -> bool:
 
 def cli(run: Callable, build_args: Callable, argv=None):
     """An experiment's `main`: a user's mistake (a missing run, a bad option) is one line."""
-    import sys
-
     try:
         return run(build_args(argv))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(2) from None

@@ -1,5 +1,5 @@
 """A straightforward PyTorch CPU implementation of the N-DPC encoder-decoder and its eq. 1 loss:
-the reference that `experiments.bench_train` times the JAX training step against.
+the reference that `benchmarks.bench_train` times the JAX training step against.
 
 The layer sizes come from the same `ModelConfig` as `dpcgjax.models`, and `load_jax_params`
 copies JAX parameters in, so the two compute the same function (tests check it). Everything
@@ -12,8 +12,9 @@ else is written the plain way, as a PyTorch user would:
   tensor before the first layer (the JAX decoder factorises that layer instead);
 * chamfer (eq. 8): `torch.cdist` and a min in both directions. Above `CHAMFER_PAIR_ENTRIES`
   entries a pair, the batch is looped over pairs: a [4, 16384, 16384] cdist and its
-  autograd intermediates would need about 13 GB (3.2 GB a pair), the loop peaks at about 7 GB. (Activation
-  checkpointing of each pair kept 4 GB less but made the step 1.6x slower, so it is not used);
+  autograd intermediates would need about 13 GB (3.2 GB a pair), the loop peaks at about 7 GB.
+  (Activation checkpointing of each pair kept 4 GB less but made the step 1.6x slower, so it is
+  not used);
 * EMD (eq. 7): a 20-iteration log-domain Sinkhorn at a fixed epsilon on the coarse points, its
   loss the transport cost <P, C>, differentiated by autograd through the iterations.
 
@@ -112,7 +113,9 @@ class Decoder(nn.Module):
         with torch.no_grad():
             idx = torch.cdist(coarse, coarse).topk(self.cfg.local_k, dim=-1, largest=False).indices
         b, m, k = idx.shape
-        neighbours = torch.gather(coarse, 1, idx.reshape(b, m * k, 1).expand(-1, -1, 3)).reshape(b, m, k, 3)
+        neighbours = torch.gather(coarse, 1, idx.reshape(b, m * k, 1).expand(-1, -1, 3)).reshape(
+            b, m, k, 3
+        )
         return self.local(neighbours - coarse[:, :, None, :]).max(dim=2).values
 
     def forward(self, gfv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -124,7 +127,13 @@ class Decoder(nn.Module):
         grid = self.grid.repeat(m, 1)[None].expand(b, -1, -1)
         centres = coarse.repeat_interleave(gg, dim=1)
         feats = torch.cat(
-            [grid, local.repeat_interleave(gg, dim=1), centres, gfv[:, None, :].expand(-1, m * gg, -1)], dim=-1
+            [
+                grid,
+                local.repeat_interleave(gg, dim=1),
+                centres,
+                gfv[:, None, :].expand(-1, m * gg, -1),
+            ],
+            dim=-1,
         )
         return coarse, centres + self.fold(feats)
 
@@ -135,7 +144,9 @@ class NDPC(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         if cfg.decoder != "ndpc":
-            raise ValueError(f"the torch reference implements the 'ndpc' decoder only, got {cfg.decoder!r}")
+            raise ValueError(
+                f"the torch reference implements the 'ndpc' decoder only, got {cfg.decoder!r}"
+            )
         self.encoder = Encoder(cfg)
         self.decoder = Decoder(cfg)
 
@@ -146,7 +157,10 @@ class NDPC(nn.Module):
 
 
 def chamfer(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Eq. 8, mean(d(x, y)) + mean(d(y, x)) with Euclidean nearest distances: [B, N, 3], [B, M, 3] -> [B]."""
+    """Eq. 8, mean(d(x, y)) + mean(d(y, x)) with Euclidean nearest distances.
+
+    [B, N, 3], [B, M, 3] -> [B].
+    """
     if x.shape[1] * y.shape[1] <= CHAMFER_PAIR_ENTRIES:
         return _chamfer_dense(x, y)
     return torch.cat([_chamfer_dense(x[i : i + 1], y[i : i + 1]) for i in range(x.shape[0])])
@@ -157,7 +171,9 @@ def _chamfer_dense(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
 
 
-def sinkhorn_emd(x: torch.Tensor, y: torch.Tensor, iters: int = SINKHORN_ITERS, eps: float = SINKHORN_EPS):
+def sinkhorn_emd(
+    x: torch.Tensor, y: torch.Tensor, iters: int = SINKHORN_ITERS, eps: float = SINKHORN_EPS
+):
     """Eq. 7 approximated by `iters` log-domain Sinkhorn iterations at fixed eps.
 
     Args:
@@ -178,7 +194,8 @@ def sinkhorn_emd(x: torch.Tensor, y: torch.Tensor, iters: int = SINKHORN_ITERS, 
 
 
 class Trainer:
-    """Eq. 1 training of `NDPC(cfg)` with Adam: EMD(coarse, M random GT points) + alpha CD(dense, GT).
+    """Eq. 1 training of `NDPC(cfg)` with Adam: EMD(coarse, M random GT points) + alpha CD(dense,
+    GT).
 
     Attributes:
       model: the NDPC module; opt: its Adam optimiser.
@@ -191,11 +208,18 @@ class Trainer:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=lr)
 
     def step(self, partial: np.ndarray, complete: np.ndarray) -> float:
-        """One forward + backward + Adam step on partial [B, N, 3], complete [B, G, 3]; returns the loss."""
-        x, gt = torch.from_numpy(np.asarray(partial, np.float32)), torch.from_numpy(np.asarray(complete, np.float32))
+        """One forward + backward + Adam step on partial [B, N, 3], complete [B, G, 3]; returns
+        the loss."""
+        x, gt = (
+            torch.from_numpy(np.asarray(partial, np.float32)),
+            torch.from_numpy(np.asarray(complete, np.float32)),
+        )
         out = self.model(x)
         idx = torch.randperm(gt.shape[1])[: self.cfg.n_coarse]
-        loss = sinkhorn_emd(out["coarse"], gt[:, idx]).mean() + self.alpha * chamfer(out["dense"], gt).mean()
+        loss = (
+            sinkhorn_emd(out["coarse"], gt[:, idx]).mean()
+            + self.alpha * chamfer(out["dense"], gt).mean()
+        )
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -213,8 +237,12 @@ def load_jax_params(model: NDPC, params) -> NDPC:
     Flax kernels are [in, out]; torch weights are [out, in]. Raises ValueError on a shape mismatch.
     """
     enc, dec = params["encoder"], params["decoder"]
-    pairs = [(model.encoder.mlp1, enc["mlp1"]), (model.encoder.mlp2, enc["mlp2"]),
-             (model.decoder.coarse, dec["coarse"]["mlp"]), (model.decoder.local, dec["local"]["mlp"])]
+    pairs = [
+        (model.encoder.mlp1, enc["mlp1"]),
+        (model.encoder.mlp2, enc["mlp2"]),
+        (model.decoder.coarse, dec["coarse"]["mlp"]),
+        (model.decoder.local, dec["local"]["mlp"]),
+    ]
     for mlp, tree in pairs:
         for i, layer in enumerate(mlp.layers):
             _copy_dense(layer, tree[f"dense_{i}"])
@@ -234,8 +262,10 @@ def load_jax_params(model: NDPC, params) -> NDPC:
 def _copy_dense(layer: nn.Linear, tree) -> None:
     kernel, bias = np.asarray(tree["kernel"]).T, np.asarray(tree["bias"])
     if kernel.shape != tuple(layer.weight.shape) or bias.shape != tuple(layer.bias.shape):
-        raise ValueError(f"parameter shapes {kernel.shape}, {bias.shape} do not fit torch layer "
-                         f"{tuple(layer.weight.shape)}: were the configs the same?")
+        raise ValueError(
+            f"parameter shapes {kernel.shape}, {bias.shape} do not fit torch layer "
+            f"{tuple(layer.weight.shape)}: were the configs the same?"
+        )
     with torch.no_grad():
         layer.weight.copy_(torch.tensor(kernel))
         layer.bias.copy_(torch.tensor(bias))
