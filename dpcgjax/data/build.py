@@ -289,10 +289,8 @@ def _spawn_is_safe() -> bool:
 def _build_in_subprocess(root: pathlib.Path, per_category: int, seed: int, workers: int,
                          categories: tuple[str, ...], progress: bool) -> pathlib.Path:
     """`python -m dpcgjax.data build` in a child process, whose workers never see user code."""
-    import dpcgjax
-
     env = dict(os.environ)
-    package_parent = str(pathlib.Path(dpcgjax.__file__).resolve().parents[1])
+    package_parent = str(pathlib.Path(__file__).resolve().parents[2])  # the folder above dpcgjax/
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
     cmd = [sys.executable, "-m", "dpcgjax.data", "build", "--out", str(root),
            "--per-category", str(per_category), "--seed", str(seed), "--workers", str(workers),
