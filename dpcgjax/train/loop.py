@@ -202,7 +202,10 @@ class WorkdirLock:
     """
 
     def __init__(self, workdir: str | pathlib.Path):
-        self.path = (pathlib.Path(workdir) / ".lock").absolute()
+        # The processes of one multi-host job share a workdir: each takes its own lock file, so
+        # they never block each other, while a second job's process i still meets the first's.
+        pi = jax.process_index()
+        self.path = (pathlib.Path(workdir) / (".lock" if pi == 0 else f".lock-p{pi}")).absolute()
         stale = _HELD.pop(self.path, None)
         if stale is not None:  # this process left it behind (a run that failed before closing)
             stale.release()

@@ -372,3 +372,16 @@ def test_a_script_without_main_guard_runs_once(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("SCRIPT RAN") == 1
     assert (tmp_path / "data" / "PCN.json").exists()
+
+
+def test_each_process_of_a_multi_host_job_takes_its_own_lock(tmp_path):
+    """Process 1 of a job beside process 0 in one workdir is not refused; its own name still
+    refuses a second job's process 1."""
+    from unittest import mock
+
+    first = loop.WorkdirLock(tmp_path)
+    with mock.patch("jax.process_index", return_value=1):
+        other = loop.WorkdirLock(tmp_path)
+        assert other.path.name == ".lock-p1" and first.path.name == ".lock"
+    other.release()
+    first.release()
