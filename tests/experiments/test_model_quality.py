@@ -1,0 +1,28 @@
+"""model_quality.score against a KD-tree CD-L1 and F-score, and exact assignment EMD."""
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
+
+from experiments.model_quality import score
+
+
+def test_score_matches_independent_references():
+    rng = np.random.default_rng(0)
+    preds = [rng.uniform(-0.4, 0.4, (300, 3)).astype(np.float32) for _ in range(2)]
+    gts = [rng.uniform(-0.4, 0.4, (300, 3)).astype(np.float32) for _ in range(2)]
+    out = score(preds, gts, labels=[0, 0], eval_points=300)  # one category: its mean is the mean
+    cd, fs, em = [], [], []
+    for p, g in zip(preds, gts):
+        d1, d2 = cKDTree(g).query(p)[0], cKDTree(p).query(g)[0]
+        cd.append((d1.mean() + d2.mean()) / 2 * 1e3)
+        prec, rec = (d1 < 0.01).mean(), (d2 < 0.01).mean()
+        fs.append(0.0 if prec + rec == 0 else 2 * prec * rec / (prec + rec))
+        c = cdist(p.astype(np.float64), g.astype(np.float64))
+        r, k = linear_sum_assignment(c)
+        em.append(c[r, k].mean() * 10)
+    assert out["cd_l1_x1e3"]["mean"] == pytest.approx(np.mean(cd), rel=1e-4)
+    assert out["fscore"]["mean"] == pytest.approx(np.mean(fs), abs=1e-6)
+    assert out["emd_x10"]["mean"] == pytest.approx(np.mean(em), rel=1e-4)
