@@ -55,15 +55,15 @@ def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
     return out
 
 
-def real_scans_figure(names: list[str], path: pathlib.Path) -> None:
-    """Each demo scan beside each model's completion, from the front and turned 90 degrees."""
-    from dpcgjax.api import load
+def real_scans_figure(completers: dict, path: pathlib.Path) -> None:
+    """Each demo scan beside each named Completer's output, from the front and turned 90 degrees."""
     from dpcgjax.io import read_points
     from dpcgjax.viz import plot_clouds
 
     scans = sorted(DEMO.glob("*.pcd"))
     clouds = [read_points(p) for p in scans]
-    completions = {n: load(n).complete(clouds) for n in names}
+    names = list(completers)
+    completions = {n: c.complete(clouds) for n, c in completers.items()}
     turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
     rows, titles = [], []
     for i, (scan, cloud) in enumerate(zip(scans, clouds)):
@@ -90,14 +90,15 @@ def main(argv=None) -> None:
     names = [n for n in args.weights.split(",") if n]
     partials, masked80, completes, labels = test_inputs(args.per_category)
     results = {"inputs": {}, "n_shapes": len(completes), "eval_points": args.eval_points}
+    # one Completer per (weights, model): each load reads and unpacks the weights file
+    completers = {(n, m): load(n, model=m) for n in names for m in ("ned", "dpcg")}
     for tag, inputs in (("depth", partials), ("masked80", masked80)):
         floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
         results["inputs"][tag] = {"input as it is": score(floor, completes, labels, args.eval_points)}
-        for name in names:
-            for model in ("ned", "dpcg"):
-                out = load(name, model=model).complete(list(inputs))
-                results["inputs"][tag][f"{name} {model}"] = score(out, completes, labels, args.eval_points)
-                print(tag, name, model, {k: round(v["mean"], 4) for k, v in results["inputs"][tag][f"{name} {model}"].items()})
+        for (name, model), completer in completers.items():
+            row = score(completer.complete(list(inputs)), completes, labels, args.eval_points)
+            results["inputs"][tag][f"{name} {model}"] = row
+            print(tag, name, model, {k: round(v["mean"], 4) for k, v in row.items()})
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -109,7 +110,7 @@ def main(argv=None) -> None:
             lines.append(f"| {name} | {r['cd_l1_x1e3']['mean']:.2f} | {r['emd_x10']['mean']:.3f} | {r['fscore']['mean']:.3f} |")
         lines.append("")
     (out / "table.md").write_text("\n".join(lines))
-    real_scans_figure(names, pathlib.Path("results/real_scans.png"))
+    real_scans_figure({n: completers[n, "dpcg"] for n in names}, pathlib.Path("results/real_scans.png"))
     print(f"wrote {out}/table.md and results/real_scans.png")
 
 
