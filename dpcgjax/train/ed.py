@@ -230,19 +230,24 @@ def load_ed(workdir: str | pathlib.Path, which: str = "best"):
     return state.params, cfg
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description="Train the DPCG-Net encoder-decoder (N-DPC), eq. 1.")
     p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
     p.add_argument("--workdir", default=None, help="default: runs/ed-<config>")
     p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
     p.add_argument("--decoder", default=None, choices=C.DECODERS, help="train a baseline decoder instead of N-DPC")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument("--lr-decay-steps", type=int, default=None, metavar="N",
+                   help="override where the cosine decay ends (or the staircase period); a new run's setting")
     p.add_argument("--init-from", default=None, metavar="NAME_OR_PATH",
                    help="start a new run from saved parameters (shipped weights name, .npz, or a run folder), "
                    "with a fresh optimiser; ignored when the workdir resumes")
     p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first")
-    args = p.parse_args(argv)
-    sharding.initialize(args.distributed)
+    return p.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> C.EDConfig:
+    """The preset with the command line's overrides."""
     cfg, _ = C.preset(args.config)
     if args.data:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.data))
@@ -252,8 +257,17 @@ def main(argv=None) -> None:
         cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
     if args.steps:
         cfg = dataclasses.replace(cfg, num_steps=args.steps)
+    if args.lr_decay_steps:
+        cfg = dataclasses.replace(cfg, lr_decay_steps=args.lr_decay_steps)
     if args.init_from:
         cfg = dataclasses.replace(cfg, init_from=args.init_from)
+    return cfg
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    sharding.initialize(args.distributed)
+    cfg = config_from_args(args)
     workdir = args.workdir or f"runs/ed-{args.config}"
     summary = loop.cli(lambda: train_and_evaluate(cfg, workdir), workdir, "train-ed")
     v = summary["val"]

@@ -79,3 +79,14 @@ def test_augmented_stream_is_deterministic_by_step(tiny_ed_cfg):
     np.testing.assert_array_equal(next(b)["partial"], first[2]["partial"])
     plain = next(ed.batches_from(train, tiny_ed_cfg, 0))
     assert not np.array_equal(plain["complete"], first[0]["complete"])
+
+
+def test_command_line_overrides_reach_the_config():
+    args = ed.parse_args(["--config", "cpu-long", "--steps", "700", "--lr-decay-steps", "700",
+                          "--init-from", "runs/x", "--data", "data/other"])
+    cfg = ed.config_from_args(args)
+    assert (cfg.num_steps, cfg.lr_decay_steps, cfg.init_from, cfg.data.root) == (700, 700, "runs/x", "data/other")
+    base = ed.config_from_args(ed.parse_args(["--config", "cpu-long"]))
+    assert (base.num_steps, base.lr_decay_steps) == (4_000, 4_000)
+    # the cosine then ends at the overridden step
+    assert float(ed.lr_schedule(cfg)(700)) == pytest.approx(cfg.lr_min)
