@@ -12,7 +12,7 @@ REPRO_ARGS ?= --per-category 8 --eval-points 1024
 # train-gan's WORKDIR is the GAN run's when given on the command line, else runs/gan-<config>.
 GAN_DIR = $(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR))
 
-.PHONY: setup test bench data data-wide train-ed train-gan sweep demo reproduce
+.PHONY: setup test lint bench data data-wide train-ed train-gan sweep demo reproduce
 
 setup:
 	python3 -m venv .venv
@@ -21,6 +21,10 @@ setup:
 
 test:
 	$(PY) -m pytest
+
+lint:
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
 
 bench:
 	$(PY) -m benchmarks.bench_losses

@@ -85,8 +85,18 @@ def ott_sinkhorn(x: np.ndarray, y: np.ndarray, eps_rel: float, max_iterations: i
     reg, g, iters, converged = jax.block_until_ready(solve(xj, yj))
     seconds = time.perf_counter() - t0
     n = x.shape[0]
-    lower = float(jax.jit(c_transform_bound, static_argnums=3)(xj, yj, g, (n, n) if n <= 4096 else (256, 8192)))
-    return dict(reg_ot_cost=float(reg), lower=lower, seconds=seconds, iters=int(iters), converged=bool(converged))
+    lower = float(
+        jax.jit(c_transform_bound, static_argnums=3)(
+            xj, yj, g, (n, n) if n <= 4096 else (256, 8192)
+        )
+    )
+    return dict(
+        reg_ot_cost=float(reg),
+        lower=lower,
+        seconds=seconds,
+        iters=int(iters),
+        converged=bool(converged),
+    )
 
 
 # ----------------------------------------------------------------------------- cases
@@ -103,7 +113,11 @@ def _emd_case(n: int, batch: int, options: dict, train: bool, queue) -> None:
     if train:
         vg = jax.jit(jax.value_and_grad(lambda a, b: emd(a, b, mode="train", **options).sum()))
         fn = lambda: jax.block_until_ready(vg(x, y))
-        values = lambda: (np.asarray(jax.jit(lambda a, b: emd(a, b, mode="train", **options))(x, y)), None, None)
+        values = lambda: (
+            np.asarray(jax.jit(lambda a, b: emd(a, b, mode="train", **options))(x, y)),
+            None,
+            None,
+        )
     else:
         fn = lambda: jax.block_until_ready(emd(x, y, return_bounds=True, **options))
         values = lambda: tuple(np.asarray(v) for v in fn())
@@ -114,9 +128,17 @@ def _emd_case(n: int, batch: int, options: dict, train: bool, queue) -> None:
     fn()
     seconds = time.perf_counter() - t0
     value, lower, upper = values()
-    queue.put(dict(first_call_s=first, time_s=seconds, value=value.tolist(),
-                   lower=None if lower is None else lower.tolist(), upper=None if upper is None else upper.tolist(),
-                   peak_rss_mb=_peak_rss_mb(), ru_maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    queue.put(
+        dict(
+            first_call_s=first,
+            time_s=seconds,
+            value=value.tolist(),
+            lower=None if lower is None else lower.tolist(),
+            upper=None if upper is None else upper.tolist(),
+            peak_rss_mb=_peak_rss_mb(),
+            ru_maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        )
+    )
 
 
 def _peak_rss_mb() -> float:
@@ -158,8 +180,18 @@ def _exact_values(n: int, batch: int, pairs: int, quick: bool) -> tuple[list[flo
         out = [_exact_pair(n, batch, b) for b in range(pairs)]
     if n == 16384:
         EXACT_CACHE.parent.mkdir(parents=True, exist_ok=True)
-        EXACT_CACHE.write_text(json.dumps({"n": n, "pairs": pairs, "exact": [v for v, _ in out], "lsa_s": [t for _, t in out],
-                                           "note": "scipy linear_sum_assignment, float64 cdist; pair b of bench_batch"}, indent=1))
+        EXACT_CACHE.write_text(
+            json.dumps(
+                {
+                    "n": n,
+                    "pairs": pairs,
+                    "exact": [v for v, _ in out],
+                    "lsa_s": [t for _, t in out],
+                    "note": "scipy linear_sum_assignment, float64 cdist; pair b of bench_batch",
+                },
+                indent=1,
+            )
+        )
     return [v for v, _ in out], [t for _, t in out]
 
 
@@ -168,14 +200,28 @@ def _exact_pair(n: int, batch: int, b: int) -> tuple[float, float]:
     return exact_lsa(x[b], y[b])
 
 
-def _row(name: str, n: int, batch: int, res: dict, exact: list[float], lsa_s: list[float], note: str = "") -> dict:
+def _row(
+    name: str, n: int, batch: int, res: dict, exact: list[float], lsa_s: list[float], note: str = ""
+) -> dict:
     k = len(exact)
     rel = [v / e - 1.0 for v, e in zip(res["value"][:k], exact)]
-    row = dict(loss="emd", setting=name, n=n, batch=batch, time_s=res["time_s"], per_pair_s=res["time_s"] / batch,
-               first_call_s=res.get("first_call_s"), lsa_per_pair_s=float(np.mean(lsa_s)),
-               speedup_vs_lsa=float(np.mean(lsa_s)) / (res["time_s"] / batch), exact_pairs=k,
-               rel_err_mean=float(np.mean(rel)), rel_err_max_abs=float(np.max(np.abs(rel))), rel_err=rel,
-               peak_rss_mb=res.get("peak_rss_mb"), note=note)
+    row = dict(
+        loss="emd",
+        setting=name,
+        n=n,
+        batch=batch,
+        time_s=res["time_s"],
+        per_pair_s=res["time_s"] / batch,
+        first_call_s=res.get("first_call_s"),
+        lsa_per_pair_s=float(np.mean(lsa_s)),
+        speedup_vs_lsa=float(np.mean(lsa_s)) / (res["time_s"] / batch),
+        exact_pairs=k,
+        rel_err_mean=float(np.mean(rel)),
+        rel_err_max_abs=float(np.max(np.abs(rel))),
+        rel_err=rel,
+        peak_rss_mb=res.get("peak_rss_mb"),
+        note=note,
+    )
     if res.get("lower") is not None:
         row["lower_rel"] = [lo / e - 1.0 for lo, e in zip(res["lower"][:k], exact)]
         row["upper_rel"] = [up / e - 1.0 for up, e in zip(res["upper"][:k], exact)]
@@ -206,7 +252,17 @@ def run_emd(quick: bool = False) -> list[dict]:
     # The training loss: n=1024, batch 32, forward+grad.
     res = run_emd_case(1024, 32, {}, train=True)
     exact, lsa_s = _exact_values(1024, 32, 32, quick)
-    rows.append(_row("train loss fwd+grad", 1024, 32, res, exact, lsa_s, "entropic dual; time is forward+grad"))
+    rows.append(
+        _row(
+            "train loss fwd+grad",
+            1024,
+            32,
+            res,
+            exact,
+            lsa_s,
+            "entropic dual; time is forward+grad",
+        )
+    )
     rows += run_ott(quick)
     return rows
 
@@ -227,12 +283,34 @@ def run_ott(quick: bool) -> list[dict]:
             lsa_s.append(t)
         per_pair = float(np.mean([o["seconds"] for o in outs]))
         rel = [o["reg_ot_cost"] / e - 1.0 for o, e in zip(outs, exact)]
-        rows.append(dict(loss="emd", setting="ott-jax sinkhorn eps=3e-3 (reg_ot_cost)", n=n, batch=pairs, time_s=per_pair * pairs,
-                         per_pair_s=per_pair, lsa_per_pair_s=float(np.mean(lsa_s)), speedup_vs_lsa=float(np.mean(lsa_s)) / per_pair,
-                         exact_pairs=pairs, rel_err_mean=float(np.mean(rel)), rel_err_max_abs=float(np.max(np.abs(rel))), rel_err=rel,
-                         lower_rel=[o["lower"] / e - 1.0 for o, e in zip(outs, exact)], iters=[o["iters"] for o in outs],
-                         converged=[o["converged"] for o in outs], note="c-transform of its g in lower_rel"))
-    rows.append(dict(loss="emd", setting="ott-jax sinkhorn", n=16384, note="skipped: dense N^2 per iteration x thousands of iterations"))
+        rows.append(
+            dict(
+                loss="emd",
+                setting="ott-jax sinkhorn eps=3e-3 (reg_ot_cost)",
+                n=n,
+                batch=pairs,
+                time_s=per_pair * pairs,
+                per_pair_s=per_pair,
+                lsa_per_pair_s=float(np.mean(lsa_s)),
+                speedup_vs_lsa=float(np.mean(lsa_s)) / per_pair,
+                exact_pairs=pairs,
+                rel_err_mean=float(np.mean(rel)),
+                rel_err_max_abs=float(np.max(np.abs(rel))),
+                rel_err=rel,
+                lower_rel=[o["lower"] / e - 1.0 for o, e in zip(outs, exact)],
+                iters=[o["iters"] for o in outs],
+                converged=[o["converged"] for o in outs],
+                note="c-transform of its g in lower_rel",
+            )
+        )
+    rows.append(
+        dict(
+            loss="emd",
+            setting="ott-jax sinkhorn",
+            n=16384,
+            note="skipped: dense N^2 per iteration x thousands of iterations",
+        )
+    )
     return rows
 
 
@@ -251,7 +329,10 @@ def run_chamfer(quick: bool) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'n':>6} {'B':>3} {'setting':<42} {'s/pair':>8} {'LSA s/pair':>10} {'speedup':>8} {'err mean':>9} {'|err| max':>9} {'peak MB':>8}"
+    head = (
+        f"{'n':>6} {'B':>3} {'setting':<42} {'s/pair':>8} {'LSA s/pair':>10} {'speedup':>8} "
+        f"{'err mean':>9} {'|err| max':>9} {'peak MB':>8}"
+    )
     lines = [head]
     for r in rows:
         if r.get("loss") != "emd" or "time_s" not in r:
@@ -259,19 +340,28 @@ def format_table(rows: list[dict]) -> str:
                 lines.append(f"{r['n']:>6} {'':>3} {r['setting']:<42} {r.get('note', '')}")
             continue
         peak = f"{r['peak_rss_mb']:.0f}" if r.get("peak_rss_mb") else ""
-        lines.append(f"{r['n']:>6} {r['batch']:>3} {r['setting']:<42} {r['per_pair_s']:>8.3f} {r['lsa_per_pair_s']:>10.3f} "
-                     f"{r['speedup_vs_lsa']:>7.1f}x {100 * r['rel_err_mean']:>+8.2f}% {100 * r['rel_err_max_abs']:>8.2f}% {peak:>8}")
+        lines.append(
+            f"{r['n']:>6} {r['batch']:>3} {r['setting']:<42} {r['per_pair_s']:>8.3f} "
+            f"{r['lsa_per_pair_s']:>10.3f} "
+            f"{r['speedup_vs_lsa']:>7.1f}x {100 * r['rel_err_mean']:>+8.2f}% "
+            f"{100 * r['rel_err_max_abs']:>8.2f}% {peak:>8}"
+        )
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="reuse the cached 16384 exact value; ott on one pair")
+    parser.add_argument(
+        "--quick", action="store_true", help="reuse the cached 16384 exact value; ott on one pair"
+    )
     parser.add_argument("--no-chamfer", action="store_true", help="skip the chamfer rows")
     parser.add_argument("--out", default=str(RESULTS / "bench_losses.json"))
     args = parser.parse_args(argv)
     rows = run_emd(args.quick)
-    print("EMD, batch 8 of sphere/torus/box pairs (near/far); error vs scipy LSA; speedup = LSA s/pair / s/pair")
+    print(
+        "EMD, batch 8 of sphere/torus/box pairs (near/far); error vs scipy LSA; speedup = LSA "
+        "s/pair / s/pair"
+    )
     print(format_table(rows))
     if not args.no_chamfer:
         chamfer_rows = run_chamfer(args.quick)
@@ -280,9 +370,16 @@ def main(argv=None) -> None:
             from benchmarks import bench_chamfer
 
             print("\nchamfer")
-            print(bench_chamfer.format_table([{k: v for k, v in r.items() if k != "loss"} for r in chamfer_rows]))
+            print(
+                bench_chamfer.format_table(
+                    [{k: v for k, v in r.items() if k != "loss"} for r in chamfer_rows]
+                )
+            )
         except Exception as err:  # the chamfer table is theirs; never lose the EMD results to it
-            print(f"chamfer rows: {chamfer_rows if 'note' in chamfer_rows[0] else len(chamfer_rows)} ({err})")
+            print(
+                "chamfer rows: "
+                f"{chamfer_rows if 'note' in chamfer_rows[0] else len(chamfer_rows)} ({err})"
+            )
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))

@@ -16,7 +16,10 @@ def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path
     """One output path per input; never an input's own path, never one path twice."""
     if len(inputs) == 1 and out.suffix:
         if out.suffix.lower() not in OUT_FORMATS:
-            raise ValueError(f"output {out}: unsupported format {out.suffix!r}; use one of {', '.join(OUT_FORMATS)}")
+            raise ValueError(
+                f"output {out}: unsupported format {out.suffix!r}; use one of "
+                f"{', '.join(OUT_FORMATS)}"
+            )
         outputs = [out]
     elif out.suffix:
         raise ValueError(f"{len(inputs)} inputs need an output directory, got the file name {out}")
@@ -46,18 +49,29 @@ def cmd_complete(args) -> None:
     outputs = _outputs(inputs, pathlib.Path(args.output))
     # Point files are read as they are (the completer resamples them), so the 32-point minimum
     # and the reported count see the scan's own points; only meshes are sampled.
-    clouds = [read_points(p, n=args.mesh_points if is_mesh_file(p) else None)
-              for p in tqdm(inputs, desc="read", disable=len(inputs) < 4)]
+    clouds = [
+        read_points(p, n=args.mesh_points if is_mesh_file(p) else None)
+        for p in tqdm(inputs, desc="read", disable=len(inputs) < 4)
+    ]
     completer = load(args.weights, model=args.model)
-    results, frames = completer.complete_with_frames(clouds, normalization=args.normalization, progress=len(inputs) >= 4)
+    results, frames = completer.complete_with_frames(
+        clouds, normalization=args.normalization, progress=len(inputs) >= 4
+    )
     for src, cloud, result, dst, frame in zip(inputs, clouds, results, outputs, frames):
         dst.parent.mkdir(parents=True, exist_ok=True)
         write_points(dst, result)
-        print(f"{src} ({len(cloud)} points) -> {dst} ({len(result)} points; normalisation: {frame.mode})")
+        print(
+            f"{src} ({len(cloud)} points) -> {dst} ({len(result)} points; normalisation: "
+            f"{frame.mode})"
+        )
     if args.render:
         from dpcgjax.viz import plot_clouds
 
-        plot_clouds([[c, r] for c, r in zip(clouds, results)], [["input", f"completion ({args.model})"]] * len(clouds), args.render)
+        plot_clouds(
+            [[c, r] for c, r in zip(clouds, results)],
+            [["input", f"completion ({args.model})"]] * len(clouds),
+            args.render,
+        )
         print(f"figure: {args.render}")
 
 
@@ -79,20 +93,44 @@ def cmd_export(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dpcgjax", description="Dense point cloud completion (DPCG-Net) in JAX.")
+    p = argparse.ArgumentParser(
+        prog="dpcgjax", description="Dense point cloud completion (DPCG-Net) in JAX."
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("complete", help="complete scans: any of .pcd .ply .xyz .txt .npy .npz .h5, or a mesh (sampled)")
+    c = sub.add_parser(
+        "complete",
+        help="complete scans: any of .pcd .ply .xyz .txt .npy .npz .h5, or a mesh (sampled)",
+    )
     c.add_argument("inputs", nargs="+")
-    c.add_argument("-o", "--output", required=True, help="output file (.pcd/.ply/.npy/.xyz) for one input, a directory for several")
-    c.add_argument("--weights", default="cpu", help="shipped weights name, a weights .npz, or a run directory")
-    c.add_argument("--model", default="dpcg", choices=("dpcg", "ned"), help="DPCG-Net (ED + G) or the encoder-decoder alone")
+    c.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="output file (.pcd/.ply/.npy/.xyz) for one input, a directory for several",
+    )
+    c.add_argument(
+        "--weights", default="cpu", help="shipped weights name, a weights .npz, or a run directory"
+    )
+    c.add_argument(
+        "--model",
+        default="dpcg",
+        choices=("dpcg", "ned"),
+        help="DPCG-Net (ED + G) or the encoder-decoder alone",
+    )
     c.add_argument("--normalization", default="auto", choices=("auto", "bbox", "none"))
     c.add_argument("--mesh-points", type=int, default=16384, help="points sampled from mesh inputs")
-    c.add_argument("--render", default=None, help="also draw input and completion side by side into this PNG")
+    c.add_argument(
+        "--render", default=None, help="also draw input and completion side by side into this PNG"
+    )
     c.set_defaults(fn=cmd_complete)
-    d = sub.add_parser("demo", help="complete a few scans of the embedded benchmark with the shipped weights")
-    d.add_argument("--out", default="runs/demo", help="default: runs/demo (untracked); "
-                   "--out results/demo refreshes the committed figure")
+    d = sub.add_parser(
+        "demo", help="complete a few scans of the embedded benchmark with the shipped weights"
+    )
+    d.add_argument(
+        "--out",
+        default="runs/demo",
+        help="default: runs/demo (untracked); --out results/demo refreshes the committed figure",
+    )
     d.add_argument("--weights", default="cpu")
     d.set_defaults(fn=cmd_demo)
     e = sub.add_parser("export-weights", help="pack trained runs into a small float16 weights file")
@@ -114,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
         args.fn(args)
     except (ValueError, FileNotFoundError, OSError) as e:
         print(f"dpcgjax: error: {e}", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import json
 import pathlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import jax
 import numpy as np
@@ -49,13 +49,17 @@ def check_cloud(points, name: str = "input") -> np.ndarray:
         raise ValueError(f"{name}: all points coincide (extent {extent:.2e}); nothing to complete")
     if extent > 1e4 or np.abs(pts).max() > 1e6:
         raise ValueError(
-            f"{name}: extent {extent:.3g} (max |coord| {np.abs(pts).max():.3g}) is far outside any plausible object "
-            "scale; inputs are centred and scaled to a unit-sized object, so pass metres or similar units"
+            f"{name}: extent {extent:.3g} (max |coord| {np.abs(pts).max():.3g}) is far outside "
+            "any plausible object "
+            "scale; inputs are centred and scaled to a unit-sized object, so pass metres or "
+            "similar units"
         )
     return pts.astype(np.float32)
 
 
-def normalize(points: np.ndarray, normalization: str = "auto", partial_extent: float = 0.8) -> tuple[np.ndarray, Frame]:
+def normalize(
+    points: np.ndarray, normalization: str = "auto", partial_extent: float = 0.8
+) -> tuple[np.ndarray, Frame]:
     """Puts a scan into the training frame.
 
     `auto` keeps a scan that already lies in [-0.55, 0.55]^3 with an extent of at least
@@ -84,11 +88,22 @@ class Completer:
     `model="dpcg"` is DPCG-Net (encoder -> G -> decoder); `model="ned"` the encoder-decoder alone.
     """
 
-    def __init__(self, ed_params, ed_cfg: C.EDConfig, g_params=None, gan_cfg: C.GANConfig | None = None, *, model: str = "dpcg", batch_size: int = 8):
+    def __init__(
+        self,
+        ed_params,
+        ed_cfg: C.EDConfig,
+        g_params=None,
+        gan_cfg: C.GANConfig | None = None,
+        *,
+        model: str = "dpcg",
+        batch_size: int = 8,
+    ):
         if model not in ("dpcg", "ned"):
             raise ValueError(f"model must be 'dpcg' (ED + G) or 'ned' (ED alone), got {model!r}")
         if model == "dpcg" and g_params is None:
-            raise ValueError("model='dpcg' needs generator weights; load a GAN run or use model='ned'")
+            raise ValueError(
+                "model='dpcg' needs generator weights; load a GAN run or use model='ned'"
+            )
         self.ed_params, self.ed_cfg = ed_params, ed_cfg
         self.g_params = g_params if model == "dpcg" else None
         self.gan_cfg = gan_cfg
@@ -97,7 +112,9 @@ class Completer:
         self.n_input = ed_cfg.data.n_input
 
     @classmethod
-    def from_checkpoint(cls, path: str | pathlib.Path = "cpu", *, model: str = "dpcg", batch_size: int = 8) -> "Completer":
+    def from_checkpoint(
+        cls, path: str | pathlib.Path = "cpu", *, model: str = "dpcg", batch_size: int = 8
+    ) -> Completer:
         """Loads shipped weights by name (`"cpu"`), a weights `.npz`, a GAN run directory
         (its ED run is found through `ed.json`) or an ED run directory (`model="ned"`)."""
         path = resolve_checkpoint(path)
@@ -114,11 +131,15 @@ class Completer:
             return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
         ed_params, ed_cfg = load_ed(path)
         if model == "dpcg":
-            raise ValueError(f"{path} is an encoder-decoder run without a GAN; use model='ned' or a GAN run")
+            raise ValueError(
+                f"{path} is an encoder-decoder run without a GAN; use model='ned' or a GAN run"
+            )
         return cls(ed_params, ed_cfg, model=model, batch_size=batch_size)
 
     def _predict(self, batch: np.ndarray) -> np.ndarray:
-        out = complete_batch(self.ed_params, self.g_params, batch, model_cfg=self.ed_cfg.model, gan_cfg=self.gan_cfg)
+        out = complete_batch(
+            self.ed_params, self.g_params, batch, model_cfg=self.ed_cfg.model, gan_cfg=self.gan_cfg
+        )
         return np.asarray(out["dense"])
 
     def complete(self, clouds, *, normalization: str = "auto", seed: int = 0):
@@ -130,7 +151,9 @@ class Completer:
         single = getattr(clouds, "ndim", None) == 2
         if single or getattr(clouds, "ndim", None) == 3:
             clouds = np.asarray(clouds)
-        result, _ = self.complete_with_frames([clouds] if single else list(clouds), normalization=normalization, seed=seed)
+        result, _ = self.complete_with_frames(
+            [clouds] if single else list(clouds), normalization=normalization, seed=seed
+        )
         return result[0] if single else result
 
     def complete_with_frames(
@@ -153,12 +176,16 @@ class Completer:
 
 
 def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:
-    """A shipped weights name (`"cpu"`) -> its .npz; an existing path as it is; else FileNotFoundError."""
+    """A shipped weights name (`"cpu"`) -> its .npz; an existing path as it is; else
+    FileNotFoundError."""
     path = pathlib.Path(name_or_path)
     if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
         path = WEIGHTS_DIR / f"{path}.npz"
     if not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path} (shipped weights: {sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})")
+        raise FileNotFoundError(
+            f"no checkpoint at {path} (shipped weights: "
+            f"{sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})"
+        )
     return path
 
 
@@ -171,7 +198,14 @@ def load(name_or_path: str | pathlib.Path = "cpu", **kw) -> Completer:
 # Shipped weights: one .npz of float16 parameters plus the configs as JSON.
 
 
-def save_weights(path: str | pathlib.Path, ed_params, ed_cfg: C.EDConfig, g_params=None, gan_cfg: C.GANConfig | None = None, dtype=np.float16) -> pathlib.Path:
+def save_weights(
+    path: str | pathlib.Path,
+    ed_params,
+    ed_cfg: C.EDConfig,
+    g_params=None,
+    gan_cfg: C.GANConfig | None = None,
+    dtype=np.float16,
+) -> pathlib.Path:
     path = pathlib.Path(path)
     arrays = {}
     for prefix, params in (("ed", ed_params), ("g", g_params)):
@@ -221,7 +255,9 @@ def load_weights(path: str | pathlib.Path):
     return ed_params, ed_cfg, g_params, gan_cfg
 
 
-def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_dir: str | pathlib.Path | None = None) -> dict:
+def weights_to_runs(
+    path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_dir: str | pathlib.Path | None = None
+) -> dict:
     """Writes a weights file back as finished training runs (the inverse of `save_weights`), so
     that what reads runs (the experiments, a GAN on this encoder) can use the shipped models.
 
@@ -234,18 +270,25 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
 
     path = resolve_checkpoint(path)
     ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
-    note = {"imported_from": str(path.absolute()), "note": "parameters from a weights file (float16); not trained in this workdir"}
+    note = {
+        "imported_from": str(path.absolute()),
+        "note": "parameters from a weights file (float16); not trained in this workdir",
+    }
     written = {}
 
     def write(workdir, state, cfg, meta):
         workdir = pathlib.Path(workdir)
         if loop.has_checkpoint(workdir):
-            raise FileExistsError(f"{workdir} already holds a run; pick another folder or delete it")
+            raise FileExistsError(
+                f"{workdir} already holds a run; pick another folder or delete it"
+            )
         ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
         ckpts.save(int(state.step), state, meta, force=True)
         ckpts.close()
         (workdir / "config.json").write_text(C.dumps(cfg))
-        (workdir / "summary.json").write_text(json.dumps({"step": int(state.step), **note}, indent=2))
+        (workdir / "summary.json").write_text(
+            json.dumps({"step": int(state.step), **note}, indent=2)
+        )
         written[meta["kind"]] = workdir
 
     state = create_train_state(ed_cfg, jax.random.key(0))
@@ -260,9 +303,17 @@ def weights_to_runs(path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_di
         if gan_cfg.max_pairs:
             per_epoch = loop.steps_per_epoch(gan_cfg.max_pairs, pairs_per_step(gan_cfg))
             steps = gan_cfg.epochs * per_epoch
-        gstate = gstate.replace(g=gstate.g.replace(params=g_params, step=steps), step=jax.numpy.asarray(steps, jax.numpy.int32))
+        gstate = gstate.replace(
+            g=gstate.g.replace(params=g_params, step=steps),
+            step=jax.numpy.asarray(steps, jax.numpy.int32),
+        )
         write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
         (pathlib.Path(gan_dir) / "ed.json").write_text(
-            json.dumps({"ed_workdir": str(pathlib.Path(ed_dir).absolute()), "data_root": ed_cfg.data.root or "embedded synthetic set"})
+            json.dumps(
+                {
+                    "ed_workdir": str(pathlib.Path(ed_dir).absolute()),
+                    "data_root": ed_cfg.data.root or "embedded synthetic set",
+                }
+            )
         )
     return written

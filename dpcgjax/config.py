@@ -130,7 +130,9 @@ class GANConfig:
 
     def __post_init__(self):
         if self.feature_loss not in FEATURE_LOSSES:
-            raise ValueError(f"feature_loss must be one of {FEATURE_LOSSES}, got {self.feature_loss!r}")
+            raise ValueError(
+                f"feature_loss must be one of {FEATURE_LOSSES}, got {self.feature_loss!r}"
+            )
 
 
 def _paper() -> tuple[EDConfig, GANConfig]:
@@ -157,7 +159,9 @@ def _cpu() -> tuple[EDConfig, GANConfig]:
     )
     # Encoding the frozen features dominates the GAN's cost here (~0.08 s a cloud), so the cpu
     # preset trains on 4096 of the 10240 training views; G and D steps themselves take ms.
-    gan = GANConfig(name="cpu", epochs=120, max_pairs=4096, eval_every=1_000, ckpt_every=500, n_val=64)
+    gan = GANConfig(
+        name="cpu", epochs=120, max_pairs=4096, eval_every=1_000, ckpt_every=500, n_val=64
+    )
     return ed, gan
 
 
@@ -269,29 +273,62 @@ class ClassifierConfig:
     name: str = "paper"
 
     def __post_init__(self):
-        names = ("n_points", "batch_size", "steps", "lr_decay_steps", "n_classes", "eval_every",
-                 "ckpt_every", "keep")
+        names = (
+            "n_points",
+            "batch_size",
+            "steps",
+            "lr_decay_steps",
+            "n_classes",
+            "eval_every",
+            "ckpt_every",
+            "keep",
+        )
         positive = {k: getattr(self, k) for k in names}
         bad = [k for k, v in positive.items() if int(v) != v or v < 1]
         if bad:
             got = [positive[k] for k in bad]
             raise ValueError(f"ClassifierConfig: {bad} must be positive integers, got {got}")
         lo, hi = self.scale_range
-        if not (self.lr > 0 and 0 < lo <= hi and self.jitter >= 0 and self.jitter_clip >= 0
-                and 0 <= self.dropout_rate < 1):
-            raise ValueError("ClassifierConfig needs lr > 0, 0 < scale_range[0] <= scale_range[1], "
-                             "jitter >= 0, jitter_clip >= 0 and dropout_rate in [0, 1)")
+        if not (
+            self.lr > 0
+            and 0 < lo <= hi
+            and self.jitter >= 0
+            and self.jitter_clip >= 0
+            and 0 <= self.dropout_rate < 1
+        ):
+            raise ValueError(
+                "ClassifierConfig needs lr > 0, 0 < scale_range[0] <= scale_range[1], "
+                "jitter >= 0, jitter_clip >= 0 and dropout_rate in [0, 1)"
+            )
 
 
 def _classifier_cpu() -> ClassifierConfig:
-    return ClassifierConfig(name="cpu", n_points=1024, batch_size=16, steps=600, lr_decay_steps=300,
-                            eval_every=200, ckpt_every=200, n_eval=160)
+    return ClassifierConfig(
+        name="cpu",
+        n_points=1024,
+        batch_size=16,
+        steps=600,
+        lr_decay_steps=300,
+        eval_every=200,
+        ckpt_every=200,
+        n_eval=160,
+    )
 
 
 def _classifier_tiny() -> ClassifierConfig:
-    return ClassifierConfig(name="tiny", n_points=256, batch_size=8, steps=40, lr=2e-3,
-                            lr_decay_steps=1_000, point_mlp=(32, 64, 128), head_mlp=(64, 32),
-                            dropout_rate=0.0, eval_every=40, ckpt_every=20)
+    return ClassifierConfig(
+        name="tiny",
+        n_points=256,
+        batch_size=8,
+        steps=40,
+        lr=2e-3,
+        lr_decay_steps=1_000,
+        point_mlp=(32, 64, 128),
+        head_mlp=(64, 32),
+        dropout_rate=0.0,
+        eval_every=40,
+        ckpt_every=20,
+    )
 
 
 CLASSIFIER_PRESETS = {"paper": ClassifierConfig, "cpu": _classifier_cpu, "tiny": _classifier_tiny}
@@ -321,7 +358,9 @@ def from_dict(cls: type, d: dict) -> Any:
             continue
         value = d[f.name]
         sub = {"model": ModelConfig, "data": DataConfig, "augment": AugmentConfig}.get(f.name)
-        kwargs[f.name] = from_dict(sub, value) if sub and isinstance(value, dict) else _tuples(value)
+        kwargs[f.name] = (
+            from_dict(sub, value) if sub and isinstance(value, dict) else _tuples(value)
+        )
     return cls(**kwargs)
 
 

@@ -13,7 +13,8 @@ import contextlib
 import ctypes
 import ctypes.util
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 

@@ -25,8 +25,18 @@ MESH_EXTS = (".obj", ".off", ".stl", ".glb", ".gltf", ".ply")
 WRITE_EXTS = (".pcd", ".ply", ".npy", ".npz", ".xyz", ".txt", ".pts", ".h5", ".hdf5")
 DEFAULT_MESH_POINTS = 16384  # PCN's ground-truth size
 
-_PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4",
-              ("U", 8): "<u8", ("I", 1): "i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8"}
+_PCD_TYPES = {
+    ("F", 4): "<f4",
+    ("F", 8): "<f8",
+    ("U", 1): "u1",
+    ("U", 2): "<u2",
+    ("U", 4): "<u4",
+    ("U", 8): "<u8",
+    ("I", 1): "i1",
+    ("I", 2): "<i2",
+    ("I", 4): "<i4",
+    ("I", 8): "<i8",
+}
 _PCD_HEADER_MAX = 1 << 16  # a header longer than this is not a PCD header
 
 
@@ -50,18 +60,30 @@ def read_points(path: str | os.PathLike, n: int | None = None, seed: int = 0) ->
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file" + (" (it is a directory)" if path.is_dir() else ""))
+        raise FileNotFoundError(
+            f"{path}: no such file" + (" (it is a directory)" if path.is_dir() else "")
+        )
     if n is not None and (int(n) != n or n <= 0):
         raise ValueError(f"{path}: n must be a positive integer, got {n!r}")
     ext = path.suffix.lower()
     if is_mesh_file(path):
         return _read_mesh(path, DEFAULT_MESH_POINTS if n is None else int(n), seed)
-    readers = {".pcd": _read_pcd, ".ply": _read_ply_points, ".npy": _read_npy, ".npz": _read_npz,
-               ".h5": _read_h5, ".hdf5": _read_h5, ".xyz": _read_text, ".txt": _read_text,
-               ".pts": _read_text}
+    readers = {
+        ".pcd": _read_pcd,
+        ".ply": _read_ply_points,
+        ".npy": _read_npy,
+        ".npz": _read_npz,
+        ".h5": _read_h5,
+        ".hdf5": _read_h5,
+        ".xyz": _read_text,
+        ".txt": _read_text,
+        ".pts": _read_text,
+    }
     if ext not in readers:
-        raise ValueError(f"{path}: unsupported extension {ext!r}; expected one of "
-                         f"{sorted(set(POINT_EXTS + MESH_EXTS))}")
+        raise ValueError(
+            f"{path}: unsupported extension {ext!r}; expected one of "
+            f"{sorted(set(POINT_EXTS + MESH_EXTS))}"
+        )
     points = _checked(path, readers[ext](path))
     if n is not None:
         points = resample(points, int(n), np.random.default_rng(seed))
@@ -94,14 +116,18 @@ def write_points(path: str | os.PathLike, points: np.ndarray) -> Path:
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in WRITE_EXTS:
-        raise ValueError(f"{path}: cannot write extension {ext!r}; expected one of {list(WRITE_EXTS)}")
+        raise ValueError(
+            f"{path}: cannot write extension {ext!r}; expected one of {list(WRITE_EXTS)}"
+        )
     pts = _checked(path, np.asarray(points))
     path.parent.mkdir(parents=True, exist_ok=True)
     if ext == ".pcd":
         path.write_bytes(_pcd_header(len(pts)).encode("ascii") + pts.astype("<f4").tobytes())
     elif ext == ".ply":
-        header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
-                  "property float x\nproperty float y\nproperty float z\nend_header\n")
+        header = (
+            f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
+            "property float x\nproperty float y\nproperty float z\nend_header\n"
+        )
         path.write_bytes(header.encode("ascii") + pts.astype("<f4").tobytes())
     elif ext == ".npy":
         with open(path, "wb") as f:  # a file object keeps np.save from appending ".npy"
@@ -137,7 +163,9 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     total = area.sum()
     if not np.isfinite(total) or total <= 0:
-        raise ValueError(f"mesh has zero (or non-finite) surface area ({len(f)} faces); cannot sample it")
+        raise ValueError(
+            f"mesh has zero (or non-finite) surface area ({len(f)} faces); cannot sample it"
+        )
     rng = np.random.default_rng(seed)
     face = rng.choice(len(f), size=n, p=area / total)
     # Folding the unit square onto the triangle keeps the density uniform.
@@ -180,16 +208,20 @@ def _checked(path: Path, points: np.ndarray) -> np.ndarray:
         raise ValueError(f"{path}: expected points of shape [N, 3], got {list(points.shape)}")
     if len(points) == 0:
         raise ValueError(f"{path}: has zero points; expected at least one")
-    if not np.issubdtype(points.dtype, np.number) or np.issubdtype(points.dtype, np.complexfloating):
+    if not np.issubdtype(points.dtype, np.number) or np.issubdtype(
+        points.dtype, np.complexfloating
+    ):
         raise ValueError(f"{path}: expected real numeric coordinates, got dtype {points.dtype}")
     with np.errstate(over="ignore"):  # values past float32's range become inf, caught below
         out = np.ascontiguousarray(points, dtype=np.float32)
     bad = ~np.isfinite(out).all(axis=1)
     if bad.any():
         rows = np.flatnonzero(bad)
-        raise ValueError(f"{path}: {len(rows)} of {len(out)} points have NaN/inf coordinates (or "
-                         f"values beyond float32's range; first rows {rows[:5].tolist()}); "
-                         "expected finite float32 values")
+        raise ValueError(
+            f"{path}: {len(rows)} of {len(out)} points have NaN/inf coordinates (or "
+            f"values beyond float32's range; first rows {rows[:5].tolist()}); "
+            "expected finite float32 values"
+        )
     return out
 
 
@@ -207,9 +239,11 @@ def _read_mesh(path: Path, n: int, seed: int) -> np.ndarray:
 
 
 def _pcd_header(n: int) -> str:
-    return ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\n"
-            f"TYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
-            "DATA binary\n")
+    return (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\n"
+        f"TYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
+        "DATA binary\n"
+    )
 
 
 def _parse_pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
@@ -219,8 +253,9 @@ def _parse_pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int
     while "DATA" not in header:
         end = raw.find(b"\n", pos)
         if end < 0 or end > _PCD_HEADER_MAX:
-            raise ValueError(f"{path}: not a PCD file (no 'DATA' line in the header); "
-                             "expected a PCD v0.7 header")
+            raise ValueError(
+                f"{path}: not a PCD file (no 'DATA' line in the header); expected a PCD v0.7 header"
+            )
         try:
             line = raw[pos:end].decode("ascii").strip()
         except UnicodeDecodeError:
@@ -245,22 +280,28 @@ def _pcd_layout(path: Path, header: dict[str, list[str]]) -> tuple[np.dtype, int
         n = int(header["POINTS"][0]) if "POINTS" in header else width * height
         data = header["DATA"][0].lower()
     except (KeyError, IndexError, ValueError, TypeError) as e:
-        raise ValueError(f"{path}: malformed PCD header ({type(e).__name__}: {e}); "
-                         "expected FIELDS, SIZE, TYPE, WIDTH/POINTS and DATA lines") from None
+        raise ValueError(
+            f"{path}: malformed PCD header ({type(e).__name__}: {e}); "
+            "expected FIELDS, SIZE, TYPE, WIDTH/POINTS and DATA lines"
+        ) from None
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
-        raise ValueError(f"{path}: PCD header FIELDS/SIZE/TYPE/COUNT have different lengths "
-                         f"({len(fields)}, {len(sizes)}, {len(types)}, {len(counts)})")
+        raise ValueError(
+            f"{path}: PCD header FIELDS/SIZE/TYPE/COUNT have different lengths "
+            f"({len(fields)}, {len(sizes)}, {len(types)}, {len(counts)})"
+        )
     missing = [a for a in "xyz" if a not in fields]
     if missing:
-        raise ValueError(f"{path}: PCD has no field(s) {missing}; it has fields {fields}, "
-                         "expected x, y and z")
+        raise ValueError(
+            f"{path}: PCD has no field(s) {missing}; it has fields {fields}, expected x, y and z"
+        )
     if n < 0:
         raise ValueError(f"{path}: PCD header declares {n} points")
     names, formats = [], []
     for i, (name, size, typ, count) in enumerate(zip(fields, sizes, types, counts)):
         if (typ, size) not in _PCD_TYPES or count < 1:
-            raise ValueError(f"{path}: PCD field {name!r} has unsupported TYPE {typ} SIZE {size} "
-                             f"COUNT {count}")
+            raise ValueError(
+                f"{path}: PCD field {name!r} has unsupported TYPE {typ} SIZE {size} COUNT {count}"
+            )
         names.append(name if name != "_" else f"_pad{i}")  # '_' marks padding, may repeat
         base = _PCD_TYPES[typ, size]
         formats.append(base if count == 1 else (base, (count,)))
@@ -286,25 +327,32 @@ def _read_pcd(path: Path) -> np.ndarray:
         except ValueError as e:
             raise ValueError(f"{path}: PCD ascii body has a non-numeric value ({e})") from None
         if values.size != n * width:
-            raise ValueError(f"{path}: PCD ascii body has {values.size} values; the header "
-                             f"declares {n} points x {width} values = {n * width} (truncated?)")
+            raise ValueError(
+                f"{path}: PCD ascii body has {values.size} values; the header "
+                f"declares {n} points x {width} values = {n * width} (truncated?)"
+            )
         table = values.reshape(n, width)
         cols = [starts[fields.index(a)] for a in "xyz"]
         return table[:, cols]
     if data == "binary":
         need = n * dtype.itemsize
         if len(body) < need:
-            raise ValueError(f"{path}: PCD binary body has {len(body)} bytes; {n} points of "
-                             f"{dtype.itemsize} bytes need {need} (truncated file)")
+            raise ValueError(
+                f"{path}: PCD binary body has {len(body)} bytes; {n} points of "
+                f"{dtype.itemsize} bytes need {need} (truncated file)"
+            )
         if body[need:].strip():
-            raise ValueError(f"{path}: PCD binary body has {len(body) - need} bytes beyond the "
-                             f"{n} points its header declares")
+            raise ValueError(
+                f"{path}: PCD binary body has {len(body) - need} bytes beyond the "
+                f"{n} points its header declares"
+            )
         rec = np.frombuffer(body, dtype=dtype, count=n)
     elif data == "binary_compressed":
         rec = _pcd_decompress(path, body, dtype, n)
     else:
-        raise ValueError(f"{path}: unknown PCD DATA {data!r}; expected ascii, binary or "
-                         "binary_compressed")
+        raise ValueError(
+            f"{path}: unknown PCD DATA {data!r}; expected ascii, binary or binary_compressed"
+        )
     return np.stack([rec[a].astype(np.float64) for a in "xyz"], axis=1)
 
 
@@ -316,18 +364,21 @@ def _pcd_decompress(path: Path, body: bytes, dtype: np.dtype, n: int) -> np.ndar
         raise ValueError(f"{path}: PCD binary_compressed body is {len(body)} bytes (truncated)")
     csize, usize = np.frombuffer(body[:8], "<u4")
     if usize != n * dtype.itemsize or len(body) < 8 + csize:
-        raise ValueError(f"{path}: PCD binary_compressed sizes do not match the header "
-                         f"(compressed {csize} of {len(body) - 8} bytes present, uncompressed "
-                         f"{usize}, expected {n * dtype.itemsize}); truncated or corrupt")
-    buf = lzf.decompress(body[8:8 + int(csize)], int(usize)) if n else b""
+        raise ValueError(
+            f"{path}: PCD binary_compressed sizes do not match the header "
+            f"(compressed {csize} of {len(body) - 8} bytes present, uncompressed "
+            f"{usize}, expected {n * dtype.itemsize}); truncated or corrupt"
+        )
+    buf = lzf.decompress(body[8 : 8 + int(csize)], int(usize)) if n else b""
     if buf is None or len(buf) != usize:
         raise ValueError(f"{path}: PCD binary_compressed body does not decompress (corrupt)")
     rec = np.empty(n, dtype=dtype)
     offset = 0
     for name in dtype.names:
         size = dtype[name].itemsize * n
-        rec[name] = np.frombuffer(buf, dtype[name].base, offset=offset,
-                                  count=size // dtype[name].base.itemsize).reshape(rec[name].shape)
+        rec[name] = np.frombuffer(
+            buf, dtype[name].base, offset=offset, count=size // dtype[name].base.itemsize
+        ).reshape(rec[name].shape)
         offset += size
     return rec
 
@@ -359,8 +410,10 @@ def _read_ply_points(path: Path) -> np.ndarray:
     except Exception as e:  # trimesh raises many types for a bad file
         raise ValueError(f"{path}: not a readable PLY point cloud ({type(e).__name__}: {e})") from e
     if declared is None or int(declared.group(1)) != len(vertices):
-        raise ValueError(f"{path}: PLY header declares "
-                         f"{int(declared.group(1)) if declared else 'no'} vertices, read {len(vertices)}")
+        raise ValueError(
+            f"{path}: PLY header declares "
+            f"{int(declared.group(1)) if declared else 'no'} vertices, read {len(vertices)}"
+        )
     return vertices
 
 
@@ -373,8 +426,10 @@ def _read_text(path: Path) -> np.ndarray:
         text = path.read_text()
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text point file (it holds binary bytes)") from None
-    rows = [(i + 1, line.split("#")[0].replace(",", " ").split())
-            for i, line in enumerate(text.splitlines())]
+    rows = [
+        (i + 1, line.split("#")[0].replace(",", " ").split())
+        for i, line in enumerate(text.splitlines())
+    ]
     rows = [(no, cols) for no, cols in rows if cols]
     declared = None
     if rows and len(rows[0][1]) == 1 and rows[0][1][0].isdigit():
@@ -386,8 +441,10 @@ def _read_text(path: Path) -> np.ndarray:
         raise ValueError(f"{path}: line {rows[0][0]} has {width} columns; expected at least x y z")
     for no, cols in rows:
         if len(cols) != width:
-            raise ValueError(f"{path}: line {no} has {len(cols)} columns, line {rows[0][0]} has "
-                             f"{width}; every row must have the same columns")
+            raise ValueError(
+                f"{path}: line {no} has {len(cols)} columns, line {rows[0][0]} has "
+                f"{width}; every row must have the same columns"
+            )
     try:
         points = np.array([cols[:3] for _, cols in rows], dtype=np.float64)
     except ValueError as e:
@@ -420,7 +477,9 @@ def _read_npz(path: Path) -> np.ndarray:
         try:
             return archive[key]
         except Exception as e:
-            raise ValueError(f"{path}: npz array {key!r} is unreadable ({type(e).__name__}: {e})") from e
+            raise ValueError(
+                f"{path}: npz array {key!r} is unreadable ({type(e).__name__}: {e})"
+            ) from e
 
 
 def _read_h5(path: Path) -> np.ndarray:
@@ -429,10 +488,14 @@ def _read_h5(path: Path) -> np.ndarray:
     try:
         with h5py.File(path, "r") as f:
             keys = list(f.keys())
-            key = next((k for k in ("data", "points") if k in keys), keys[0] if len(keys) == 1 else None)
+            key = next(
+                (k for k in ("data", "points") if k in keys), keys[0] if len(keys) == 1 else None
+            )
             if key is None or not isinstance(f[key], h5py.Dataset):
-                raise ValueError(f"{path}: HDF5 holds {keys}; expected a dataset 'data' "
-                                 "(Completion3D) or 'points'")
+                raise ValueError(
+                    f"{path}: HDF5 holds {keys}; expected a dataset 'data' "
+                    "(Completion3D) or 'points'"
+                )
             return f[key][()]
     except OSError as e:
         raise ValueError(f"{path}: not a readable HDF5 file ({e})") from e

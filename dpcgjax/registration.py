@@ -16,14 +16,13 @@ Ground truth between frames: `dpcgjax.data.kitti` stores per car and frame the p
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from dpcgjax.data import kitti
-
 
 # ---------------------------------------------------------------------------------------------
 # Input checks
@@ -45,17 +44,26 @@ def _rotation(R: np.ndarray, who: str, atol: float = 1e-4) -> np.ndarray:
     if R.shape[-2:] != (3, 3):
         raise ValueError(f"{who} must be a rotation matrix [..., 3, 3], got shape {list(R.shape)}")
     eye = np.broadcast_to(np.eye(3), R.shape)
-    if not np.isfinite(R).all() or not np.allclose(R @ np.swapaxes(R, -1, -2), eye, atol=atol) \
-            or not np.allclose(np.linalg.det(R), 1.0, atol=atol):
+    if (
+        not np.isfinite(R).all()
+        or not np.allclose(R @ np.swapaxes(R, -1, -2), eye, atol=atol)
+        or not np.allclose(np.linalg.det(R), 1.0, atol=atol)
+    ):
         raise ValueError(f"{who} is not a rotation (expected R R^T = I and det R = +1)")
     return R
 
 
 def _pose(pose: np.ndarray, who: str) -> np.ndarray:
     pose = np.asarray(pose, dtype=np.float64)
-    if pose.shape != (4, 4) or not np.isfinite(pose).all() or not np.allclose(pose[3], [0, 0, 0, 1]):
-        raise ValueError(f"{who} must be a finite rigid pose [4, 4] with last row (0, 0, 0, 1), "
-                         f"got shape {list(pose.shape)}")
+    if (
+        pose.shape != (4, 4)
+        or not np.isfinite(pose).all()
+        or not np.allclose(pose[3], [0, 0, 0, 1])
+    ):
+        raise ValueError(
+            f"{who} must be a finite rigid pose [4, 4] with last row (0, 0, 0, 1), "
+            f"got shape {list(pose.shape)}"
+        )
     _rotation(pose[:3, :3], f"{who}[:3, :3]")
     return pose
 
@@ -89,7 +97,8 @@ def relative_transform(pose_k: np.ndarray, pose_next: np.ndarray) -> tuple[np.nd
 def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares rigid transform between paired points (Kabsch/Umeyama, no scale).
 
-    Minimises ``sum_i |R s_i + t - y_i|^2``. With ``H = sum (s_i - s_bar)(y_i - y_bar)^T = U S V^T``,
+    Minimises ``sum_i |R s_i + t - y_i|^2``. With
+    ``H = sum (s_i - s_bar)(y_i - y_bar)^T = U S V^T``,
     ``R = V diag(1, 1, d) U^T`` where ``d = sign det(V U^T)`` keeps R a rotation (never a
     reflection), and ``t = y_bar - R s_bar``.
 
@@ -161,8 +170,10 @@ def icp(
         dist, idx = tree.query(source @ R.T + t)
         keep = np.ones(len(dist), bool) if max_dist is None else dist <= max_dist
         if keep.sum() < 3:
-            raise ValueError(f"icp: only {int(keep.sum())} pairs lie within max_dist={max_dist}; "
-                             "raise max_dist (or pass None) or give a closer init")
+            raise ValueError(
+                f"icp: only {int(keep.sum())} pairs lie within max_dist={max_dist}; "
+                "raise max_dist (or pass None) or give a closer init"
+            )
         history.append(float(np.sqrt(np.mean(dist[keep] ** 2))))
         R, t = kabsch(source[keep], target[idx[keep]])
         if len(history) > 1 and abs(history[-2] - history[-1]) < tol:
@@ -170,8 +181,13 @@ def icp(
             break
     dist, _ = tree.query(source @ R.T + t)
     keep = np.ones(len(dist), bool) if max_dist is None else dist <= max_dist
-    info = {"iters": len(history), "converged": converged, "rmse": float(np.sqrt(np.mean(dist[keep] ** 2))),
-            "inliers": int(keep.sum()), "history": history}
+    info = {
+        "iters": len(history),
+        "converged": converged,
+        "rmse": float(np.sqrt(np.mean(dist[keep] ** 2))),
+        "inliers": int(keep.sum()),
+        "history": history,
+    }
     return R, t, info
 
 
@@ -189,12 +205,29 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     m = R.reshape(-1, 3, 3)
     tr = np.trace(m, axis1=1, axis2=2)
     # 4 q_i^2 for i = w, x, y, z, from the diagonal
-    sq = np.stack([1 + tr, 1 + 2 * m[:, 0, 0] - tr, 1 + 2 * m[:, 1, 1] - tr, 1 + 2 * m[:, 2, 2] - tr], -1)
-    a, b, c = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]  # 4 w (x, y, z)
-    d, e, f = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]  # 4 (xy, xz, yz)
+    sq = np.stack(
+        [1 + tr, 1 + 2 * m[:, 0, 0] - tr, 1 + 2 * m[:, 1, 1] - tr, 1 + 2 * m[:, 2, 2] - tr], -1
+    )
+    a, b, c = (
+        m[:, 2, 1] - m[:, 1, 2],
+        m[:, 0, 2] - m[:, 2, 0],
+        m[:, 1, 0] - m[:, 0, 1],
+    )  # 4 w (x, y, z)
+    d, e, f = (
+        m[:, 0, 1] + m[:, 1, 0],
+        m[:, 0, 2] + m[:, 2, 0],
+        m[:, 1, 2] + m[:, 2, 1],
+    )  # 4 (xy, xz, yz)
     # candidate i is 4 q_i q, exact whenever q_i != 0; the largest q_i is the best conditioned
-    cands = np.stack([np.stack([sq[:, 0], a, b, c], -1), np.stack([a, sq[:, 1], d, e], -1),
-                      np.stack([b, d, sq[:, 2], f], -1), np.stack([c, e, f, sq[:, 3]], -1)], 1)
+    cands = np.stack(
+        [
+            np.stack([sq[:, 0], a, b, c], -1),
+            np.stack([a, sq[:, 1], d, e], -1),
+            np.stack([b, d, sq[:, 2], f], -1),
+            np.stack([c, e, f, sq[:, 3]], -1),
+        ],
+        1,
+    )
     q = cands[np.arange(len(m)), sq.argmax(-1)]
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)  # q and -q are one rotation; pick w >= 0
     return (q / np.linalg.norm(q, axis=-1, keepdims=True)).reshape(*R.shape[:-2], 4)
@@ -204,14 +237,20 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Quaternions ``[..., 4]`` ``(w, x, y, z)`` (normalised here) -> rotations ``[..., 3, 3]``."""
     q = np.asarray(q, dtype=np.float64)
     if q.shape[-1:] != (4,) or not np.isfinite(q).all():
-        raise ValueError(f"quat_to_matrix expects finite quaternions [..., 4] (w, x, y, z), got {list(q.shape)}")
+        raise ValueError(
+            f"quat_to_matrix expects finite quaternions [..., 4] (w, x, y, z), got {list(q.shape)}"
+        )
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(norm < 1e-12):
-        raise ValueError("quat_to_matrix got a zero quaternion; a rotation needs a non-zero (w, x, y, z)")
+        raise ValueError(
+            "quat_to_matrix got a zero quaternion; a rotation needs a non-zero (w, x, y, z)"
+        )
     w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
     return np.moveaxis(np.array(rows), (0, 1), (-2, -1))
 
 
@@ -226,7 +265,9 @@ def rotation_error_trace(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def rotation_error_quat(q_est: np.ndarray, q_gt: np.ndarray, *, as_printed: bool = False) -> np.ndarray:
+def rotation_error_quat(
+    q_est: np.ndarray, q_gt: np.ndarray, *, as_printed: bool = False
+) -> np.ndarray:
     """Eq. 9, the rotation error from unit quaternions ``p, q`` ``[..., 4]``, in degrees.
 
     The paper prints ``R_e = 2 cos^-1(2 <p, q>^2 - 1)``. The angle between the two rotations
@@ -236,14 +277,24 @@ def rotation_error_quat(q_est: np.ndarray, q_gt: np.ndarray, *, as_printed: bool
     """
     p, q = np.asarray(q_est, np.float64), np.asarray(q_gt, np.float64)
     if p.shape[-1:] != (4,) or q.shape[-1:] != (4,):
-        raise ValueError(f"rotation_error_quat expects quaternions [..., 4], got {list(p.shape)} and {list(q.shape)}")
-    dot = np.sum(p / np.linalg.norm(p, axis=-1, keepdims=True) * q / np.linalg.norm(q, axis=-1, keepdims=True), -1)
+        raise ValueError(
+            f"rotation_error_quat expects quaternions [..., 4], got {list(p.shape)} and "
+            f"{list(q.shape)}"
+        )
+    dot = np.sum(
+        p
+        / np.linalg.norm(p, axis=-1, keepdims=True)
+        * q
+        / np.linalg.norm(q, axis=-1, keepdims=True),
+        -1,
+    )
     angle = np.degrees(np.arccos(np.clip(2 * dot**2 - 1, -1.0, 1.0)))
     return 2 * angle if as_printed else angle
 
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
-    """The reported rotation error (eq. 9 as the standard angle), degrees: `rotation_error_trace`."""
+    """The reported rotation error (eq. 9 as the standard angle), degrees:
+    `rotation_error_trace`."""
     return rotation_error_trace(R_est, R_gt)
 
 
@@ -251,7 +302,10 @@ def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
     """Eq. 10: ``T_e = |t_est - t_gt|_2``, for ``[..., 3]`` translations; returns ``[...]``."""
     t_est, t_gt = np.asarray(t_est, np.float64), np.asarray(t_gt, np.float64)
     if t_est.shape[-1:] != (3,) or t_gt.shape[-1:] != (3,):
-        raise ValueError(f"translation_error expects translations [..., 3], got {list(t_est.shape)} and {list(t_gt.shape)}")
+        raise ValueError(
+            f"translation_error expects translations [..., 3], got {list(t_est.shape)} and "
+            f"{list(t_gt.shape)}"
+        )
     return np.linalg.norm(t_est - t_gt, axis=-1)
 
 
@@ -275,7 +329,9 @@ def tracklet_poses(root: str | os.PathLike, names: Sequence[str]) -> list[np.nda
     return out
 
 
-def register_tracklet(frames: Sequence[np.ndarray], gt_poses: Sequence[np.ndarray], **icp_kwargs) -> list[dict]:
+def register_tracklet(
+    frames: Sequence[np.ndarray], gt_poses: Sequence[np.ndarray], **icp_kwargs
+) -> list[dict]:
     """ICP between each consecutive pair of one car's frames, scored against the ground truth.
 
     Args:
@@ -292,22 +348,33 @@ def register_tracklet(frames: Sequence[np.ndarray], gt_poses: Sequence[np.ndarra
       car moved), ``icp_iters``, ``icp_rmse``.
     """
     if len(frames) != len(gt_poses):
-        raise ValueError(f"register_tracklet needs one pose per frame, got {len(frames)} frames and {len(gt_poses)} poses")
+        raise ValueError(
+            f"register_tracklet needs one pose per frame, got {len(frames)} frames and "
+            f"{len(gt_poses)} poses"
+        )
     if len(frames) < 2:
         raise ValueError(f"register_tracklet needs at least 2 frames, got {len(frames)}")
     results = []
     for k in range(len(frames) - 1):
         R_gt, t_gt = relative_transform(gt_poses[k], gt_poses[k + 1])
-        R, t, info = icp(_cloud(frames[k], f"frame {k}"), _cloud(frames[k + 1], f"frame {k + 1}"), **icp_kwargs)
-        results.append({
-            "pair": (k, k + 1),
-            "rotation_error_deg": float(rotation_error_deg(R, R_gt)),
-            "translation_error": float(translation_error(t, t_gt)),
-            "R": R, "t": t, "R_gt": R_gt, "t_gt": t_gt,
-            "gt_rotation_deg": float(rotation_error_deg(R_gt, np.eye(3))),
-            "gt_translation": float(np.linalg.norm(t_gt)),
-            "icp_iters": info["iters"], "icp_rmse": info["rmse"],
-        })
+        R, t, info = icp(
+            _cloud(frames[k], f"frame {k}"), _cloud(frames[k + 1], f"frame {k + 1}"), **icp_kwargs
+        )
+        results.append(
+            {
+                "pair": (k, k + 1),
+                "rotation_error_deg": float(rotation_error_deg(R, R_gt)),
+                "translation_error": float(translation_error(t, t_gt)),
+                "R": R,
+                "t": t,
+                "R_gt": R_gt,
+                "t_gt": t_gt,
+                "gt_rotation_deg": float(rotation_error_deg(R_gt, np.eye(3))),
+                "gt_translation": float(np.linalg.norm(t_gt)),
+                "icp_iters": info["iters"],
+                "icp_rmse": info["rmse"],
+            }
+        )
     return results
 
 
@@ -315,6 +382,8 @@ def mean_errors(results: Sequence[dict]) -> dict[str, float]:
     """Table IV's means over pairs: ``{"rotation_error_deg", "translation_error", "pairs"}``."""
     if not results:
         raise ValueError("mean_errors needs at least one registered pair")
-    return {"rotation_error_deg": float(np.mean([r["rotation_error_deg"] for r in results])),
-            "translation_error": float(np.mean([r["translation_error"] for r in results])),
-            "pairs": len(results)}
+    return {
+        "rotation_error_deg": float(np.mean([r["rotation_error_deg"] for r in results])),
+        "translation_error": float(np.mean([r["translation_error"] for r in results])),
+        "pairs": len(results),
+    }

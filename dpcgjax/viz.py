@@ -18,7 +18,9 @@ LIMIT = 0.5  # half-side of the plotted cube; normalised clouds fit inside it
 def _as_cloud(points: np.ndarray, where: str) -> np.ndarray:
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{where}: expected a point cloud of shape [N, 3], got shape {points.shape}")
+        raise ValueError(
+            f"{where}: expected a point cloud of shape [N, 3], got shape {points.shape}"
+        )
     return points
 
 
@@ -55,8 +57,12 @@ def plot_clouds(
 
     if not rows:
         raise ValueError("plot_clouds: `rows` is empty; expected a list of rows of [N, 3] clouds")
-    if titles is not None and (len(titles) != len(rows) or any(len(t) != len(r) for t, r in zip(titles, rows))):
-        raise ValueError("plot_clouds: `titles` must have the same nesting as `rows` (one title per cloud)")
+    if titles is not None and (
+        len(titles) != len(rows) or any(len(t) != len(r) for t, r in zip(titles, rows))
+    ):
+        raise ValueError(
+            "plot_clouds: `titles` must have the same nesting as `rows` (one title per cloud)"
+        )
     if row_labels is not None and len(row_labels) != len(rows):
         raise ValueError(f"plot_clouds: {len(row_labels)} row_labels for {len(rows)} rows")
     n_cols = max(len(r) for r in rows)
@@ -70,8 +76,18 @@ def plot_clouds(
             # matplotlib's vertical axis is its third one: plot (x, z, y) so +y is up.
             # sparse clouds (partials) get larger markers so every panel reads at a glance
             size = point_size * float(np.clip(np.sqrt(16384 / max(len(pts), 1)), 1.0, 6.0))
-            ax.scatter(pts[:, 0], pts[:, 2], pts[:, 1], s=size, c=pts[:, 1], cmap="viridis",
-                       vmin=-limit, vmax=1.6 * limit, linewidths=0, depthshade=False)
+            ax.scatter(
+                pts[:, 0],
+                pts[:, 2],
+                pts[:, 1],
+                s=size,
+                c=pts[:, 1],
+                cmap="viridis",
+                vmin=-limit,
+                vmax=1.6 * limit,
+                linewidths=0,
+                depthshade=False,
+            )
             ax.set(xlim=(-limit, limit), ylim=(limit, -limit), zlim=(-limit, limit))
             ax.set_box_aspect((1, 1, 1))
             ax.view_init(**VIEW)
@@ -79,10 +95,20 @@ def plot_clouds(
             if titles is not None and titles[i][j]:
                 ax.set_title(titles[i][j], fontsize=8)
             if row_labels is not None and j == 0:
-                ax.text2D(-0.05, 0.5, row_labels[i], transform=ax.transAxes, rotation=90, va="center", fontsize=9)
+                ax.text2D(
+                    -0.05,
+                    0.5,
+                    row_labels[i],
+                    transform=ax.transAxes,
+                    rotation=90,
+                    va="center",
+                    fontsize=9,
+                )
     # margins in inches, so a single row keeps room for its titles
     height = panel_size * len(rows)
-    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.05 / height, top=1 - 0.3 / height, wspace=0.0, hspace=0.08)
+    fig.subplots_adjust(
+        left=0.02, right=0.98, bottom=0.05 / height, top=1 - 0.3 / height, wspace=0.0, hspace=0.08
+    )
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
@@ -93,9 +119,14 @@ def plot_clouds(
 _GALLERY_SEARCH = 60  # models per category searched for distinct sub-types
 
 
-def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2,
-                    categories: Sequence[str] | None = None, variety: str = "base",
-                    n_models: int = 1) -> pathlib.Path:
+def dataset_gallery(
+    path: str | pathlib.Path,
+    seed: int = 0,
+    n_partials: int = 2,
+    categories: Sequence[str] | None = None,
+    variety: str = "base",
+    n_models: int = 1,
+) -> pathlib.Path:
     """One row per category: `n_models` complete clouds, then partials of the first model.
 
     Model `i` is `make_model(category, [seed, category_index, i], variety=variety)`, the model
@@ -111,16 +142,20 @@ def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2
     from dpcgjax.data.synthetic import CATEGORIES, SIZE_M, make_model, sample_params, subtype
 
     if n_models < 1 or n_partials < 0:
-        raise ValueError(f"dataset_gallery needs n_models >= 1 and n_partials >= 0, got "
-                         f"{n_models} and {n_partials}")
+        raise ValueError(
+            f"dataset_gallery needs n_models >= 1 and n_partials >= 0, got "
+            f"{n_models} and {n_partials}"
+        )
     categories = tuple(CATEGORIES if categories is None else categories)
     rows, titles = [], []
     for name in categories:
         ci = CATEGORIES.index(name) if name in CATEGORIES else -1
         if ci < 0:
             raise ValueError(f"unknown category {name!r}; expected one of {CATEGORIES}")
-        kinds = [subtype(name, sample_params(name, np.random.default_rng([seed, ci, i]), variety))
-                 for i in range(max(n_models, _GALLERY_SEARCH))]
+        kinds = [
+            subtype(name, sample_params(name, np.random.default_rng([seed, ci, i]), variety))
+            for i in range(max(n_models, _GALLERY_SEARCH))
+        ]
         chosen = [i for i, k in enumerate(kinds) if k not in kinds[:i]][:n_models]
         chosen += [i for i in range(len(kinds)) if i not in chosen][: n_models - len(chosen)]
         row, title = [], []
@@ -128,8 +163,9 @@ def dataset_gallery(path: str | pathlib.Path, seed: int = 0, n_partials: int = 2
             mesh, complete = make_model(name, [seed, ci, i], variety=variety)
             row.append(complete if n_models == 1 else complete[:: max(1, len(complete) // 4096)])
             one = n_models == 1
-            title.append(f"{name}: complete ({len(complete)})" if one
-                         else f"{name} {i}: {kinds[i]}")
+            title.append(
+                f"{name}: complete ({len(complete)})" if one else f"{name} {i}: {kinds[i]}"
+            )
             if i == 0:  # always chosen first: its partials close the row
                 first = mesh
         rng = np.random.default_rng([seed, ci, 0, 1])

@@ -37,13 +37,23 @@ def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
     t, last, wall = {}, None, 0.0
     for r in rows:
         if r["split"] == "train":
-            if last is not None and r["time"] - last < 600:  # a longer gap is a pause between sittings
+            if (
+                last is not None and r["time"] - last < 600
+            ):  # a longer gap is a pause between sittings
                 wall += r["time"] - last
             last = r["time"]
         t[r["step"]] = wall
-    return [{"step": r["step"], "samples": start_samples + r["step"] * cfg.batch_size,
-             "wall_h": t.get(r["step"], wall) / 3600, "emd_x10": r["emd_x10"], "cd_l1_x1e3": r["cd_l1_x1e3"]}
-            for r in rows if r["split"] == "val"]
+    return [
+        {
+            "step": r["step"],
+            "samples": start_samples + r["step"] * cfg.batch_size,
+            "wall_h": t.get(r["step"], wall) / 3600,
+            "emd_x10": r["emd_x10"],
+            "cd_l1_x1e3": r["cd_l1_x1e3"],
+        }
+        for r in rows
+        if r["split"] == "val"
+    ]
 
 
 def main(argv=None) -> None:
@@ -64,20 +74,32 @@ def main(argv=None) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     for ax, key, label in zip(axes, ("emd_x10", "cd_l1_x1e3"), ("EMD x10", "CD-L1 x1e3")):
-        ax.plot([s["samples"]] + [r["samples"] for r in rows], [s[key]] + [r[key] for r in rows], "o-",
-                label=f"{cfg.name} (from {args.start})")
+        ax.plot(
+            [s["samples"]] + [r["samples"] for r in rows],
+            [s[key]] + [r[key] for r in rows],
+            "o-",
+            label=f"{cfg.name} (from {args.start})",
+        )
         ax.plot([s["samples"]], [s[key]], "s", color="k", label=f"shipped {args.start}")
         ax.set(xlabel="samples seen", title=f"validation {label} ({cfg.n_val} shapes)")
         ax.legend(fontsize=8)
     fig.tight_layout()
     out = pathlib.Path(args.out)
     fig.savefig(out / "learning_curve.png", dpi=100)
-    lines = [f"# Validation curve of `{run}` ({cfg.n_val} validation shapes, view 0; EMD x10 exact on "
-             f"{cfg.eval_points}-point subsets)", "",
-             "| weights | step | samples seen | wall h (this run) | EMD x10 | CD-L1 x1e3 |", "|---|---|---|---|---|---|",
-             f"| shipped {args.start} | - | {s['samples']} | - | {s['emd_x10']:.3f} | {s['cd_l1_x1e3']:.2f} |"]
-    lines += [f"| {cfg.name} | {r['step']} | {r['samples']} | {r['wall_h']:.2f} | {r['emd_x10']:.3f} | "
-              f"{r['cd_l1_x1e3']:.2f} |" for r in rows]
+    lines = [
+        f"# Validation curve of `{run}` ({cfg.n_val} validation shapes, view 0; EMD x10 exact on "
+        f"{cfg.eval_points}-point subsets)",
+        "",
+        "| weights | step | samples seen | wall h (this run) | EMD x10 | CD-L1 x1e3 |",
+        "|---|---|---|---|---|---|",
+        f"| shipped {args.start} | - | {s['samples']} | - | {s['emd_x10']:.3f} | "
+        f"{s['cd_l1_x1e3']:.2f} |",
+    ]
+    lines += [
+        f"| {cfg.name} | {r['step']} | {r['samples']} | {r['wall_h']:.2f} | {r['emd_x10']:.3f} | "
+        f"{r['cd_l1_x1e3']:.2f} |"
+        for r in rows
+    ]
     (out / "learning_curve.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -25,8 +25,8 @@ DEMO = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / 
 
 def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):
     """(depth partials, 80 %-masked inputs, completes [M, G, 3], labels [M]) of the test split."""
-    from dpcgjax.evaluation import masked_inputs as masked
     from dpcgjax.data.build import ensure_dataset
+    from dpcgjax.evaluation import masked_inputs as masked
     from dpcgjax.train.ed import validation_items
 
     packed = load_packed(ensure_dataset(None), "test")
@@ -68,11 +68,13 @@ def real_scans_figure(completers: dict, path: pathlib.Path) -> None:
     rows, titles = [], []
     for i, (scan, cloud) in enumerate(zip(scans, clouds)):
         lo, hi = cloud.min(0), cloud.max(0)
-        frame = lambda a: (a - (lo + hi) / 2) * (0.8 / (hi - lo).max())  # noqa: E731
+        frame = lambda a, lo=lo, hi=hi: (a - (lo + hi) / 2) * (0.8 / (hi - lo).max())
         row, title = [], []
         for view, rot in (("front", np.eye(3)), ("turned 90 deg", turn)):
             row += [frame(cloud) @ rot.T] + [frame(completions[n][i]) @ rot.T for n in names]
-            title += [f"{scan.stem} scan ({len(cloud)} pts), {view}"] + [f"{n}, {view}" for n in names]
+            title += [f"{scan.stem} scan ({len(cloud)} pts), {view}"] + [
+                f"{n}, {view}" for n in names
+            ]
         rows.append(row)
         titles.append(title)
     plot_clouds(rows, titles, path)
@@ -80,9 +82,17 @@ def real_scans_figure(completers: dict, path: pathlib.Path) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--weights", default="cpu,cpu-long", help="comma-separated shipped weights names or .npz paths")
-    p.add_argument("--per-category", type=int, default=None, help="test shapes per category (default: all 20)")
-    p.add_argument("--eval-points", type=int, default=2048, help="EMD on random subsets of this size")
+    p.add_argument(
+        "--weights",
+        default="cpu,cpu-long",
+        help="comma-separated shipped weights names or .npz paths",
+    )
+    p.add_argument(
+        "--per-category", type=int, default=None, help="test shapes per category (default: all 20)"
+    )
+    p.add_argument(
+        "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
+    )
     p.add_argument("--out", default="results/model_quality")
     args = p.parse_args(argv)
     from dpcgjax.api import load
@@ -94,7 +104,9 @@ def main(argv=None) -> None:
     completers = {(n, m): load(n, model=m) for n in names for m in ("ned", "dpcg")}
     for tag, inputs in (("depth", partials), ("masked80", masked80)):
         floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
-        results["inputs"][tag] = {"input as it is": score(floor, completes, labels, args.eval_points)}
+        results["inputs"][tag] = {
+            "input as it is": score(floor, completes, labels, args.eval_points)
+        }
         for (name, model), completer in completers.items():
             row = score(completer.complete(list(inputs)), completes, labels, args.eval_points)
             results["inputs"][tag][f"{name} {model}"] = row
@@ -102,15 +114,28 @@ def main(argv=None) -> None:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    lines = [f"# Model quality on the test split ({len(completes)} shapes; EMD x10 exact on "
-             f"{args.eval_points}-point subsets; per-category means, then their mean)", ""]
+    lines = [
+        f"# Model quality on the test split ({len(completes)} shapes; EMD x10 exact on "
+        f"{args.eval_points}-point subsets; per-category means, then their mean)",
+        "",
+    ]
     for tag, table in results["inputs"].items():
-        lines += [f"## {tag}", "", "| model | CD-L1 x1e3 | EMD x10 | F-Score@1% |", "|---|---|---|---|"]
+        lines += [
+            f"## {tag}",
+            "",
+            "| model | CD-L1 x1e3 | EMD x10 | F-Score@1% |",
+            "|---|---|---|---|",
+        ]
         for name, r in table.items():
-            lines.append(f"| {name} | {r['cd_l1_x1e3']['mean']:.2f} | {r['emd_x10']['mean']:.3f} | {r['fscore']['mean']:.3f} |")
+            lines.append(
+                f"| {name} | {r['cd_l1_x1e3']['mean']:.2f} | {r['emd_x10']['mean']:.3f} | "
+                f"{r['fscore']['mean']:.3f} |"
+            )
         lines.append("")
     (out / "table.md").write_text("\n".join(lines))
-    real_scans_figure({n: completers[n, "dpcg"] for n in names}, pathlib.Path("results/real_scans.png"))
+    real_scans_figure(
+        {n: completers[n, "dpcg"] for n in names}, pathlib.Path("results/real_scans.png")
+    )
     print(f"wrote {out}/table.md and results/real_scans.png")
 
 

@@ -6,7 +6,15 @@ import sys
 import numpy as np
 import pytest
 
-from dpcgjax.api import WEIGHTS_DIR, Completer, check_cloud, denormalize, load_weights, normalize, save_weights
+from dpcgjax.api import (
+    WEIGHTS_DIR,
+    Completer,
+    check_cloud,
+    denormalize,
+    load_weights,
+    normalize,
+    save_weights,
+)
 
 SHIPPED = WEIGHTS_DIR / "cpu.npz"
 
@@ -51,7 +59,9 @@ def test_weights_round_trip_and_completer(tmp_path, tiny_weights):
     assert [o.shape for o in out] == [(ed_cfg.model.n_dense, 3)] * 3
     one = completer.complete(clouds[1])
     np.testing.assert_allclose(one, out[1], atol=1e-5)
-    shifted = completer.complete(clouds[1] * 10 + 50)  # completed in the normalised frame, mapped back
+    shifted = completer.complete(
+        clouds[1] * 10 + 50
+    )  # completed in the normalised frame, mapped back
     assert np.abs(shifted.mean(0) - (clouds[1] * 10 + 50).mean(0)).max() < 5
     with pytest.raises(ValueError, match="generator"):
         Completer(ed_params, ed_cfg, None, None, model="dpcg")
@@ -72,7 +82,13 @@ def tiny_weights():
 
 
 def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "dpcgjax", *args], capture_output=True, text=True, timeout=600, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "dpcgjax", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=cwd,
+    )
 
 
 def test_cli_errors_are_one_line(tmp_path):
@@ -90,7 +106,14 @@ def test_shipped_weights_complete_a_real_scan(tmp_path, shared_data):
     assert SHIPPED.exists(), "shipped weights dpcgjax/weights/cpu.npz are missing"
     assert SHIPPED.stat().st_size < 25 * 2**20
     dst = tmp_path / "car_completed.ply"
-    out = _cli("complete", str(shared_data / "pcn_demo" / "car.pcd"), "-o", str(dst), "--render", str(tmp_path / "car.png"))
+    out = _cli(
+        "complete",
+        str(shared_data / "pcn_demo" / "car.pcd"),
+        "-o",
+        str(dst),
+        "--render",
+        str(tmp_path / "car.png"),
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     from dpcgjax.io import read_points
 
@@ -121,7 +144,9 @@ def test_weights_back_to_runs(tmp_path, tiny_weights):
     g2, gc2 = load_gan(tmp_path / "gan", ed_cfg.model.gfv_dim)
     assert c2 == ed_cfg and gc2 == gan_cfg
     for a, b in ((ed_params, e2), (g_params, g2)):
-        assert jax.tree.all(jax.tree.map(lambda u, v: bool(np.array_equal(np.asarray(u), np.asarray(v))), a, b))
+        assert jax.tree.all(
+            jax.tree.map(lambda u, v: bool(np.array_equal(np.asarray(u), np.asarray(v))), a, b)
+        )
     cloud = np.random.default_rng(1).uniform(-0.3, 0.3, (400, 3)).astype(np.float32)
     from_file = Completer.from_checkpoint(path, batch_size=1).complete(cloud)
     from_runs = Completer.from_checkpoint(tmp_path / "gan", batch_size=1).complete(cloud)
@@ -131,7 +156,8 @@ def test_weights_back_to_runs(tmp_path, tiny_weights):
 
 
 def test_experiments_use_the_shipped_weights(tmp_path):
-    """With no runs, the experiments' N-DPC and DPCG-Net are the shipped weights, not a 45-min training."""
+    """With no runs, the experiments' N-DPC and DPCG-Net are the shipped weights, not a 45-min
+    training."""
     import json
 
     from experiments import registry
@@ -145,7 +171,6 @@ def test_experiments_use_the_shipped_weights(tmp_path):
         registry.ensure_gan(runs, feature_loss="l2", train_missing=False)
     other = registry.Runs(preset="cpu", root=tmp_path / "other", data=str(tmp_path))
     assert not registry.import_shipped(other)
-
 
 
 # ---------------------------------------------------------------------------------------------
@@ -196,7 +221,9 @@ def test_bad_weights_files_give_one_line_errors(tmp_path, tiny_weights):
 def _write_cloud(path, n, seed=0):
     from dpcgjax.io import write_points
 
-    return write_points(path, np.random.default_rng(seed).uniform(-0.3, 0.3, (n, 3)).astype(np.float32))
+    return write_points(
+        path, np.random.default_rng(seed).uniform(-0.3, 0.3, (n, 3)).astype(np.float32)
+    )
 
 
 def test_complete_refuses_to_overwrite_its_input(tmp_path, capsys):
@@ -216,7 +243,11 @@ def test_inputs_of_one_stem_get_distinct_outputs(tmp_path):
     a, b = tmp_path / "a" / "scan.pcd", tmp_path / "b" / "scan.pcd"
     outs = _outputs([a, b, tmp_path / "other.pcd"], tmp_path / "out")
     assert len(set(outs)) == 3
-    assert [o.name for o in outs] == ["scan_completed.ply", "scan-2_completed.ply", "other_completed.ply"]
+    assert [o.name for o in outs] == [
+        "scan_completed.ply",
+        "scan-2_completed.ply",
+        "other_completed.ply",
+    ]
     with pytest.raises(ValueError, match="one of the inputs"):
         _outputs([a, b, tmp_path / "out" / "scan-2_completed.ply"], tmp_path / "out")
 
@@ -238,8 +269,18 @@ def test_demo_writes_outside_the_tracked_results():
 def test_an_unknown_experiment_model_is_named_as_a_model(tmp_path, capsys):
     from experiments import masking_sweep
 
-    argv = ["--config", "tiny", "--models", "foo", "--runs", str(tmp_path), "--out", str(tmp_path),
-            "--data", str(tmp_path / "nowhere")]
+    argv = [
+        "--config",
+        "tiny",
+        "--models",
+        "foo",
+        "--runs",
+        str(tmp_path),
+        "--out",
+        str(tmp_path),
+        "--data",
+        str(tmp_path / "nowhere"),
+    ]
     with pytest.raises(SystemExit) as e:
         masking_sweep.main(argv)
     err = capsys.readouterr().err

@@ -21,8 +21,13 @@ SCRIPT = textwrap.dedent(
 
 
 def test_kdtree_callback_survives_xla_fpu_state():
-    out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), (out.returncode, out.stderr[-2000:])
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), (
+        out.returncode,
+        out.stderr[-2000:],
+    )
 
 
 def test_default_fpu_restores_the_callers_state():

@@ -93,12 +93,18 @@ def test_read_points_resamples_clouds_when_n_given(tmp_path):
 
 def _pcd(header_fields="x y z", n=2, data="ascii", body="1 2 3\n4 5 6\n"):
     k = len(header_fields.split())
-    return (f"VERSION 0.7\nFIELDS {header_fields}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
-            f"COUNT {' '.join(['1'] * k)}\nWIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA {data}\n{body}").encode()
+    return (
+        f"VERSION 0.7\nFIELDS {header_fields}\nSIZE {' '.join(['4'] * k)}\nTYPE "
+        f"{' '.join(['F'] * k)}\n"
+        f"COUNT {' '.join(['1'] * k)}\nWIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA {data}\n{body}"
+    ).encode()
 
 
 BAD_FILES = {
-    "truncated.pcd": (lambda: _pcd(n=3, data="binary", body="") + np.zeros(20, "u1").tobytes(), "truncated"),
+    "truncated.pcd": (
+        lambda: _pcd(n=3, data="binary", body="") + np.zeros(20, "u1").tobytes(),
+        "truncated",
+    ),
     "short_ascii.pcd": (lambda: _pcd(n=3), "truncated"),
     "garbage.pcd": (lambda: bytes(range(256)) * 8, "not a PCD file"),
     "noz.pcd": (lambda: _pcd("x y intensity", body="1 2 3\n4 5 6\n"), "no field(s) ['z']"),
@@ -106,8 +112,13 @@ BAD_FILES = {
     "nan.pcd": (lambda: _pcd(body="1 nan 3\n4 5 6\n"), "NaN/inf"),
     "word.pcd": (lambda: _pcd(body="1 2 3\n4 five 6\n"), "non-numeric"),
     "garbage.ply": (lambda: b"ply\nthis is not a header\n" + bytes(200), "end_header"),
-    "truncated.ply": (lambda: b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\n"
-                      b"property float y\nproperty float z\nend_header\n" + bytes(50), "PLY"),
+    "truncated.ply": (
+        lambda: (
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\n"
+            b"property float y\nproperty float z\nend_header\n" + bytes(50)
+        ),
+        "PLY",
+    ),
     "notply.ply": (lambda: b"solid nothing\n", "not a PLY file"),
     "ragged.xyz": (lambda: b"1 2 3\n4 5 6 7\n", "line 2 has 4 columns"),
     "two.xyz": (lambda: b"1 2\n3 4\n", "expected at least x y z"),
@@ -132,8 +143,12 @@ def test_bad_files_raise_naming_the_file(tmp_path, name):
 
 
 def test_bad_arrays_raise_naming_the_file(tmp_path):
-    cases = {"inf.npy": np.array([[0, 0, np.inf]], np.float32), "empty.npy": np.zeros((0, 3)),
-             "shape.npy": np.zeros((4, 2)), "big.npy": np.array([[1e300, 0, 0]])}
+    cases = {
+        "inf.npy": np.array([[0, 0, np.inf]], np.float32),
+        "empty.npy": np.zeros((0, 3)),
+        "shape.npy": np.zeros((4, 2)),
+        "big.npy": np.array([[1e300, 0, 0]]),
+    }
     for name, arr in cases.items():
         np.save(tmp_path / name, arr)
         with pytest.raises(ValueError, match=re.escape(str(tmp_path / name))):

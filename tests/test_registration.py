@@ -33,7 +33,9 @@ def test_icp_recovers_a_rigid_motion_of_a_real_scan(car_scan, seed, degrees):
     R0, t0, _ = reg.icp(car_scan, target, iters=1, centroid_align=False)
     assert reg.translation_error(t0, t_true) > 0.05 * extent
     # Started at the answer, ICP stays there.
-    R1, t1, info1 = reg.icp(car_scan, target, init=reg.to_matrix(R_true, t_true), centroid_align=False)
+    R1, t1, info1 = reg.icp(
+        car_scan, target, init=reg.to_matrix(R_true, t_true), centroid_align=False
+    )
     assert info1["iters"] <= 2 and info1["converged"] and info1["rmse"] < 1e-9
 
 
@@ -47,7 +49,10 @@ def test_icp_is_order_free_and_trimmed_icp_ignores_outliers(car_scan):
     assert reg.rotation_error_deg(R, R_true) < 0.5
     # The source also holds a blob of clutter (10 %) that the target lacks: plain ICP is
     # pulled off by it, trimmed ICP drops its pairs and recovers the motion.
-    blob = rng.normal(size=(len(car_scan) // 10, 3)) * 0.05 * extent + np.array([0.8, 0.0, 0.0]) * extent
+    blob = (
+        rng.normal(size=(len(car_scan) // 10, 3)) * 0.05 * extent
+        + np.array([0.8, 0.0, 0.0]) * extent
+    )
     source = np.concatenate([car_scan, blob])
     R_plain, t_plain, _ = reg.icp(source, target)
     R_trim, t_trim, info = reg.icp(source, target, max_dist=0.05 * extent)
@@ -60,7 +65,9 @@ def test_icp_is_order_free_and_trimmed_icp_ignores_outliers(car_scan):
 def test_kabsch_fixes_reflections():
     rng = np.random.default_rng(4)
     src = rng.normal(size=(50, 3))
-    R, t = reg.kabsch(src, src * np.array([1.0, 1.0, -1.0]))  # a mirror image: best rotation, never det -1
+    R, t = reg.kabsch(
+        src, src * np.array([1.0, 1.0, -1.0])
+    )  # a mirror image: best rotation, never det -1
     assert np.isclose(np.linalg.det(R), 1.0)
     R_true = _random_rotation(rng, 70.0)
     R, t = reg.kabsch(src, src @ R_true.T + 3.0)
@@ -74,12 +81,16 @@ def test_quaternion_and_trace_forms_agree():
     R2 = Rotation.random(200, random_state=7).as_matrix()
     # include near-identity and near-180-degree pairs
     R2[:20] = R1[:20] @ np.stack([_random_rotation(rng, d) for d in np.linspace(0.01, 1, 20)])
-    R2[20:40] = R1[20:40] @ np.stack([_random_rotation(rng, d) for d in np.linspace(179, 179.99, 20)])
+    R2[20:40] = R1[20:40] @ np.stack(
+        [_random_rotation(rng, d) for d in np.linspace(179, 179.99, 20)]
+    )
     q1, q2 = reg.matrix_to_quat(R1), reg.matrix_to_quat(R2)
     trace = reg.rotation_error_trace(R1, R2)
     quat = reg.rotation_error_quat(q1, q2)
     np.testing.assert_allclose(quat, trace, atol=1e-5)
-    np.testing.assert_allclose(reg.rotation_error_quat(q1, q2, as_printed=True), 2 * trace, atol=1e-5)
+    np.testing.assert_allclose(
+        reg.rotation_error_quat(q1, q2, as_printed=True), 2 * trace, atol=1e-5
+    )
     # the angle is also scipy's magnitude of R1 R2^T (an independent reference)
     ref = np.degrees(Rotation.from_matrix(R1 @ np.swapaxes(R2, 1, 2)).magnitude())
     np.testing.assert_allclose(trace, ref, atol=1e-5)
@@ -93,11 +104,15 @@ def test_quaternion_and_trace_forms_agree():
 def test_identity_and_known_errors():
     R = _random_rotation(np.random.default_rng(8), 33.0)
     assert reg.rotation_error_deg(R, R) == pytest.approx(0.0, abs=1e-5)
-    assert reg.rotation_error_quat(reg.matrix_to_quat(R), -reg.matrix_to_quat(R)) == pytest.approx(0.0, abs=1e-5)
+    assert reg.rotation_error_quat(reg.matrix_to_quat(R), -reg.matrix_to_quat(R)) == pytest.approx(
+        0.0, abs=1e-5
+    )
     Rz = Rotation.from_euler("z", 30, degrees=True).as_matrix()
     assert reg.rotation_error_deg(Rz, np.eye(3)) == pytest.approx(30.0)
     assert reg.translation_error(np.array([1.0, 2.0, 2.0]), np.zeros(3)) == pytest.approx(3.0)
-    np.testing.assert_allclose(reg.translation_error(np.ones((4, 3)), np.zeros((4, 3))), np.sqrt(3.0))
+    np.testing.assert_allclose(
+        reg.translation_error(np.ones((4, 3)), np.zeros((4, 3))), np.sqrt(3.0)
+    )
 
 
 def test_bad_inputs_raise_value_errors():
@@ -130,7 +145,7 @@ def sim_kitti(tmp_path_factory):
     root = tmp_path_factory.mktemp("kitti") / "kitti"
     # seed 7 puts the car on a curved road (radius ~99 m), so it turns between frames too
     kitti.build_kitti(root, n_tracklets=1, frames_per_tracklet=3, seed=7, progress=False)
-    (k, cars), = list(kitti.iter_tracklets(root))
+    ((k, cars),) = list(kitti.iter_tracklets(root))
     return root, k, cars
 
 
@@ -144,8 +159,12 @@ def test_gt_relative_transform_moves_the_car_onto_the_next_frame(sim_kitti):
         assert reg.translation_error(t, np.zeros(3)) > 0.2  # the car moved (>= 4 m/s at 10 Hz)
         assert reg.rotation_error_deg(R, np.eye(3)) > 0.1  # and turned
         # the complete car placed by frame a's box, moved by the GT, is the car placed by b's box
-        car_a = kitti.denormalize(complete, kitti.transform_from_box(cars[a].corners)).astype(np.float64)
-        car_b = kitti.denormalize(complete, kitti.transform_from_box(cars[b].corners)).astype(np.float64)
+        car_a = kitti.denormalize(complete, kitti.transform_from_box(cars[a].corners)).astype(
+            np.float64
+        )
+        car_b = kitti.denormalize(complete, kitti.transform_from_box(cars[b].corners)).astype(
+            np.float64
+        )
         np.testing.assert_allclose(car_a @ R.T + t, car_b, atol=1e-3)
         # ... and frame b's LiDAR hits lie on it (range noise 2 cm), but not on the unmoved car
         near, _ = cKDTree(car_a @ R.T + t).query(cars[b].points)

@@ -45,11 +45,15 @@ def _check_mask(name: str, mask, cloud: jnp.ndarray) -> jnp.ndarray | None:
     concrete = is_concrete(mask)
     mask = np.asarray(mask) if concrete else mask
     if mask.shape != cloud.shape[:2]:
-        raise ValueError(f"{name} must have shape {tuple(cloud.shape[:2])} ([B, N] of its cloud), "
-                         f"got {tuple(mask.shape)}")
+        raise ValueError(
+            f"{name} must have shape {tuple(cloud.shape[:2])} ([B, N] of its cloud), "
+            f"got {tuple(mask.shape)}"
+        )
     mask = mask.astype(bool)
     if concrete and not bool(mask.any(axis=1).all()):
-        raise ValueError(f"{name} leaves a cloud with no valid points; every cloud needs at least one")
+        raise ValueError(
+            f"{name} leaves a cloud with no valid points; every cloud needs at least one"
+        )
     return jnp.asarray(mask)
 
 

@@ -1,4 +1,5 @@
-"""The encoder-decoder's objective (paper eq. 1): EMD on the coarse cloud + alpha CD on the dense."""
+"""The encoder-decoder's objective (paper eq. 1): EMD on the coarse cloud + alpha CD on the
+dense."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from dpcgjax.losses.chamfer import chamfer
 from dpcgjax.losses.emd import emd
 
 
-def ed_loss(params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int,
-            knn_backend: str = "auto"):
+def ed_loss(
+    params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int, knn_backend: str = "auto"
+):
     """Eq. (1): L = EMD(P_coarse, P'_gt) + alpha CD(P_dense, P_gt), averaged over the batch.
 
     Args:

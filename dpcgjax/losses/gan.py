@@ -79,7 +79,8 @@ def generator_loss(
     adv_weight: float = 0.1,
     feat_weight: float = 20.0,
 ) -> tuple[jnp.ndarray, dict]:
-    """Eq. (6): Loss_G = alpha Loss_adv^G + beta Loss_L1, with Loss_adv^G = L_bce(D(x, G(x)), 1) (eq. 4).
+    """Eq. (6): Loss_G = alpha Loss_adv^G + beta Loss_L1, with
+    Loss_adv^G = L_bce(D(x, G(x)), 1) (eq. 4).
 
     Args:
       fake_logits: D(x, G(x)), [B, D // d].
@@ -96,7 +97,9 @@ def generator_loss(
     return adv_weight * adv + feat_weight * feat, {"adv": adv, "feat": feat}
 
 
-def discriminator_accuracy(real_logits: jnp.ndarray, fake_logits: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+def discriminator_accuracy(
+    real_logits: jnp.ndarray, fake_logits: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Fractions of real pairs judged real and of fake pairs judged fake.
 
     A sample's verdict is the paper's: the mean over its chunks of sigmoid(logit), real when

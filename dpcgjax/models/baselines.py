@@ -61,7 +61,9 @@ class FCDecoder(nn.Module):
         """gfv [B, D] -> (coarse [B, M, 3], dense [B, n_dense, 3])."""
         cfg = self.cfg
         gfv = check_vectors(gfv, cfg.gfv_dim, "FCDecoder", "gfv")
-        dense = MLP((*cfg.coarse_mlp, cfg.n_dense * 3), name="mlp")(gfv).reshape(gfv.shape[0], cfg.n_dense, 3)
+        dense = MLP((*cfg.coarse_mlp, cfg.n_dense * 3), name="mlp")(gfv).reshape(
+            gfv.shape[0], cfg.n_dense, 3
+        )
         return strided_coarse(dense, cfg.n_coarse), dense
 
 
@@ -125,7 +127,9 @@ class TopNetDecoder(nn.Module):
         for level, degree in enumerate(degrees[1:], start=1):
             last = level == len(degrees) - 1
             width = 3 if last else self.node_dim
-            h = nn.relu(ConcatDense(self.hidden[0], name=f"level{level}_first")(nodes, gfv[:, None]))
+            h = nn.relu(
+                ConcatDense(self.hidden[0], name=f"level{level}_first")(nodes, gfv[:, None])
+            )
             h = MLP((*self.hidden[1:], degree * width), name=f"level{level}_rest")(h)
             nodes = (h if last else nn.tanh(h)).reshape(b, nodes.shape[1] * degree, width)
         chex.assert_shape(nodes, (b, cfg.n_dense, 3))

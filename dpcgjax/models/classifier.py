@@ -30,7 +30,9 @@ class PointNetClassifier(nn.Module):
     dropout_rate: float = 0.3
 
     @nn.compact
-    def __call__(self, points: jnp.ndarray, mask: jnp.ndarray | None = None, *, train: bool = False) -> jnp.ndarray:
+    def __call__(
+        self, points: jnp.ndarray, mask: jnp.ndarray | None = None, *, train: bool = False
+    ) -> jnp.ndarray:
         """points [B, N, 3], mask [B, N] bool or None -> logits [B, n_classes]."""
         points, mask = check_points(points, mask, "PointNetClassifier")
         h = masked_max_pool(MLP(self.point_mlp, activate_last=True, name="points")(points), mask)

@@ -24,7 +24,9 @@ from dpcgjax.models.layers import MLP, ConcatDense, check_vectors
 
 def grid_2d(rows: int, cols: int, scale: float) -> jnp.ndarray:
     """A rows x cols grid in [-scale, scale]^2, row-major: [rows * cols, 2]."""
-    u, v = jnp.meshgrid(jnp.linspace(-scale, scale, rows), jnp.linspace(-scale, scale, cols), indexing="ij")
+    u, v = jnp.meshgrid(
+        jnp.linspace(-scale, scale, rows), jnp.linspace(-scale, scale, cols), indexing="ij"
+    )
     return jnp.stack([u.ravel(), v.ravel()], axis=-1)
 
 
@@ -92,6 +94,7 @@ class FoldMLP(nn.Module):
         h = nn.relu(ConcatDense(self.hidden[0], name="first")(*terms))
         return MLP((*self.hidden[1:], 3), name="rest")(h)
 
+
 class Decoder(nn.Module):
     """N-DPC decoder (paper III-A); with `local_features=False` it is PCN's decoder.
 
@@ -115,7 +118,9 @@ class Decoder(nn.Module):
         cfg = self.cfg
         gfv = check_vectors(gfv, cfg.gfv_dim, "Decoder", "gfv")
         if self.local_features and not 1 <= cfg.local_k <= cfg.n_coarse:
-            raise ValueError(f"Decoder: local_k must be in [1, n_coarse={cfg.n_coarse}], got {cfg.local_k}")
+            raise ValueError(
+                f"Decoder: local_k must be in [1, n_coarse={cfg.n_coarse}], got {cfg.local_k}"
+            )
         b, m, gg = gfv.shape[0], cfg.n_coarse, cfg.grid_size**2
         coarse = CoarseHead(cfg, name="coarse")(gfv)
         # Folding input terms, shaped to broadcast to [B, M, g^2, .]: the order is the
@@ -128,4 +133,3 @@ class Decoder(nn.Module):
         dense = (coarse[:, :, None] + offsets).reshape(b, m * gg, 3)
         chex.assert_shape([coarse, dense], [(b, m, 3), (b, cfg.n_dense, 3)])
         return coarse, dense
-

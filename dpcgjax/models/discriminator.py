@@ -37,11 +37,14 @@ class Discriminator(nn.Module):
         x = check_vectors(x, None, "Discriminator")
         y = check_vectors(y, x.shape[-1], "Discriminator", "y")
         if y.shape[0] != x.shape[0]:
-            raise ValueError(f"Discriminator: x and y must have the same batch size, got {x.shape} and {y.shape}")
+            raise ValueError(
+                f"Discriminator: x and y must have the same batch size, got {x.shape} and {y.shape}"
+            )
         d = self.cfg.chunk
         if d <= 0 or x.shape[-1] % d:
             raise ValueError(
-                f"Discriminator: the vector size {x.shape[-1]} must be a multiple of the chunk size d={d}"
+                f"Discriminator: the vector size {x.shape[-1]} must be a multiple of the chunk "
+                f"size d={d}"
             )
         mlp = MLP((*self.cfg.disc_mlp, 1), activation=lambda h: nn.leaky_relu(h, 0.2), name="mlp")
         logits = mlp(pair_chunks(x, y, d))[..., 0]

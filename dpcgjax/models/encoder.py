@@ -76,7 +76,9 @@ class Encoder(nn.Module):
         b, n, _ = points.shape
         f = MLP(self.cfg.enc_mlp1, activate_last=True, name="mlp1")(points)
         g = masked_max_pool(f, mask)
-        feats = jnp.concatenate([f, jnp.broadcast_to(g[:, None, :], f.shape[:2] + g.shape[-1:])], axis=-1)
+        feats = jnp.concatenate(
+            [f, jnp.broadcast_to(g[:, None, :], f.shape[:2] + g.shape[-1:])], axis=-1
+        )
         if self.cfg.attention:
             feats = SelfAttention(name="attention")(feats, mask)
         h = MLP(self.cfg.enc_mlp2, name="mlp2")(feats)

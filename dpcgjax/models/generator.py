@@ -34,7 +34,10 @@ class Generator(nn.Module):
         """x [B, D_in] -> G(x) [B, out_dim]."""
         x = check_vectors(x, None, "Generator")
         if len(self.cfg.gen_dims) != 4:
-            raise ValueError(f"Generator: gen_dims must hold the 4 sizes (V1, V2, V3, V4), got {self.cfg.gen_dims}")
+            raise ValueError(
+                "Generator: gen_dims must hold the 4 sizes (V1, V2, V3, V4), got "
+                f"{self.cfg.gen_dims}"
+            )
         d1, d2, d3, d4 = self.cfg.gen_dims
         act = lambda h: nn.leaky_relu(h, 0.2)  # noqa: E731
         v1 = act(nn.Dense(d1, name="fc1")(x))

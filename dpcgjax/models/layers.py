@@ -101,14 +101,18 @@ def check_points(points, mask, where: str) -> tuple[jnp.ndarray, jnp.ndarray | N
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"{where}: points must have shape [B, N, 3], got {points.shape}")
     if points.shape[1] == 0:
-        raise ValueError(f"{where}: points must hold at least one point per cloud, got {points.shape}")
+        raise ValueError(
+            f"{where}: points must hold at least one point per cloud, got {points.shape}"
+        )
     if not jnp.issubdtype(points.dtype, jnp.floating):
         points = points.astype(jnp.float32)
     if mask is None:
         return points, None
     mask = jnp.asarray(mask)
     if mask.shape != points.shape[:2]:
-        raise ValueError(f"{where}: mask must have shape [B, N] = {points.shape[:2]}, got {mask.shape}")
+        raise ValueError(
+            f"{where}: mask must have shape [B, N] = {points.shape[:2]}, got {mask.shape}"
+        )
     return points, mask.astype(bool)
 
 

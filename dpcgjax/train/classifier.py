@@ -19,7 +19,7 @@ import json
 import pathlib
 import tempfile
 import time
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import chex
 import jax
@@ -35,7 +35,6 @@ from dpcgjax.data.pipeline import epoch_order, resample
 from dpcgjax.models.classifier import PointNetClassifier
 from dpcgjax.train import loop
 
-
 PRESETS = C.CLASSIFIER_PRESETS
 preset = C.classifier_preset
 
@@ -45,8 +44,12 @@ preset = C.classifier_preset
 
 
 def make_model(cfg: ClassifierConfig) -> PointNetClassifier:
-    return PointNetClassifier(n_classes=cfg.n_classes, point_mlp=cfg.point_mlp, head_mlp=cfg.head_mlp,
-                              dropout_rate=cfg.dropout_rate)
+    return PointNetClassifier(
+        n_classes=cfg.n_classes,
+        point_mlp=cfg.point_mlp,
+        head_mlp=cfg.head_mlp,
+        dropout_rate=cfg.dropout_rate,
+    )
 
 
 def model_from_params(params) -> PointNetClassifier:
@@ -59,8 +62,10 @@ def model_from_params(params) -> PointNetClassifier:
         head_mlp = tuple(params[f"head_{i}"]["kernel"].shape[1] for i in range(len(heads)))
         n_classes = params["logits"]["kernel"].shape[1]
     except (KeyError, TypeError, AttributeError, IndexError):
-        raise ValueError("params are not PointNetClassifier parameters (expected 'points/dense_i', "
-                         "'head_i' and 'logits' kernels, as train_classifier returns them)") from None
+        raise ValueError(
+            "params are not PointNetClassifier parameters (expected 'points/dense_i', "
+            "'head_i' and 'logits' kernels, as train_classifier returns them)"
+        ) from None
     return PointNetClassifier(n_classes=n_classes, point_mlp=point_mlp, head_mlp=head_mlp)
 
 
@@ -80,7 +85,9 @@ def augment(key: jax.Array, points: jnp.ndarray, cfg: ClassifierConfig) -> jnp.n
     k_scale, k_jit = jax.random.split(key)
     lo, hi = cfg.scale_range
     scale = jax.random.uniform(k_scale, (points.shape[0], 1, 1), minval=lo, maxval=hi)
-    noise = jnp.clip(cfg.jitter * jax.random.normal(k_jit, points.shape), -cfg.jitter_clip, cfg.jitter_clip)
+    noise = jnp.clip(
+        cfg.jitter * jax.random.normal(k_jit, points.shape), -cfg.jitter_clip, cfg.jitter_clip
+    )
     return points * scale + noise
 
 
@@ -98,12 +105,19 @@ def make_train_step(cfg: ClassifierConfig):
         points = augment(k_aug, batch["points"], cfg)
 
         def loss_fn(params):
-            logits = state.apply_fn({"params": params}, points, train=True, rngs={"dropout": k_drop})
-            return optax.softmax_cross_entropy_with_integer_labels(logits, batch["label"]).mean(), logits
+            logits = state.apply_fn(
+                {"params": params}, points, train=True, rngs={"dropout": k_drop}
+            )
+            return optax.softmax_cross_entropy_with_integer_labels(
+                logits, batch["label"]
+            ).mean(), logits
 
         (loss, logits), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = {"loss": loss, "accuracy": jnp.mean(logits.argmax(-1) == batch["label"]),
-                   "grad_norm": optax.tree.norm(grads)}
+        metrics = {
+            "loss": loss,
+            "accuracy": jnp.mean(logits.argmax(-1) == batch["label"]),
+            "grad_norm": optax.tree.norm(grads),
+        }
         return state.apply_gradients(grads=grads), metrics
 
     return train_step
@@ -117,12 +131,16 @@ def training_models(packed: PackedSplit) -> np.ndarray:
     """``[M'] int64``: the models of a split whose synset is one of PCN's 8 (label >= 0)."""
     models = np.flatnonzero(packed.labels >= 0)
     if len(models) == 0:
-        raise ValueError("the split has no model of PCN's 8 categories (all labels are -1); "
-                         f"expected synsets of {CATEGORIES}")
+        raise ValueError(
+            "the split has no model of PCN's 8 categories (all labels are -1); "
+            f"expected synsets of {CATEGORIES}"
+        )
     return models
 
 
-def batch_at(packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, step: int) -> dict[str, np.ndarray]:
+def batch_at(
+    packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, step: int
+) -> dict[str, np.ndarray]:
     """The batch of training step ``step``, a pure function of (seed, step).
 
     Models go in epochs (a permutation per epoch; fewer models than a batch repeat within
@@ -135,13 +153,17 @@ def batch_at(packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, ste
     per_epoch = loop.steps_per_epoch(len(models), b)
     epoch, i = divmod(step, per_epoch)
     order = np.resize(models[epoch_order(len(models), cfg.seed, epoch)], per_epoch * b)
-    chosen = order[i * b:(i + 1) * b]
+    chosen = order[i * b : (i + 1) * b]
     rng = np.random.default_rng([cfg.seed, step, 1])
-    points = np.stack([resample(packed.complete[m], cfg.n_points, rng) for m in chosen]).astype(np.float32)
+    points = np.stack([resample(packed.complete[m], cfg.n_points, rng) for m in chosen]).astype(
+        np.float32
+    )
     return {"points": points, "label": packed.labels[chosen].astype(np.int32)}
 
 
-def _batches(packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, start: int) -> Iterator[dict]:
+def _batches(
+    packed: PackedSplit, models: np.ndarray, cfg: ClassifierConfig, start: int
+) -> Iterator[dict]:
     step = start
     while True:
         yield batch_at(packed, models, cfg, step)
@@ -161,21 +183,31 @@ def _clouds(clouds) -> list[np.ndarray]:
     if not isinstance(clouds, (list, tuple)):
         arr = np.asarray(clouds)
         if arr.ndim != 3 or arr.shape[2] != 3:
-            raise ValueError(f"clouds must be [K, N, 3] or a list of [N_i, 3] arrays, got shape {list(arr.shape)}")
+            raise ValueError(
+                "clouds must be [K, N, 3] or a list of [N_i, 3] arrays, got shape "
+                f"{list(arr.shape)}"
+            )
         clouds = list(arr)
     out = []
     for i, c in enumerate(clouds):
         c = np.asarray(c)
         if c.ndim != 2 or c.shape[1] != 3 or len(c) == 0 or not np.isfinite(c).all():
-            raise ValueError(f"cloud {i} must be a non-empty finite [N, 3] array, got shape {list(c.shape)}")
+            raise ValueError(
+                f"cloud {i} must be a non-empty finite [N, 3] array, got shape {list(c.shape)}"
+            )
         out.append(c)
     if not out:
         raise ValueError("no clouds to classify; expected at least one [N, 3] array")
     return out
 
 
-def predict_logits(params, clouds: Sequence[np.ndarray] | np.ndarray, n_points: int = 2048,
-                   batch_size: int = 32, seed: int = 0) -> np.ndarray:
+def predict_logits(
+    params,
+    clouds: Sequence[np.ndarray] | np.ndarray,
+    n_points: int = 2048,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> np.ndarray:
     """Class logits ``[K, n_classes]`` of K clouds of any sizes.
 
     Each cloud is resampled to ``n_points`` (`dpcgjax.data.pipeline.resample`, seeded by
@@ -184,7 +216,9 @@ def predict_logits(params, clouds: Sequence[np.ndarray] | np.ndarray, n_points: 
     """
     clouds = _clouds(clouds)
     if int(n_points) != n_points or n_points < 1 or int(batch_size) != batch_size or batch_size < 1:
-        raise ValueError(f"n_points and batch_size must be positive integers, got {n_points} and {batch_size}")
+        raise ValueError(
+            f"n_points and batch_size must be positive integers, got {n_points} and {batch_size}"
+        )
     model = model_from_params(params)
     fn = _logits_fn(model)
     rng = np.random.default_rng(seed)
@@ -192,36 +226,56 @@ def predict_logits(params, clouds: Sequence[np.ndarray] | np.ndarray, n_points: 
     b = min(batch_size, len(points))
     out = []
     for start in range(0, len(points), b):
-        chunk = points[start:start + b]
+        chunk = points[start : start + b]
         padded = np.concatenate([chunk, np.repeat(chunk[-1:], b - len(chunk), axis=0)])
-        out.append(np.asarray(fn(params, padded))[:len(chunk)])
+        out.append(np.asarray(fn(params, padded))[: len(chunk)])
     logits = np.concatenate(out)
     chex.assert_shape(logits, (len(clouds), model.n_classes))
     return logits
 
 
-def predict_labels(params, clouds: Sequence[np.ndarray] | np.ndarray, n_points: int = 2048,
-                   batch_size: int = 32, seed: int = 0) -> np.ndarray:
+def predict_labels(
+    params,
+    clouds: Sequence[np.ndarray] | np.ndarray,
+    n_points: int = 2048,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> np.ndarray:
     """Predicted labels ``[K] int64`` (indices into `CATEGORIES`); see `predict_logits`."""
     return predict_logits(params, clouds, n_points, batch_size, seed).argmax(-1)
 
 
-def accuracy(params, clouds: Sequence[np.ndarray] | np.ndarray, labels: np.ndarray, n_points: int = 2048,
-             batch_size: int = 32, seed: int = 0) -> float:
+def accuracy(
+    params,
+    clouds: Sequence[np.ndarray] | np.ndarray,
+    labels: np.ndarray,
+    n_points: int = 2048,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> float:
     """The fraction of clouds whose predicted label equals ``labels [K]`` (Table VII)."""
     labels = np.asarray(labels)
     n = len(clouds)
     if labels.shape != (n,):
-        raise ValueError(f"accuracy needs one label per cloud: {n} clouds, labels of shape {list(labels.shape)}")
+        raise ValueError(
+            f"accuracy needs one label per cloud: {n} clouds, labels of shape {list(labels.shape)}"
+        )
     return float(np.mean(predict_labels(params, clouds, n_points, batch_size, seed) == labels))
 
 
-def confusion_matrix(labels: np.ndarray, predicted: np.ndarray, n_classes: int = len(CATEGORIES)) -> np.ndarray:
+def confusion_matrix(
+    labels: np.ndarray, predicted: np.ndarray, n_classes: int = len(CATEGORIES)
+) -> np.ndarray:
     """``[C, C] int64``: row = true class, column = predicted class (paper Fig. 8)."""
     labels, predicted = np.asarray(labels), np.asarray(predicted)
     if labels.shape != predicted.shape or labels.ndim != 1:
-        raise ValueError(f"labels and predicted must be [K] each, got {list(labels.shape)} and {list(predicted.shape)}")
-    if len(labels) and (min(labels.min(), predicted.min()) < 0 or max(labels.max(), predicted.max()) >= n_classes):
+        raise ValueError(
+            f"labels and predicted must be [K] each, got {list(labels.shape)} and "
+            f"{list(predicted.shape)}"
+        )
+    if len(labels) and (
+        min(labels.min(), predicted.min()) < 0 or max(labels.max(), predicted.max()) >= n_classes
+    ):
         raise ValueError(f"labels must lie in [0, {n_classes})")
     out = np.zeros((n_classes, n_classes), np.int64)
     np.add.at(out, (labels, predicted), 1)
@@ -232,7 +286,9 @@ def confusion_matrix(labels: np.ndarray, predicted: np.ndarray, n_classes: int =
 # Training
 
 
-def train_classifier(cfg: ClassifierConfig, root: str | pathlib.Path, workdir: str | pathlib.Path | None = None):
+def train_classifier(
+    cfg: ClassifierConfig, root: str | pathlib.Path, workdir: str | pathlib.Path | None = None
+):
     """Trains the classifier on the complete clouds of ``root``'s train split.
 
     Args:
@@ -282,27 +338,45 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
     def evaluate(s, step):
         if items is None:
             return {}, 0.0
-        acc = accuracy(s.params, *items, n_points=cfg.n_points, batch_size=cfg.batch_size, seed=cfg.seed)
+        acc = accuracy(
+            s.params, *items, n_points=cfg.n_points, batch_size=cfg.batch_size, seed=cfg.seed
+        )
         return {"accuracy": acc}, 1.0 - acc
 
     spec = loop.LoopSpec(
-        num_steps=cfg.steps, batch_size=cfg.batch_size, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
+        num_steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        ckpt_every=cfg.ckpt_every,
+        eval_every=cfg.eval_every,
         meta={"kind": "classifier", "config": dataclasses.asdict(cfg), "data_root": str(root)},
         postfix=lambda m: {"loss": f"{m['loss']:.3f}", "acc": f"{m['accuracy']:.2f}"},
         desc=f"train-classifier[{cfg.name}]",
     )
     t0 = time.perf_counter()
-    state = loop.run_loop(spec, state, start, make_train_step(cfg), _batches(train, models, cfg, start),
-                          evaluate, ckpts, log)
+    state = loop.run_loop(
+        spec,
+        state,
+        start,
+        make_train_step(cfg),
+        _batches(train, models, cfg, start),
+        evaluate,
+        ckpts,
+        log,
+    )
     wall = time.perf_counter() - t0
     ckpts.close()
     rows = loop.read_metrics(workdir / "metrics.jsonl")
     last_train = ([r for r in rows if r["split"] == "train"] or [{}])[-1]
     last_eval = ([r for r in rows if r["split"] == "val"] or [{}])[-1]
-    metrics = {"step": int(state.step), "train_loss": last_train.get("loss"),
-               "train_accuracy": last_train.get("accuracy"),
-               "eval_accuracy": last_eval.get("accuracy"), "eval_split": cfg.eval_split, "wall_s": wall,
-               "train_models": int(len(models))}
+    metrics = {
+        "step": int(state.step),
+        "train_loss": last_train.get("loss"),
+        "train_accuracy": last_train.get("accuracy"),
+        "eval_accuracy": last_eval.get("accuracy"),
+        "eval_split": cfg.eval_split,
+        "wall_s": wall,
+        "train_models": int(len(models)),
+    }
     summary_path.write_text(json.dumps(metrics, indent=2))
     return state.params, dict(metrics, reloaded=False)
 
@@ -310,21 +384,33 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
 def load_classifier(workdir: str | pathlib.Path):
     """(params, ClassifierConfig) of a finished or interrupted run in ``workdir``."""
     state, cfg = loop.load_run(
-        workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which="latest",
-        what="a classifier run", hint="train one with train_classifier first",
+        workdir,
+        read_config,
+        lambda c: create_train_state(c, jax.random.key(0)),
+        which="latest",
+        what="a classifier run",
+        hint="train one with train_classifier first",
     )
     return state.params, cfg
 
 
 def read_config(d: dict) -> ClassifierConfig:
     names = {f.name for f in dataclasses.fields(ClassifierConfig)}
-    return ClassifierConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
+    return ClassifierConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
+    )
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description="Train the PointNet classifier of the paper's Table VII.")
+    p = argparse.ArgumentParser(
+        description="Train the PointNet classifier of the paper's Table VII."
+    )
     p.add_argument("--config", default="cpu", choices=sorted(PRESETS))
-    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset root in PCN layout (default: the embedded synthetic set)",
+    )
     p.add_argument("--workdir", default=None, help="default: runs/classifier-<config>")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     args = p.parse_args(argv)

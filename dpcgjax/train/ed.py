@@ -11,8 +11,8 @@ import dataclasses
 import json
 import pathlib
 import time
+from collections.abc import Iterator
 from functools import partial
-from typing import Iterator
 
 import jax
 import jax.numpy as jnp
@@ -47,7 +47,11 @@ def lr_schedule(cfg: C.EDConfig) -> optax.Schedule:
     cosine decay to lr_min at lr_decay_steps (`lr_kind="cosine"`)."""
     if cfg.lr_kind == "cosine":
         return optax.warmup_cosine_decay_schedule(
-            0.0, cfg.lr, max(cfg.warmup_steps, 1), max(cfg.lr_decay_steps, cfg.warmup_steps + 1), cfg.lr_min
+            0.0,
+            cfg.lr,
+            max(cfg.warmup_steps, 1),
+            max(cfg.lr_decay_steps, cfg.warmup_steps + 1),
+            cfg.lr_min,
         )
     return loop.lr_schedule(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate)
 
@@ -56,7 +60,9 @@ def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainStat
     model = AutoEncoder(cfg.model)
     dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
     params = model.init(rng, dummy)["params"]
-    return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg)))
+    return train_state.TrainState.create(
+        apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg))
+    )
 
 
 def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
@@ -88,7 +94,13 @@ def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Itera
     step = start_step
     while True:
         for b in batch_iterator(
-            packed, cfg.batch_size, cfg.data.n_input, seed=cfg.seed, epoch=epoch, n_gt=cfg.n_gt, start=start
+            packed,
+            cfg.batch_size,
+            cfg.data.n_input,
+            seed=cfg.seed,
+            epoch=epoch,
+            n_gt=cfg.n_gt,
+            start=start,
         ):
             b = augment_batch(b, cfg.augment, np.random.default_rng([cfg.seed, 7, step]))
             step += 1
@@ -135,14 +147,26 @@ def resolve_data(cfg: C.EDConfig) -> pathlib.Path:
 
 
 def eval_config(cfg: C.EDConfig) -> EvalConfig:
-    return EvalConfig(n_input=cfg.data.n_input, eval_points=cfg.eval_points, batch_size=cfg.batch_size, seed=cfg.seed)
+    return EvalConfig(
+        n_input=cfg.data.n_input,
+        eval_points=cfg.eval_points,
+        batch_size=cfg.batch_size,
+        seed=cfg.seed,
+    )
 
 
 def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
-    """Trains (or resumes) the encoder-decoder in `workdir`; returns the final validation metrics."""
+    """Trains (or resumes) the encoder-decoder in `workdir`; returns the final validation
+    metrics."""
     workdir = pathlib.Path(workdir)
-    run = loop.open_run(workdir, cfg, create_train_state(cfg, jax.random.key(cfg.seed)),
-                        read_config=read_config, extends=("num_steps",), desc="train-ed")
+    run = loop.open_run(
+        workdir,
+        cfg,
+        create_train_state(cfg, jax.random.key(cfg.seed)),
+        read_config=read_config,
+        extends=("num_steps",),
+        desc="train-ed",
+    )
     ckpts, start, log = run.ckpts, run.start, run.log
     root = resolve_data(cfg)
     train = load_packed(root, "train")
@@ -209,7 +233,9 @@ def init_params(name_or_path: str, like):
     want = jax.tree.map(lambda a: a.shape, like)
     got = jax.tree.map(lambda a: a.shape, params)
     if want != got:
-        raise ValueError(f"--init-from {name_or_path}: its parameters are of another model than this config's")
+        raise ValueError(
+            f"--init-from {name_or_path}: its parameters are of another model than this config's"
+        )
     return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), params, like)
 
 
@@ -224,8 +250,12 @@ def read_config(d: dict) -> C.EDConfig:
 def load_ed(workdir: str | pathlib.Path, which: str = "best"):
     """(params, EDConfig) of a trained encoder-decoder run."""
     state, cfg = loop.load_run(
-        workdir, read_config, lambda c: create_train_state(c, jax.random.key(0)), which=which,
-        what="an encoder-decoder run", hint="run `make train-ed` first",
+        workdir,
+        read_config,
+        lambda c: create_train_state(c, jax.random.key(0)),
+        which=which,
+        what="an encoder-decoder run",
+        hint="run `make train-ed` first",
     )
     return state.params, cfg
 
@@ -234,15 +264,37 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description="Train the DPCG-Net encoder-decoder (N-DPC), eq. 1.")
     p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
     p.add_argument("--workdir", default=None, help="default: runs/ed-<config>")
-    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the embedded synthetic set)")
-    p.add_argument("--decoder", default=None, choices=C.DECODERS, help="train a baseline decoder instead of N-DPC")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset root in PCN layout (default: the embedded synthetic set)",
+    )
+    p.add_argument(
+        "--decoder",
+        default=None,
+        choices=C.DECODERS,
+        help="train a baseline decoder instead of N-DPC",
+    )
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
-    p.add_argument("--lr-decay-steps", type=int, default=None, metavar="N",
-                   help="override where the cosine decay ends (or the staircase period); a new run's setting")
-    p.add_argument("--init-from", default=None, metavar="NAME_OR_PATH",
-                   help="start a new run from saved parameters (shipped weights name, .npz, or a run folder), "
-                   "with a fresh optimiser; ignored when the workdir resumes")
-    p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first")
+    p.add_argument(
+        "--lr-decay-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="override where the cosine decay ends (or the staircase period); a new run's setting",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="NAME_OR_PATH",
+        help="start a new run from saved parameters (shipped weights name, .npz, or a run folder), "
+        "with a fresh optimiser; ignored when the workdir resumes",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: call jax.distributed.initialize() first",
+    )
     return p.parse_args(argv)
 
 
@@ -271,7 +323,10 @@ def main(argv=None) -> None:
     workdir = args.workdir or f"runs/ed-{args.config}"
     summary = loop.cli(lambda: train_and_evaluate(cfg, workdir), workdir, "train-ed")
     v = summary["val"]
-    print(f"done: {workdir}  step {summary['step']}  val EMD x10 {v['emd_x10']:.4f}  CD(paper) x1e3 {v['cd_paper_x1e3']:.3f}")
+    print(
+        f"done: {workdir}  step {summary['step']}  val EMD x10 {v['emd_x10']:.4f}  CD(paper) "
+        f"x1e3 {v['cd_paper_x1e3']:.3f}"
+    )
 
 
 if __name__ == "__main__":

@@ -13,8 +13,8 @@ import dataclasses
 import json
 import pathlib
 import time
+from collections.abc import Iterator
 from functools import partial
-from typing import Iterator
 
 import flax
 import jax
@@ -94,14 +94,23 @@ def make_gan_step(cfg: C.GANConfig):
             gx = state.g.apply_fn({"params": gp}, x)
             fake = d_state.apply_fn({"params": d_state.params}, x, gx)
             total, parts = generator_loss(
-                fake, y, gx, feature_loss=cfg.feature_loss, adv_weight=cfg.adv_weight, feat_weight=cfg.feat_weight
+                fake,
+                y,
+                gx,
+                feature_loss=cfg.feature_loss,
+                adv_weight=cfg.adv_weight,
+                feat_weight=cfg.feat_weight,
             )
             return total, (total, parts, gx)
 
         g_grads, (total, parts, gx) = jax.grad(g_loss_fn, has_aux=True)(state.g.params)
         metrics = {k: v[-1] for k, v in d_metrics.items()}
-        metrics.update(loss_g=total, g_adv=parts["adv"], g_feat=parts["feat"], l1_gx_y=jnp.abs(gx - y).mean())
-        new = state.replace(g=state.g.apply_gradients(grads=g_grads), d=d_state, step=state.step + 1)
+        metrics.update(
+            loss_g=total, g_adv=parts["adv"], g_feat=parts["feat"], l1_gx_y=jnp.abs(gx - y).mean()
+        )
+        new = state.replace(
+            g=state.g.apply_gradients(grads=g_grads), d=d_state, step=state.step + 1
+        )
         return new, metrics
 
     return gan_step
@@ -130,14 +139,26 @@ def pair_views(packed: PackedSplit, max_pairs: int | None, seed: int) -> np.ndar
     return np.sort(np.random.default_rng([seed, 7]).choice(views, max_pairs, replace=False))
 
 
-def features(ed_params, model_cfg: C.ModelConfig, packed: PackedSplit, n_input: int, seed: int, batch_size: int = 16, views=None):
+def features(
+    ed_params,
+    model_cfg: C.ModelConfig,
+    packed: PackedSplit,
+    n_input: int,
+    seed: int,
+    batch_size: int = 16,
+    views=None,
+):
     """x [V, D] for the partial views `views` (default all; resampled once, from `seed`) and
     y [M, D] for every complete cloud (a fixed random n_input-subset: the encoder was trained on
     n_input points)."""
     rng = np.random.default_rng(seed)
     views = np.arange(len(packed)) if views is None else views
-    partials = np.stack([resample(packed.partial(v), n_input, rng) for v in views]).astype(np.float32)
-    completes = np.stack([c[rng.choice(len(c), n_input, replace=False)] for c in packed.complete]).astype(np.float32)
+    partials = np.stack([resample(packed.partial(v), n_input, rng) for v in views]).astype(
+        np.float32
+    )
+    completes = np.stack(
+        [c[rng.choice(len(c), n_input, replace=False)] for c in packed.complete]
+    ).astype(np.float32)
     x = _encode_all(ed_params, model_cfg, partials, batch_size, "encode partials")
     y = _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes")
     return x, y
@@ -148,7 +169,9 @@ def pairs_per_step(cfg: C.GANConfig) -> int:
     return cfg.batch_size * cfg.d_steps
 
 
-def gan_batches(x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_step: int) -> Iterator[dict]:
+def gan_batches(
+    x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_step: int
+) -> Iterator[dict]:
     """Deterministic by (seed, step): epoch e uses permutation rng(seed, e)."""
     n = len(x)
     per = pairs_per_step(cfg)
@@ -180,14 +203,24 @@ def masked_items(completes: np.ndarray, labels: np.ndarray, ratio: float, seed: 
     return partials, completes, labels
 
 
-def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items, ecfg: EvalConfig,
-            desc="", dpcg_metrics: dict | None = None) -> dict:
+def compare(
+    ed_params,
+    g_params,
+    ed_cfg: C.EDConfig,
+    gan_cfg: C.GANConfig,
+    items,
+    ecfg: EvalConfig,
+    desc="",
+    dpcg_metrics: dict | None = None,
+) -> dict:
     """EMD x10 / CD of N-DPC (ED alone) and DPCG-Net (ED + G) on the same items.
 
     `dpcg_metrics`: DPCG-Net's `evaluate` on these items, where the caller already has it.
     """
     ned = lambda pts: complete_batch(ed_params, None, pts, model_cfg=ed_cfg.model)["dense"]  # noqa: E731
-    dpcg = lambda pts: complete_batch(ed_params, g_params, pts, model_cfg=ed_cfg.model, gan_cfg=gan_cfg)["dense"]  # noqa: E731
+    dpcg = lambda pts: complete_batch(
+        ed_params, g_params, pts, model_cfg=ed_cfg.model, gan_cfg=gan_cfg
+    )["dense"]  # noqa: E731
     a = evaluate(ned, *items, ecfg, desc=f"{desc} ned")
     b = dpcg_metrics
     if b is None:
@@ -199,7 +232,10 @@ def compare(ed_params, g_params, ed_cfg: C.EDConfig, gan_cfg: C.GANConfig, items
 
 
 def train_and_evaluate(
-    cfg: C.GANConfig, workdir: str | pathlib.Path, ed_workdir: str | pathlib.Path, data: str | None = None
+    cfg: C.GANConfig,
+    workdir: str | pathlib.Path,
+    ed_workdir: str | pathlib.Path,
+    data: str | None = None,
 ) -> dict:
     """Trains (or resumes) G and D on the frozen encoder of `ed_workdir`."""
     workdir = pathlib.Path(workdir)
@@ -208,8 +244,15 @@ def train_and_evaluate(
     dim = ed_cfg.model.gfv_dim
     ed_json = {"ed_workdir": str(pathlib.Path(ed_workdir).absolute()), "data_root": str(root)}
     state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
-    run = loop.open_run(workdir, cfg, state, read_config=read_config, extends=("epochs",),
-                        sidecars={"ed.json": ed_json}, desc="train-gan")
+    run = loop.open_run(
+        workdir,
+        cfg,
+        state,
+        read_config=read_config,
+        extends=("epochs",),
+        sidecars={"ed.json": ed_json},
+        desc="train-gan",
+    )
     ckpts, start, log = run.ckpts, run.start, run.log
 
     n_input = ed_cfg.data.n_input
@@ -221,14 +264,35 @@ def train_and_evaluate(
     t_feat = time.perf_counter() - t0
     y_of_pair = y[train.partial_model[views]]
     val_items = validation_items(val, cfg.n_val, cfg.seed)
-    vx = _encode_all(ed_params, ed_cfg.model, np.stack([resample(p, n_input, np.random.default_rng(cfg.seed)) for p in val_items[0]]).astype(np.float32), 16, "encode val")
-    vy = _encode_all(ed_params, ed_cfg.model, np.stack([c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)] for c in val_items[1]]).astype(np.float32), 16, "encode val gt")
+    vx = _encode_all(
+        ed_params,
+        ed_cfg.model,
+        np.stack(
+            [resample(p, n_input, np.random.default_rng(cfg.seed)) for p in val_items[0]]
+        ).astype(np.float32),
+        16,
+        "encode val",
+    )
+    vy = _encode_all(
+        ed_params,
+        ed_cfg.model,
+        np.stack(
+            [
+                c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)]
+                for c in val_items[1]
+            ]
+        ).astype(np.float32),
+        16,
+        "encode val gt",
+    )
 
     mesh = sharding.data_mesh()
     sharding.check_batch_size(cfg.batch_size, mesh)
     state = sharding.replicate(run.state, mesh)
     num_steps = cfg.epochs * loop.steps_per_epoch(len(x), pairs_per_step(cfg))
-    ecfg = EvalConfig(n_input=n_input, eval_points=ed_cfg.eval_points, batch_size=ed_cfg.batch_size, seed=cfg.seed)
+    ecfg = EvalConfig(
+        n_input=n_input, eval_points=ed_cfg.eval_points, batch_size=ed_cfg.batch_size, seed=cfg.seed
+    )
     gen = Generator(cfg, dim)
     l1_x = float(np.abs(vx - vy).mean())
 
@@ -236,10 +300,17 @@ def train_and_evaluate(
 
     def do_eval(s, step):
         gx = np.asarray(gen.apply({"params": s.g.params}, vx))
-        dense = lambda pts: complete_batch(ed_params, s.g.params, pts, model_cfg=ed_cfg.model, gan_cfg=cfg)["dense"]  # noqa: E731
+        dense = lambda pts: complete_batch(
+            ed_params, s.g.params, pts, model_cfg=ed_cfg.model, gan_cfg=cfg
+        )["dense"]  # noqa: E731
         m = evaluate(dense, *val_items, ecfg)
         last.update(step=step, metrics=m)
-        return {"l1_gx_y": float(np.abs(gx - vy).mean()), "l1_x_y": l1_x, "emd_x10": m["emd_x10"], "cd_paper_x1e3": m["cd_paper_x1e3"]}, m["emd_x10"]
+        return {
+            "l1_gx_y": float(np.abs(gx - vy).mean()),
+            "l1_x_y": l1_x,
+            "emd_x10": m["emd_x10"],
+            "cd_paper_x1e3": m["cd_paper_x1e3"],
+        }, m["emd_x10"]
 
     spec = loop.LoopSpec(
         num_steps=num_steps,
@@ -263,7 +334,10 @@ def train_and_evaluate(
     loop.plot_curves(
         workdir / "metrics.jsonl",
         workdir / "curves.png",
-        {"train": ["loss_d", "loss_g", "g_adv", "g_feat", "l1_gx_y"], "val": ["l1_gx_y", "l1_x_y", "emd_x10"]},
+        {
+            "train": ["loss_d", "loss_g", "g_adv", "g_feat", "l1_gx_y"],
+            "val": ["l1_gx_y", "l1_x_y", "emd_x10"],
+        },
     )
     g_params = state.g.params
     dpcg_depth = last["metrics"] if last.get("step") == int(state.step) else None
@@ -271,9 +345,18 @@ def train_and_evaluate(
         "step": int(state.step),
         "wall_s": wall,
         "feature_cache_s": t_feat,
-        "depth": compare(ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth",
-                         dpcg_metrics=dpcg_depth),
-        "mask80": compare(ed_params, g_params, ed_cfg, cfg, masked_items(val_items[1], val_items[2], 0.8, cfg.seed), ecfg, "mask80"),
+        "depth": compare(
+            ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth", dpcg_metrics=dpcg_depth
+        ),
+        "mask80": compare(
+            ed_params,
+            g_params,
+            ed_cfg,
+            cfg,
+            masked_items(val_items[1], val_items[2], 0.8, cfg.seed),
+            ecfg,
+            "mask80",
+        ),
     }
     (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
@@ -297,26 +380,50 @@ def read_config(d: dict) -> C.GANConfig:
 def load_gan(workdir: str | pathlib.Path, dim: int, which: str = "best"):
     """(g_params, GANConfig) of a trained GAN run."""
     state, cfg = loop.load_run(
-        workdir, read_config, lambda c: create_gan_state(c, dim, jax.random.key(0)), which=which,
-        what="a GAN run", hint="run `make train-gan` first",
+        workdir,
+        read_config,
+        lambda c: create_gan_state(c, dim, jax.random.key(0)),
+        which=which,
+        what="a GAN run",
+        hint="run `make train-gan` first",
     )
     return state.g.params, cfg
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder.")
+    p = argparse.ArgumentParser(
+        description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder."
+    )
     p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
-    p.add_argument("--ed-workdir", default=None, help="the encoder-decoder run to freeze (default runs/ed-<config>)")
+    p.add_argument(
+        "--ed-workdir",
+        default=None,
+        help="the encoder-decoder run to freeze (default runs/ed-<config>)",
+    )
     p.add_argument("--workdir", default=None, help="default: runs/gan-<config>")
-    p.add_argument("--data", default=None, help="dataset root in PCN layout (default: the ED run's data)")
+    p.add_argument(
+        "--data", default=None, help="dataset root in PCN layout (default: the ED run's data)"
+    )
     p.add_argument("--feature-loss", default=None, choices=C.FEATURE_LOSSES)
     p.add_argument("--chunk", type=int, default=None, help="discriminator chunk size d")
     p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: call jax.distributed.initialize() first",
+    )
     args = p.parse_args(argv)
     sharding.initialize(args.distributed)
     ed_cfg, cfg = C.preset(args.config)
-    overrides = {k: v for k, v in {"feature_loss": args.feature_loss, "chunk": args.chunk, "epochs": args.epochs}.items() if v is not None}
+    overrides = {
+        k: v
+        for k, v in {
+            "feature_loss": args.feature_loss,
+            "chunk": args.chunk,
+            "epochs": args.epochs,
+        }.items()
+        if v is not None
+    }
     cfg = dataclasses.replace(cfg, **overrides)
     ed_workdir = pathlib.Path(args.ed_workdir or f"runs/ed-{args.config}")
     workdir = args.workdir or f"runs/gan-{args.config}"
@@ -328,14 +435,19 @@ def main(argv=None) -> None:
             from dpcgjax.train import ed as ed_mod
 
             if args.data:
-                ed_cfg = dataclasses.replace(ed_cfg, data=dataclasses.replace(ed_cfg.data, root=args.data))
+                ed_cfg = dataclasses.replace(
+                    ed_cfg, data=dataclasses.replace(ed_cfg.data, root=args.data)
+                )
             ed_mod.train_and_evaluate(ed_cfg, ed_workdir)
         return train_and_evaluate(cfg, workdir, ed_workdir, args.data)
 
     s = loop.cli(body, workdir, "train-gan")
     for name in ("depth", "mask80"):
         r = s[name]
-        print(f"{name}: EMD x10 N-DPC {r['ned']['emd_x10']:.4f}  DPCG-Net {r['dpcg']['emd_x10']:.4f}  change {100 * r['rel_change_emd']:+.1f}%")
+        print(
+            f"{name}: EMD x10 N-DPC {r['ned']['emd_x10']:.4f}  DPCG-Net "
+            f"{r['dpcg']['emd_x10']:.4f}  change {100 * r['rel_change_emd']:+.1f}%"
+        )
 
 
 if __name__ == "__main__":

@@ -20,8 +20,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -190,7 +191,7 @@ class WorkdirInUse(RuntimeError):
     """Another process holds the workdir's lock."""
 
 
-_HELD: dict[pathlib.Path, "WorkdirLock"] = {}  # the locks this process holds, by path
+_HELD: dict[pathlib.Path, WorkdirLock] = {}  # the locks this process holds, by path
 
 
 class WorkdirLock:
@@ -293,10 +294,10 @@ class Run:
     """An opened run: its checkpoints (holding the workdir lock), restored state and log."""
 
     workdir: pathlib.Path
-    ckpts: "Checkpoints"
+    ckpts: Checkpoints
     state: PyTree
     start: int
-    log: "MetricsLog"
+    log: MetricsLog
 
 
 def open_run(

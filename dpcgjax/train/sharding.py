@@ -71,7 +71,9 @@ def replicate(tree: PyTree, mesh: jax.sharding.Mesh) -> PyTree:
 def check_batch_size(batch_size: int, mesh: jax.sharding.Mesh) -> None:
     n = mesh.devices.size
     if batch_size % n:
-        raise ValueError(f"batch size {batch_size} is not divisible by the {n} devices of the data mesh")
+        raise ValueError(
+            f"batch size {batch_size} is not divisible by the {n} devices of the data mesh"
+        )
 
 
 def split_rows(n: int, owners: Sequence[int]) -> dict[int, np.ndarray]:

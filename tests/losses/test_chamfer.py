@@ -66,7 +66,9 @@ def test_variants_relate_as_defined():
 
 @pytest.fixture(scope="module")
 def real_scans(shared_data):
-    return [read_points(shared_data / "pcn_demo" / f"{name}.pcd") for name in ("car", "chair", "lamp")]
+    return [
+        read_points(shared_data / "pcn_demo" / f"{name}.pcd") for name in ("car", "chair", "lamp")
+    ]
 
 
 def test_real_scans_padded_batch_matches_ckdtree(real_scans):
@@ -76,7 +78,9 @@ def test_real_scans_padded_batch_matches_ckdtree(real_scans):
 
     def pad(clouds_):
         size = max(len(c) for c in clouds_)
-        out = np.full((len(clouds_), size, 3), 1e3, np.float32)  # far padding would dominate if used
+        out = np.full(
+            (len(clouds_), size, 3), 1e3, np.float32
+        )  # far padding would dominate if used
         mask = np.zeros((len(clouds_), size), bool)
         for i, c in enumerate(clouds_):
             out[i, : len(c)], mask[i, : len(c)] = c, True
@@ -104,7 +108,9 @@ def test_brute_and_kdtree_pick_equally_near_neighbours(small_tiles):
     x, y = clouds(3, 2, 45, 70)
     ik, jk = chamfer_mod.nearest_indices(x, y, backend="kdtree")
     ib, jb = chamfer_mod.nearest_indices(x, y, backend="brute")
-    near = lambda p, q, i: np.linalg.norm(p - np.take_along_axis(q, np.asarray(i)[..., None], 1), axis=-1)
+    near = lambda p, q, i: np.linalg.norm(
+        p - np.take_along_axis(q, np.asarray(i)[..., None], 1), axis=-1
+    )
     np.testing.assert_allclose(near(x, y, ib), near(x, y, ik), rtol=1e-6)
     np.testing.assert_allclose(near(y, x, jb), near(y, x, jk), rtol=1e-6)
     assert (np.asarray(ib) == np.asarray(ik)).mean() > 0.99  # random clouds: no ties expected
@@ -127,7 +133,9 @@ def test_gradients_match_finite_differences(variant):
     want_x = fd_grad(lambda a: ref_chamfer(a, y64, variant), x64)
     want_y = fd_grad(lambda b: ref_chamfer(x64, b, variant), y64)
     for backend in BACKENDS:
-        gx, gy = jax.grad(lambda a, b: chamfer(a, b, variant, backend=backend)[0], argnums=(0, 1))(x, y)
+        gx, gy = jax.grad(
+            lambda a, b, backend=backend: chamfer(a, b, variant, backend=backend)[0], argnums=(0, 1)
+        )(x, y)
         np.testing.assert_allclose(gx[0], want_x, atol=2e-4, rtol=1e-3)
         np.testing.assert_allclose(gy[0], want_y, atol=2e-4, rtol=1e-3)
         assert np.abs(gx).sum() > 0 and np.abs(gy).sum() > 0
@@ -176,7 +184,9 @@ def test_compiles_once_for_repeated_same_shape_calls(backend):
     shape = (2, 23, 17)  # a shape no other test uses, so the first call must compile
     first = count_compiles(lambda: chamfer(*clouds(7, *shape), backend=backend).block_until_ready())
     assert sum("_chamfer" in n for n in first) == 1
-    again = count_compiles(lambda: [chamfer(*clouds(s, *shape), backend=backend).block_until_ready() for s in (8, 9)])
+    again = count_compiles(
+        lambda: [chamfer(*clouds(s, *shape), backend=backend).block_until_ready() for s in (8, 9)]
+    )
     assert again == []
 
 
@@ -210,8 +220,18 @@ def test_auto_backend_is_kdtree_on_cpu():
         (np.zeros((1, 5, 3)), np.full((1, 5, 3), np.inf), {}, "NaN or inf"),
         (np.zeros((1, 5, 3)), np.zeros((1, 5, 3)), {"variant": "l3"}, "variant"),
         (np.zeros((1, 5, 3)), np.zeros((1, 5, 3)), {"backend": "gpu"}, "backend"),
-        (np.zeros((1, 5, 3)), np.zeros((1, 5, 3)), {"x_mask": np.ones((1, 4), bool)}, r"x_mask must have shape \(1, 5\)"),
-        (np.zeros((1, 5, 3)), np.zeros((1, 5, 3)), {"y_mask": np.zeros((1, 5), bool)}, "no valid points"),
+        (
+            np.zeros((1, 5, 3)),
+            np.zeros((1, 5, 3)),
+            {"x_mask": np.ones((1, 4), bool)},
+            r"x_mask must have shape \(1, 5\)",
+        ),
+        (
+            np.zeros((1, 5, 3)),
+            np.zeros((1, 5, 3)),
+            {"y_mask": np.zeros((1, 5), bool)},
+            "no valid points",
+        ),
     ],
 )
 def test_bad_input_raises_clear_value_error(x, y, kwargs, match):

@@ -26,7 +26,10 @@ def exact(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def batch(n: int, kinds=("near", "far"), shapes=SHAPES):
-    pairs = [surface_pair(s, n, k, seed=i) for i, (s, k) in enumerate((s, k) for s in shapes for k in kinds)]
+    pairs = [
+        surface_pair(s, n, k, seed=i)
+        for i, (s, k) in enumerate((s, k) for s in shapes for k in kinds)
+    ]
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
 
 
@@ -57,7 +60,9 @@ def test_sparse_method_on_larger_far_pairs():
 
 def test_dense_sinkhorn_within_1pct_and_bounds(clouds512):
     x, y, ref = clouds512
-    value, lower, upper = (np.asarray(v) for v in emd(x, y, method="sinkhorn", eps_end=1e-3, return_bounds=True))
+    value, lower, upper = (
+        np.asarray(v) for v in emd(x, y, method="sinkhorn", eps_end=1e-3, return_bounds=True)
+    )
     np.testing.assert_allclose(value, ref, rtol=0.01)
     assert np.all(lower <= ref * (1 + 1e-5)), (lower, ref)
     assert np.all(upper >= ref * (1 - 1e-5)), (upper, ref)
@@ -69,7 +74,9 @@ def test_c_transform_bound_is_a_lower_bound_for_any_potential():
     ref = exact(x[None], y[None])[0]
     for seed in range(3):
         g = jnp.asarray(np.random.default_rng(seed).normal(size=200), jnp.float32)
-        assert float(E.c_transform_bound(jnp.asarray(x), jnp.asarray(y), g, (200, 200))) <= ref * (1 + 1e-6)
+        assert float(E.c_transform_bound(jnp.asarray(x), jnp.asarray(y), g, (200, 200))) <= ref * (
+            1 + 1e-6
+        )
 
 
 def test_train_mode_ranks_near_below_far():
@@ -127,9 +134,16 @@ def test_tiled_and_dense_paths_agree():
         dense_v = np.asarray(emd(x, y, readout=readout, **opts))
         tiled_v = np.asarray(emd(x, y, readout=readout, **tiled))
         np.testing.assert_allclose(tiled_v, dense_v, rtol=1e-4)
-    grad = lambda o: np.asarray(jax.grad(lambda a: emd(a, y, mode="train", **o).sum())(jnp.asarray(x)))
+    grad = lambda o: np.asarray(
+        jax.grad(lambda a: emd(a, y, mode="train", **o).sum())(jnp.asarray(x))
+    )
     train = dict(eps_end=0.05)
-    np.testing.assert_allclose(grad(dict(train, tile_threshold=64, tile_rows=64, tile_cols=128)), grad(train), rtol=1e-3, atol=1e-7)
+    np.testing.assert_allclose(
+        grad(dict(train, tile_threshold=64, tile_rows=64, tile_cols=128)),
+        grad(train),
+        rtol=1e-3,
+        atol=1e-7,
+    )
     _, lo_d, up_d = emd(x, y, return_bounds=True, **opts)
     _, lo_t, up_t = emd(x, y, return_bounds=True, **tiled)
     np.testing.assert_allclose(np.asarray(lo_t), np.asarray(lo_d), rtol=1e-4)
@@ -162,7 +176,9 @@ def test_one_compile_for_repeated_calls():
 
 def test_exact_method_under_jit():
     x, y = batch(64, kinds=("far",), shapes=("torus",))
-    np.testing.assert_allclose(np.asarray(jax.jit(lambda a, b: emd(a, b, method="exact"))(x, y)), exact(x, y), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(lambda a, b: emd(a, b, method="exact"))(x, y)), exact(x, y), rtol=1e-5
+    )
 
 
 @pytest.mark.parametrize(
@@ -206,5 +222,7 @@ def test_options_presets():
     assert E.options_for("eval") == E.EVAL and E.options_for("train") == E.TRAIN
     assert E.options_for("train", eps_end=0.02).eps_end == 0.02
     sched = E.eps_schedule(E.TRAIN)
-    assert sched[0] == pytest.approx(E.TRAIN.eps_start) and sched[-1] == pytest.approx(E.TRAIN.eps_end)
+    assert sched[0] == pytest.approx(E.TRAIN.eps_start) and sched[-1] == pytest.approx(
+        E.TRAIN.eps_end
+    )
     assert np.all(np.diff(sched) <= 0)

@@ -40,8 +40,9 @@ def test_complete_permutation_fills_unassigned_rows_exactly():
 
 def test_certified_method_brackets_exact_within_1pct():
     x, y = surface_pair("box", 512, "far", seed=1)
-    value, lower, upper = (float(v[0]) for v in emd(x[None], y[None], method="certified",
-                                                    return_bounds=True))
+    value, lower, upper = (
+        float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
+    )
     ref = exact(x, y)
     assert lower <= ref * (1 + 1e-6) <= upper * (1 + 1e-6)
     assert (upper - lower) / upper <= 0.01, (lower, upper, ref)

@@ -35,12 +35,18 @@ def test_stable_at_extreme_logits():
     # log(1 - sigmoid(100)) rounds to log(0) in float32; the logit form gives 100 for that
     # chunk and 0 for the other: each BCE averages to 50.
     np.testing.assert_allclose(discriminator_loss(-big, big), 0.5 * 50.0 + 0.5 * 50.0, rtol=1e-4)
-    np.testing.assert_allclose(discriminator_loss(jnp.full((1, 2), 100.0), jnp.full((1, 2), -100.0)), 0.0, atol=1e-6)
+    np.testing.assert_allclose(
+        discriminator_loss(jnp.full((1, 2), 100.0), jnp.full((1, 2), -100.0)), 0.0, atol=1e-6
+    )
     g = jax.grad(lambda r, f: discriminator_loss(r, f), argnums=(0, 1))(-big, big)
     assert all(np.isfinite(np.asarray(a)).all() for a in g)
     total, _ = generator_loss(jnp.full((1, 2), -100.0), jnp.zeros((1, 4)), jnp.zeros((1, 4)))
     np.testing.assert_allclose(total, 0.1 * 100.0, rtol=1e-4)
-    assert np.isfinite(np.asarray(jax.grad(lambda f: generator_loss(f, jnp.zeros((1, 4)), jnp.ones((1, 4)))[0])(big))).all()
+    assert np.isfinite(
+        np.asarray(
+            jax.grad(lambda f: generator_loss(f, jnp.zeros((1, 4)), jnp.ones((1, 4)))[0])(big)
+        )
+    ).all()
 
 
 def test_discriminator_accuracy_averages_chunk_probabilities():

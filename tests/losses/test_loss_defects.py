@@ -75,7 +75,7 @@ def test_masked_nan_padding_does_not_poison_chamfer():
     xm[0, 5] = False
     clean = chamfer(np.delete(x, 5, axis=1), y, backend="brute")
     for backend in ("brute", "kdtree"):
-        got = jax.jit(lambda a, b, m: chamfer(a, b, x_mask=m, backend=backend))(
+        got = jax.jit(lambda a, b, m, backend=backend: chamfer(a, b, x_mask=m, backend=backend))(
             _with_nan(x, 0), y, xm
         )
         np.testing.assert_allclose(np.asarray(got), np.asarray(clean), rtol=1e-5)

@@ -25,7 +25,9 @@ PAPER_NDPC_PARAMS = 7_362_052
 
 def test_paper_param_count_matches_hand_count():
     paper = preset("paper")[0].model
-    shapes = jax.eval_shape(AutoEncoder(paper).init, jax.random.key(0), jnp.zeros((1, 2048, 3)))["params"]
+    shapes = jax.eval_shape(AutoEncoder(paper).init, jax.random.key(0), jnp.zeros((1, 2048, 3)))[
+        "params"
+    ]
     assert count_params(shapes["encoder"]) == 1_149_825
     assert count_params(shapes["decoder"]) == 6_212_227
     assert count_params(shapes) == PAPER_NDPC_PARAMS
@@ -34,7 +36,8 @@ def test_paper_param_count_matches_hand_count():
 def test_paper_shapes_by_eval_shape():
     paper = preset("paper")[0].model
     out = jax.eval_shape(
-        lambda x: AutoEncoder(paper).init_with_output(jax.random.key(0), x)[0], jnp.zeros((2, 2048, 3))
+        lambda x: AutoEncoder(paper).init_with_output(jax.random.key(0), x)[0],
+        jnp.zeros((2, 2048, 3)),
     )
     assert out["gfv"].shape == (2, 1024)
     assert out["coarse"].shape == (2, 1024, 3)

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from dpcgjax.config import DECODERS, preset
-from dpcgjax.models.baselines import grid_shape, make_decoder, strided_coarse, tree_degrees, with_decoder
+from dpcgjax.models.baselines import (
+    grid_shape,
+    make_decoder,
+    strided_coarse,
+    tree_degrees,
+    with_decoder,
+)
 
 TINY = preset("tiny")[0].model
 PAPER = preset("paper")[0].model
@@ -39,7 +45,9 @@ def test_paper_sizes_by_eval_shape(name):
 def test_pcn_is_ndpc_without_local_features():
     gfv = jnp.zeros((1, TINY.gfv_dim))
     ndpc = jax.eval_shape(make_decoder(TINY).init, jax.random.key(0), gfv)["params"]
-    pcn = jax.eval_shape(make_decoder(with_decoder(TINY, "pcn")).init, jax.random.key(0), gfv)["params"]
+    pcn = jax.eval_shape(make_decoder(with_decoder(TINY, "pcn")).init, jax.random.key(0), gfv)[
+        "params"
+    ]
     assert set(ndpc) - set(pcn) == {"local"}
     lc = TINY.local_mlp[-1]
     assert ndpc["fold"]["first"]["kernel"].shape[0] == pcn["fold"]["first"]["kernel"].shape[0] + lc

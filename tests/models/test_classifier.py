@@ -21,4 +21,6 @@ def test_shapes_dropout_and_mask():
     # Padding with a mask changes nothing.
     padded = jnp.concatenate([pts, 100.0 + pts[:, :7]], axis=1)
     mask = jnp.arange(47)[None].repeat(2, 0) < 40
-    np.testing.assert_allclose(apply({"params": params}, padded, mask), eval_logits, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        apply({"params": params}, padded, mask), eval_logits, rtol=1e-5, atol=1e-5
+    )

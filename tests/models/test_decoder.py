@@ -75,13 +75,19 @@ def test_factorised_first_layer_equals_naive_concatenation():
     rng = np.random.default_rng(0)
     b, m, gg, lc, d = 2, 5, 4, 6, 7
     grid = np.asarray(grid_2d(2, 2, 0.05))
-    local, coarse, gfv = rng.normal(size=(b, m, lc)), rng.normal(size=(b, m, 3)), rng.normal(size=(b, d))
+    local, coarse, gfv = (
+        rng.normal(size=(b, m, lc)),
+        rng.normal(size=(b, m, 3)),
+        rng.normal(size=(b, d)),
+    )
     layer = ConcatDense(9)
     args = (grid[None, None], local[:, :, None], coarse[:, :, None], gfv[:, None, None])
     p = layer.init(jax.random.key(0), *args)["params"]
     p = {"kernel": p["kernel"], "bias": jnp.asarray(rng.normal(size=9))}  # a non-zero bias too
     fact = np.asarray(layer.apply({"params": p}, *args)).reshape(b, m * gg, 9)
-    np.testing.assert_allclose(fact, _naive_dense_first_layer(p, grid, local, coarse, gfv), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        fact, _naive_dense_first_layer(p, grid, local, coarse, gfv), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_decoder_matches_naive_numpy_forward():
@@ -94,7 +100,10 @@ def test_decoder_matches_naive_numpy_forward():
     g = TINY.grid_size
     s = TINY.grid_scale
     grid = np.array([[u, v] for u in np.linspace(-s, s, g) for v in np.linspace(-s, s, g)])
-    h = np.maximum(_naive_dense_first_layer(params["fold"]["first"], grid, local, ref_coarse, np.asarray(gfv)), 0)
+    h = np.maximum(
+        _naive_dense_first_layer(params["fold"]["first"], grid, local, ref_coarse, np.asarray(gfv)),
+        0,
+    )
     ref_dense = _np_mlp(params["fold"]["rest"], h) + np.repeat(ref_coarse, g * g, axis=1)
     np.testing.assert_allclose(dense, ref_dense, rtol=1e-4, atol=1e-5)
 
@@ -119,7 +128,15 @@ def test_gradients_match_finite_differences():
             coarse, dense = Decoder(TINY).apply({"params": params}, g)
             return jnp.sum(dense * w) + jnp.sum(coarse)
 
-        check_grads(f, (jnp.asarray(gfv, jnp.float64),), order=1, modes=["rev"], eps=1e-5, atol=1e-6, rtol=1e-5)
+        check_grads(
+            f,
+            (jnp.asarray(gfv, jnp.float64),),
+            order=1,
+            modes=["rev"],
+            eps=1e-5,
+            atol=1e-6,
+            rtol=1e-5,
+        )
 
 
 def test_local_features_carry_gradient_to_coarse_head():

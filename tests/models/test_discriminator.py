@@ -21,7 +21,9 @@ def test_equals_explicit_loop_over_chunks():
     n_layers = len(TINY_GAN.disc_mlp) + 1
     for b in range(3):
         for i in range(4):
-            h = np.concatenate([np.asarray(x[b, i * d : (i + 1) * d]), np.asarray(y[b, i * d : (i + 1) * d])])
+            h = np.concatenate(
+                [np.asarray(x[b, i * d : (i + 1) * d]), np.asarray(y[b, i * d : (i + 1) * d])]
+            )
             for j in range(n_layers):
                 h = h @ np.asarray(p[f"dense_{j}"]["kernel"]) + np.asarray(p[f"dense_{j}"]["bias"])
                 if j < n_layers - 1:
@@ -32,7 +34,9 @@ def test_equals_explicit_loop_over_chunks():
 def test_paper_shapes():
     cfg = preset("paper")[1]
     x = jnp.zeros((2, 1024))
-    logits, variables = jax.eval_shape(lambda a: Discriminator(cfg).init_with_output(jax.random.key(0), a, a), x)
+    logits, variables = jax.eval_shape(
+        lambda a: Discriminator(cfg).init_with_output(jax.random.key(0), a, a), x
+    )
     assert logits.shape == (2, 8)
     assert variables["params"]["mlp"]["dense_0"]["kernel"].shape == (256, 128)
 

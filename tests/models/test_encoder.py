@@ -29,7 +29,9 @@ def test_shapes_tiny_and_paper():
     params = Encoder(TINY).init(jax.random.key(0), pts)["params"]
     assert Encoder(TINY).apply({"params": params}, pts).shape == (2, TINY.gfv_dim)
     paper = preset("paper")[0].model
-    out = jax.eval_shape(lambda p: Encoder(paper).init_with_output(jax.random.key(0), p)[0], jnp.zeros((3, 2048, 3)))
+    out = jax.eval_shape(
+        lambda p: Encoder(paper).init_with_output(jax.random.key(0), p)[0], jnp.zeros((3, 2048, 3))
+    )
     assert out.shape == (3, 1024)
 
 
@@ -42,7 +44,9 @@ def test_attention_params_follow_sagan():
     assert att["value"]["kernel"].shape == (c, c)
     assert att["gamma"].shape == () and float(att["gamma"]) == 0.0
     no_att = dataclasses.replace(TINY, attention=False)
-    assert "attention" not in Encoder(no_att).init(jax.random.key(0), jnp.zeros((1, 8, 3)))["params"]
+    assert (
+        "attention" not in Encoder(no_att).init(jax.random.key(0), jnp.zeros((1, 8, 3)))["params"]
+    )
 
 
 def test_padded_masked_cloud_gives_unpadded_gfv():
@@ -75,7 +79,8 @@ def test_attention_is_active_and_permutation_invariant():
 
 
 def test_gfv_is_max_of_linear_features():
-    # The last enc_mlp2 layer is linear, so the GFV can be negative (the generator is linear to match).
+    # The last enc_mlp2 layer is linear, so the GFV can be negative (the generator is linear to
+    # match).
     pts = jax.random.normal(jax.random.key(0), (4, 64, 3))
     params = Encoder(TINY).init(jax.random.key(1), pts)["params"]
     gfv = Encoder(TINY).apply({"params": params}, pts)

@@ -11,7 +11,9 @@ TINY_GAN = preset("tiny")[1]
 
 def test_skip_structure_param_shapes_paper():
     cfg = preset("paper")[1]
-    params = jax.eval_shape(Generator(cfg, 1024).init, jax.random.key(0), jnp.zeros((1, 1024)))["params"]
+    params = jax.eval_shape(Generator(cfg, 1024).init, jax.random.key(0), jnp.zeros((1, 1024)))[
+        "params"
+    ]
     shapes = {k: v["kernel"].shape for k, v in params.items()}
     assert shapes == {
         "fc1": (1024, 512),  # x -> V1

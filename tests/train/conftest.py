@@ -11,7 +11,14 @@ def tiny_root(tmp_path_factory):
     from dpcgjax.data.build import build
 
     root = tmp_path_factory.mktemp("tinydata") / "synthetic"
-    return build(root, per_category=3, seed=0, workers=1, categories=("airplane", "chair", "table"), progress=False)
+    return build(
+        root,
+        per_category=3,
+        seed=0,
+        workers=1,
+        categories=("airplane", "chair", "table"),
+        progress=False,
+    )
 
 
 @pytest.fixture(scope="session")

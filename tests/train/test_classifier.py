@@ -40,7 +40,9 @@ def test_finished_run_reloads_without_training(tiny_root, tiny_run):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     loaded, cfg = clf.load_classifier(workdir)
     assert cfg == clf.preset("tiny")
-    np.testing.assert_array_equal(np.asarray(loaded["logits"]["kernel"]), np.asarray(params["logits"]["kernel"]))
+    np.testing.assert_array_equal(
+        np.asarray(loaded["logits"]["kernel"]), np.asarray(params["logits"]["kernel"])
+    )
     other = dataclasses.replace(clf.preset("tiny"), lr=1e-4)
     with pytest.raises(ValueError, match="another config"):
         clf.train_classifier(other, tiny_root, workdir)
@@ -52,7 +54,9 @@ def test_train_step_compiles_once_and_runs_are_deterministic(tiny_root):
     models = clf.training_models(train)
     batches = [clf.batch_at(train, models, cfg, s) for s in range(3)]
     assert batches[0]["points"].shape == (cfg.batch_size, cfg.n_points, 3)
-    np.testing.assert_array_equal(clf.batch_at(train, models, cfg, 1)["points"], batches[1]["points"])
+    np.testing.assert_array_equal(
+        clf.batch_at(train, models, cfg, 1)["points"], batches[1]["points"]
+    )
     assert not np.array_equal(batches[0]["points"], batches[1]["points"])
 
     def run():
@@ -64,7 +68,7 @@ def test_train_step_compiles_once_and_runs_are_deterministic(tiny_root):
         assert [n for n in names if "train_step" in n] == ["jit(train_step)"]
         return state.params, metrics
 
-    (p1, m1), (p2, m2) = run(), run()
+    (p1, m1), (p2, _) = run(), run()
     assert np.isfinite(float(m1["loss"]))
     for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -81,8 +85,10 @@ def test_predict_labels_takes_clouds_of_any_size(tiny_run):
     logits_one = clf.predict_logits(params, clouds, n_points=256, batch_size=32)
     np.testing.assert_allclose(logits_small, logits_one, rtol=1e-5, atol=1e-5)
     same = np.stack([c[:256] for c in clouds[1:3]])  # an array [K, N, 3] is accepted too
-    np.testing.assert_array_equal(clf.predict_labels(params, same, n_points=256),
-                                  clf.predict_labels(params, list(same), n_points=256))
+    np.testing.assert_array_equal(
+        clf.predict_labels(params, same, n_points=256),
+        clf.predict_labels(params, list(same), n_points=256),
+    )
 
 
 def test_bad_inputs_raise_value_errors(tiny_run, tiny_root, tmp_path):

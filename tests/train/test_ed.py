@@ -3,7 +3,6 @@
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -19,7 +18,10 @@ def _shapes(n: int, rng: np.random.Generator) -> np.ndarray:
     face = rng.integers(0, 3, n)
     box[np.arange(n), face] = np.sign(rng.uniform(-1, 1, n)) * 0.4
     a, b = rng.uniform(0, 2 * np.pi, (2, n))
-    torus = np.stack([(0.3 + 0.1 * np.cos(b)) * np.cos(a), 0.1 * np.sin(b), (0.3 + 0.1 * np.cos(b)) * np.sin(a)], 1)
+    torus = np.stack(
+        [(0.3 + 0.1 * np.cos(b)) * np.cos(a), 0.1 * np.sin(b), (0.3 + 0.1 * np.cos(b)) * np.sin(a)],
+        1,
+    )
     h = rng.uniform(-0.45, 0.45, n)
     cyl = np.stack([0.2 * np.cos(a), h, 0.2 * np.sin(a)], 1)
     return np.stack([sphere, box, torus, cyl]).astype(np.float32)
@@ -63,7 +65,10 @@ def _eq1(state, batch, n_coarse):
 
     out = state.apply_fn({"params": state.params}, batch["partial"])
     gt = batch["complete"]
-    return float(np.mean(emd(np.asarray(out["coarse"]), gt[:, :n_coarse])) + np.mean(chamfer(np.asarray(out["dense"]), gt)))
+    return float(
+        np.mean(emd(np.asarray(out["coarse"]), gt[:, :n_coarse]))
+        + np.mean(chamfer(np.asarray(out["dense"]), gt))
+    )
 
 
 def test_overfits_four_clouds():
@@ -92,6 +97,7 @@ def test_overfits_four_clouds():
     assert np.isfinite(float(m["loss"]))
     assert after < before / 5, (before, after)
 
+
 def _leaves_equal(a, b):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -116,7 +122,11 @@ def test_resume_is_bit_for_bit(tmp_path, tiny_ed_cfg, tiny_ed_run):
     resumed, _ = ed.load_ed(tmp_path, which="latest")
     straight, _ = ed.load_ed(tiny_ed_run, which="latest")
     _leaves_equal(resumed, straight)
-    loss = lambda d: [(r["step"], r["loss"]) for r in loop.read_metrics(d / "metrics.jsonl") if r["split"] == "train"]  # noqa: E731
+    loss = lambda d: [
+        (r["step"], r["loss"])
+        for r in loop.read_metrics(d / "metrics.jsonl")
+        if r["split"] == "train"
+    ]  # noqa: E731
     assert loss(tmp_path) == loss(tiny_ed_run)
 
 

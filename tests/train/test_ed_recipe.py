@@ -12,8 +12,14 @@ from dpcgjax.train import ed
 
 
 def test_cosine_schedule_warms_up_then_decays():
-    cfg = dataclasses.replace(C.preset("cpu")[0], lr=1e-3, lr_kind="cosine", warmup_steps=10,
-                              lr_decay_steps=110, lr_min=1e-5)
+    cfg = dataclasses.replace(
+        C.preset("cpu")[0],
+        lr=1e-3,
+        lr_kind="cosine",
+        warmup_steps=10,
+        lr_decay_steps=110,
+        lr_min=1e-5,
+    )
     sched = ed.lr_schedule(cfg)
     assert float(sched(0)) == pytest.approx(0.0)
     assert float(sched(5)) == pytest.approx(5e-4)
@@ -49,11 +55,16 @@ def test_init_from_a_run_starts_from_its_parameters(tmp_path, tiny_ed_cfg, tiny_
     got = ed.init_params(cfg.init_from, fresh.params)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(trained)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(fresh.params), jax.tree.leaves(trained)))
+    assert not all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(fresh.params), jax.tree.leaves(trained))
+    )
 
 
 def test_init_from_another_model_is_refused(tiny_ed_cfg, tiny_ed_run):
-    other = dataclasses.replace(tiny_ed_cfg, model=dataclasses.replace(tiny_ed_cfg.model, n_coarse=16))
+    other = dataclasses.replace(
+        tiny_ed_cfg, model=dataclasses.replace(tiny_ed_cfg.model, n_coarse=16)
+    )
     fresh = ed.create_train_state(other, jax.random.key(0))
     with pytest.raises(ValueError, match="another model"):
         ed.init_params(str(tiny_ed_run), fresh.params)
@@ -62,12 +73,16 @@ def test_init_from_another_model_is_refused(tiny_ed_cfg, tiny_ed_run):
 def test_new_run_from_init_from_trains_and_resumes_past_it(tmp_path, tiny_ed_cfg, tiny_ed_run):
     """A run started with init_from begins at step 0 from those parameters; a re-run resumes
     its own checkpoint instead of loading them again."""
-    cfg = dataclasses.replace(tiny_ed_cfg, init_from=str(tiny_ed_run), num_steps=4, eval_every=4, ckpt_every=2)
+    cfg = dataclasses.replace(
+        tiny_ed_cfg, init_from=str(tiny_ed_run), num_steps=4, eval_every=4, ckpt_every=2
+    )
     ed.train_and_evaluate(dataclasses.replace(cfg, num_steps=2), tmp_path)
     after2, _ = ed.load_ed(tmp_path, which="latest")
     ed.train_and_evaluate(cfg, tmp_path)
     after4, _ = ed.load_ed(tmp_path, which="latest")
-    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(after2), jax.tree.leaves(after4)))
+    assert any(
+        not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(after2), jax.tree.leaves(after4))
+    )
 
 
 def test_augmented_stream_is_deterministic_by_step(tiny_ed_cfg):
@@ -82,10 +97,27 @@ def test_augmented_stream_is_deterministic_by_step(tiny_ed_cfg):
 
 
 def test_command_line_overrides_reach_the_config():
-    args = ed.parse_args(["--config", "cpu-long", "--steps", "700", "--lr-decay-steps", "700",
-                          "--init-from", "runs/x", "--data", "data/other"])
+    args = ed.parse_args(
+        [
+            "--config",
+            "cpu-long",
+            "--steps",
+            "700",
+            "--lr-decay-steps",
+            "700",
+            "--init-from",
+            "runs/x",
+            "--data",
+            "data/other",
+        ]
+    )
     cfg = ed.config_from_args(args)
-    assert (cfg.num_steps, cfg.lr_decay_steps, cfg.init_from, cfg.data.root) == (700, 700, "runs/x", "data/other")
+    assert (cfg.num_steps, cfg.lr_decay_steps, cfg.init_from, cfg.data.root) == (
+        700,
+        700,
+        "runs/x",
+        "data/other",
+    )
     base = ed.config_from_args(ed.parse_args(["--config", "cpu-long"]))
     assert (base.num_steps, base.lr_decay_steps) == (4_000, 4_000)
     # the cosine then ends at the overridden step

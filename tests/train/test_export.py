@@ -100,5 +100,6 @@ def test_exported_inference_runs_like_the_function():
     exp = exported(params, None, points, model_cfg=cfg.model)
     got = exp.call(params, None, points)
     want = complete_batch(params, None, points, model_cfg=cfg.model)
-    np.testing.assert_allclose(np.asarray(got["dense"]), np.asarray(want["dense"]), rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(got["dense"]), np.asarray(want["dense"]), rtol=1e-5, atol=1e-6
+    )

@@ -76,7 +76,9 @@ def test_metrics_log_drops_rows_past_resume(tmp_path):
 def test_keyboard_interrupt_saves_then_resumes_identically(tmp_path):
     data = [jax.random.normal(jax.random.key(i), (2, 4)) for i in range(12)]
     step_fn = jax.jit(_step)
-    spec = loop.LoopSpec(num_steps=12, batch_size=2, ckpt_every=100, eval_every=100, meta={}, postfix=lambda m: {})
+    spec = loop.LoopSpec(
+        num_steps=12, batch_size=2, ckpt_every=100, eval_every=100, meta={}, postfix=lambda m: {}
+    )
     evaluate = lambda s, step: ({"score": 0.0}, 0.0)  # noqa: E731
 
     def interrupted(start):
@@ -97,7 +99,14 @@ def test_keyboard_interrupt_saves_then_resumes_identically(tmp_path):
     ck.close()
 
     straight = loop.run_loop(
-        spec, _state(), 0, step_fn, iter(data), evaluate, loop.Checkpoints(tmp_path / "b"), loop.MetricsLog(tmp_path / "b" / "m.jsonl")
+        spec,
+        _state(),
+        0,
+        step_fn,
+        iter(data),
+        evaluate,
+        loop.Checkpoints(tmp_path / "b"),
+        loop.MetricsLog(tmp_path / "b" / "m.jsonl"),
     )
     for a, b in zip(jax.tree.leaves(final.params), jax.tree.leaves(straight.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -118,8 +118,14 @@ def _launch_pair(root: pathlib.Path, out: pathlib.Path) -> list[subprocess.Popen
     )
     cmd = [sys.executable, "-c", WORKER, str(root), str(out)]
     return [
-        subprocess.Popen(cmd, cwd=REPO, env=dict(env, JAX_PROCESS_ID=str(i)), text=True,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        subprocess.Popen(
+            cmd,
+            cwd=REPO,
+            env=dict(env, JAX_PROCESS_ID=str(i)),
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         for i in range(2)
     ]
 

@@ -16,6 +16,7 @@ from dpcgjax.losses.emd.options import MODES, EMDOptions, options_for
 from dpcgjax.losses.emd.sinkhorn import sinkhorn_emd
 from dpcgjax.losses.emd.sparse import _sparse_batch
 
+
 class EMDResult(NamedTuple):
     """EMD of a batch with its certified bracket, each [B]: lower <= EMD <= upper.
 
@@ -69,7 +70,8 @@ def emd(x, y, *, mode: str = "eval", return_bounds: bool = False, **options):
         eps_end=1e-3, sweeps=20, tile_threshold=1024).
     Returns:
       [B] EMD values, or an `EMDResult(value, lower, upper)`, each [B], with return_bounds.
-      Eval: the exact value up to `exact_max` points, the certified c-transform lower bound above it.
+      Eval: the exact value up to `exact_max` points, the certified c-transform lower bound
+      above it.
       Train: the entropic dual (biased high by the entropy at eps_end; ranks like EMD).
 
     Raises:
@@ -140,11 +142,12 @@ def _warn_if_loose(lower: np.ndarray, upper: np.ndarray) -> None:
     if np.any(gap > GAP_WARN):
         worst = int(np.argmax(gap))
         warnings.warn(
-            f"emd: the sparse solver's bracket is loose for {int((gap > GAP_WARN).sum())} of {len(gap)} pairs "
-            f"(worst: pair {worst}, lower {lower[worst]:.4g}, upper {upper[worst]:.4g}); the value returned is the "
-            "lower bound. Use return_bounds=True, or EMD on random subsets of <= 2048 points (exact).",
+            f"emd: the sparse solver's bracket is loose for {int((gap > GAP_WARN).sum())} of "
+            f"{len(gap)} pairs "
+            f"(worst: pair {worst}, lower {lower[worst]:.4g}, upper {upper[worst]:.4g}); the "
+            "value returned is the "
+            "lower bound. Use return_bounds=True, or EMD on random subsets of <= 2048 points "
+            "(exact).",
             RuntimeWarning,
             stacklevel=3,
         )
-
-

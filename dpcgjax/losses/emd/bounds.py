@@ -25,7 +25,9 @@ def c_transform_bound(x, y, g, tiles) -> jnp.ndarray:
     return jnp.mean(f) + jnp.mean(hardmin(y, x, f, tiles))
 
 
-def rounded_plan_bound(x, y, f, g, eps, tiles, *, row_lse=None, col_lse=None, plan_cost=None) -> jnp.ndarray:
+def rounded_plan_bound(
+    x, y, f, g, eps, tiles, *, row_lse=None, col_lse=None, plan_cost=None
+) -> jnp.ndarray:
     """Certified upper bound: the cost of the plan of (f, g) rounded onto the marginals.
 
     Rows, then columns, are scaled down to mass at most 1/N, and the missing mass is spread
@@ -53,4 +55,3 @@ def rounded_plan_bound(x, y, f, g, eps, tiles, *, row_lse=None, col_lse=None, pl
     err_r, err_c = jnp.maximum(err_r, 0.0), jnp.maximum(err_c, 0.0)
     spread = _bilinear_cost(x, y, err_r, err_c, tiles) / jnp.maximum(err_r.sum(), 1e-30)
     return plan_cost(f1, g1, eps) + spread
-

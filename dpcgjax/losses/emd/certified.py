@@ -136,8 +136,9 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
     xj, yj = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[: min(opts.coarse, n)], jnp.int32)
     guide = coarse_guide(xj, yj, sub, opts)
-    ridx, rcost, _, _ = candidate_sets(x, y, np.asarray(guide[2]), np.asarray(guide[3]),
-                                       opts.k_near, opts.k_moved, opts.k_cap)
+    ridx, rcost, _, _ = candidate_sets(
+        x, y, np.asarray(guide[2]), np.asarray(guide[3]), opts.k_near, opts.k_moved, opts.k_cap
+    )
     fin = np.isfinite(rcost)
     rows = np.broadcast_to(np.arange(n)[:, None], ridx.shape)[fin].astype(np.int64)
     cols = ridx[fin].astype(np.int64)
@@ -148,8 +149,9 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
     for rnd in range(opts.rounds):
         idx, cost = _graph(x64, y64, rows, cols, n)
         for eps in levels if rnd == 0 else levels[-1:]:
-            person, price, _ = auction(idx, cost, price, jnp.float32(eps), jnp.float32(span),
-                                       opts.auction_iters)
+            person, price, _ = auction(
+                idx, cost, price, jnp.float32(eps), jnp.float32(span), opts.auction_iters
+            )
         perm = complete_permutation(x64, y64, np.asarray(person))
         up = float(np.linalg.norm(x64 - y64[perm], axis=1).mean())
         if up < upper:

@@ -32,5 +32,6 @@ def exact_emd(x, y) -> jnp.ndarray:
     jit; no gradient). O(N^3) on the host: ~0.1 s at 1024, ~0.7 s at 2048, minutes at 16384.
     x, y: [B, N, 3] -> [B]."""
     out = jax.ShapeDtypeStruct((x.shape[0],), jnp.float32)
-    return hostcall.pure_callback(_lsa_host, out, lax.stop_gradient(x), lax.stop_gradient(y), vmap_method="sequential")
-
+    return hostcall.pure_callback(
+        _lsa_host, out, lax.stop_gradient(x), lax.stop_gradient(y), vmap_method="sequential"
+    )

@@ -57,7 +57,11 @@ def blockwise(a, b, rows, cols, step, init, tiles: tuple[int, int]):
     m, k = a.shape[0], b.shape[0]
     tr, tc = min(tiles[0], m), min(tiles[1], k)
     tree = jax.tree_util.tree_map
-    col_blocks = (blocks(b, tc, 0.0), tree(lambda c: blocks(c, tc, 0), cols), blocks(jnp.ones(k, bool), tc, False))
+    col_blocks = (
+        blocks(b, tc, 0.0),
+        tree(lambda c: blocks(c, tc, 0), cols),
+        blocks(jnp.ones(k, bool), tc, False),
+    )
 
     def row_block(args):
         a_blk, r_blk = args
@@ -105,7 +109,9 @@ def softmin(a, b, pot_b, eps, tiles) -> jnp.ndarray:
         run_max, run_sum = carry
         z = jnp.where(valid[None, :], (p[None, :] - cost) / eps, -jnp.inf)
         new_max = jnp.maximum(run_max, z.max(axis=1))
-        run_sum = run_sum * jnp.exp(run_max - new_max) + jnp.sum(jnp.exp(z - new_max[:, None]), axis=1)
+        run_sum = run_sum * jnp.exp(run_max - new_max) + jnp.sum(
+            jnp.exp(z - new_max[:, None]), axis=1
+        )
         return new_max, run_sum
 
     init = lambda t: (jnp.full((t,), -jnp.inf, a.dtype), jnp.zeros((t,), a.dtype))
@@ -117,7 +123,9 @@ def hardmin(a, b, pot_b, tiles) -> jnp.ndarray:
     """The c-transform min_j (C_ij - pot_b_j) on C = dist(a, b): [M, 3], [K, 3], [K] -> [M]."""
 
     def step(run_min, cost, a_blk, b_blk, r, p, valid):
-        return jnp.minimum(run_min, jnp.where(valid[None, :], cost - p[None, :], jnp.inf).min(axis=1))
+        return jnp.minimum(
+            run_min, jnp.where(valid[None, :], cost - p[None, :], jnp.inf).min(axis=1)
+        )
 
     return blockwise(a, b, (), pot_b, step, lambda t: jnp.full((t,), jnp.inf, a.dtype), tiles)
 
@@ -163,4 +171,3 @@ def _bilinear_cost(a, b, u, v, tiles) -> jnp.ndarray:
         return acc + jnp.sum(jnp.where(valid[None, :], cost * c[None, :], 0.0), axis=1)
 
     return jnp.dot(u, blockwise(a, b, (), v, step, lambda t: jnp.zeros((t,), a.dtype), tiles))
-

@@ -88,28 +88,48 @@ class EMDOptions:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.readout not in READOUTS:
             raise ValueError(f"readout must be one of {READOUTS}, got {self.readout!r}")
-        for lo, hi in (("eps_end", "eps_start"), ("refine_end", "refine_mid"), ("refine_mid", "coarse_eps")):
+        for lo, hi in (
+            ("eps_end", "eps_start"),
+            ("refine_end", "refine_mid"),
+            ("refine_mid", "coarse_eps"),
+        ):
             if not 0.0 < getattr(self, lo) <= getattr(self, hi):
-                raise ValueError(f"need 0 < {lo} <= {hi}, got {lo}={getattr(self, lo)}, {hi}={getattr(self, hi)}")
+                raise ValueError(
+                    f"need 0 < {lo} <= {hi}, got {lo}={getattr(self, lo)}, {hi}={getattr(self, hi)}"
+                )
         if not 0.0 < self.eps_factor < 1.0:
             raise ValueError(f"eps_factor must lie in (0, 1), got {self.eps_factor}")
         if self.scale is not None and not self.scale > 0:
-            raise ValueError(f"scale must be > 0 (a length) or None (the diameter), got {self.scale}")
+            raise ValueError(
+                f"scale must be > 0 (a length) or None (the diameter), got {self.scale}"
+            )
         if not 0.0 < self.omega < 2.0:
             raise ValueError(f"omega must lie in (0, 2) for Sinkhorn to converge, got {self.omega}")
-        positive = ("sweeps", "final_sweeps", "tile_rows", "tile_cols", "tile_threshold", "k_near", "coarse")
+        positive = (
+            "sweeps",
+            "final_sweeps",
+            "tile_rows",
+            "tile_cols",
+            "tile_threshold",
+            "k_near",
+            "coarse",
+        )
         positive += ("refine_sweeps", "refine_final", "k_cap")
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
         if self.exact_max < 0 or self.k_moved < 0:
-            raise ValueError(f"exact_max and k_moved must be >= 0, got {self.exact_max}, {self.k_moved}")
+            raise ValueError(
+                f"exact_max and k_moved must be >= 0, got {self.exact_max}, {self.k_moved}"
+            )
 
 
 # The metric: accurate. The loss: a short schedule that stops near the point spacing of a
 # 1024-point cloud, cheap enough for batch 32 every training step.
 EVAL = EMDOptions()
-TRAIN = EMDOptions(method="sinkhorn", eps_start=0.25, eps_end=0.01, sweeps=2, final_sweeps=6, readout="entropic")
+TRAIN = EMDOptions(
+    method="sinkhorn", eps_start=0.25, eps_end=0.01, sweeps=2, final_sweeps=6, readout="entropic"
+)
 PRESETS = {"eval": EVAL, "train": TRAIN}
 
 
@@ -134,4 +154,3 @@ def _schedule(start: float, end: float, factor: float, sweeps: int, final: int) 
     levels = max(0, math.ceil(math.log(end / start) / math.log(factor)))
     decay = [max(end, start * factor**k) for k in range(levels)]
     return np.asarray(np.repeat(decay, sweeps).tolist() + [end] * final, np.float32)
-

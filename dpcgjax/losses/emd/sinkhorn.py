@@ -54,7 +54,9 @@ def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=
     else:
         rows = lambda g, e: softmin(x, y, g, e, tiles)
         cols = lambda f, e: softmin(y, x, f, e, tiles)
-    f, g = (jnp.zeros(x.shape[0], x.dtype), jnp.zeros(y.shape[0], x.dtype)) if init is None else init
+    f, g = (
+        (jnp.zeros(x.shape[0], x.dtype), jnp.zeros(y.shape[0], x.dtype)) if init is None else init
+    )
 
     def sweep(carry, eps):
         f, g = carry
@@ -93,6 +95,7 @@ def _entropic_bwd(tiles, res, ct):
 
 entropic_value.defvjp(_entropic_fwd, _entropic_bwd)
 
+
 def _centre(x, y):
     """Shifts both clouds of a pair by their joint centroid (distances unchanged)."""
     c = lax.stop_gradient(jnp.concatenate([x, y], axis=0).mean(axis=0))
@@ -115,12 +118,20 @@ def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
     )
     f, g, eps = lax.stop_gradient((f, g, eps))
     want_lower = with_bounds or opts.readout == "lower"
-    lower = c_transform_bound(lax.stop_gradient(x), lax.stop_gradient(y), g, tiles) if want_lower else jnp.nan
+    lower = (
+        c_transform_bound(lax.stop_gradient(x), lax.stop_gradient(y), g, tiles)
+        if want_lower
+        else jnp.nan
+    )
     if opts.readout == "lower":
         value = lower
     else:
         value = entropic_value(x, y, f, g, eps, tiles)
-    upper = rounded_plan_bound(lax.stop_gradient(x), lax.stop_gradient(y), f, g, eps, tiles) if with_bounds else jnp.nan
+    upper = (
+        rounded_plan_bound(lax.stop_gradient(x), lax.stop_gradient(y), f, g, eps, tiles)
+        if with_bounds
+        else jnp.nan
+    )
     return value, lower, upper
 
 
@@ -135,4 +146,3 @@ def sinkhorn_emd(x, y, opts: EMDOptions = EVAL, with_bounds: bool = False):
       value [B], lower [B], upper [B] (nan where not computed).
     """
     return lax.map(lambda p: _sinkhorn_pair(p[0], p[1], opts, with_bounds), (x, y))
-

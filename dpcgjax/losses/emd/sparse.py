@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -82,8 +81,14 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int, cap: int | None = No
     kn, km = min(k_near, n), min(k_moved, n)
     tree_y, tree_x = cKDTree(y), cKDTree(x)
     own = np.arange(n)
-    pairs = [(own, tree_y.query(x, kn, workers=-1)[1]), (own, tree_y.query(tx, km, workers=-1)[1]) if km else None]
-    pairs += [(tree_x.query(y, kn, workers=-1)[1], own), (tree_x.query(ty, km, workers=-1)[1], own) if km else None]
+    pairs = [
+        (own, tree_y.query(x, kn, workers=-1)[1]),
+        (own, tree_y.query(tx, km, workers=-1)[1]) if km else None,
+    ]
+    pairs += [
+        (tree_x.query(y, kn, workers=-1)[1], own),
+        (tree_x.query(ty, km, workers=-1)[1], own) if km else None,
+    ]
     rows, cols = [], []
     for p in filter(None, pairs):
         r, c = np.broadcast_arrays(p[0].reshape(n, -1), p[1].reshape(n, -1))
@@ -214,10 +219,17 @@ def sparse_emd_pair(x, y, opts: EMDOptions, with_upper: bool = False):
     # A fixed permutation: deterministic, and a subsample that ignores any input order.
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[: min(opts.coarse, n)], jnp.int32)
     f, g, tx, ty = coarse_guide(x, y, sub, opts)
-    stage1 = _schedule(opts.coarse_eps, opts.refine_mid, opts.eps_factor, opts.refine_sweeps, opts.refine_sweeps)
-    stage2 = _schedule(2 * opts.refine_mid, opts.refine_end, opts.eps_factor, opts.refine_sweeps, opts.refine_final)
+    stage1 = _schedule(
+        opts.coarse_eps, opts.refine_mid, opts.eps_factor, opts.refine_sweeps, opts.refine_sweeps
+    )
+    stage2 = _schedule(
+        2 * opts.refine_mid, opts.refine_end, opts.eps_factor, opts.refine_sweeps, opts.refine_final
+    )
     for sched in (stage1, stage2):
-        sets = tuple(jnp.asarray(a) for a in candidate_sets(x, y, tx, ty, opts.k_near, opts.k_moved, opts.k_cap))
+        sets = tuple(
+            jnp.asarray(a)
+            for a in candidate_sets(x, y, tx, ty, opts.k_near, opts.k_moved, opts.k_cap)
+        )
         f, g, eps, tx, ty = _refine_stage(x, y, sets, f, g, jnp.asarray(sched), opts.omega)
     tiles = (opts.tile_rows, opts.tile_cols)
     lower, upper = _sparse_readout(x, y, sets, f, g, eps, tiles, with_upper)
@@ -234,7 +246,9 @@ def _sparse_batch(x, y, opts: EMDOptions, with_upper: bool):
 
     x, y = np.asarray(x, np.float32), np.asarray(y, np.float32)
     lower, upper = [], []
-    for b in tqdm(range(x.shape[0]), desc="emd", disable=not _show_progress(opts, x.shape[1]), leave=False):
+    for b in tqdm(
+        range(x.shape[0]), desc="emd", disable=not _show_progress(opts, x.shape[1]), leave=False
+    ):
         c = np.concatenate([x[b], y[b]]).mean(axis=0)
         lo, up = sparse_emd_pair(x[b] - c, y[b] - c, opts, with_upper)
         lower.append(lo)
