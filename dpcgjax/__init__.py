@@ -3,7 +3,7 @@
 The notebook API:
 
     import dpcgjax
-    completer = dpcgjax.load("cpu")                  # shipped weights, ED + G
+    completer = dpcgjax.load()                       # shipped weights (cpu-long), ED + G
     dense = completer.complete(points)               # [N, 3] -> [16384, 3], in the input's frame
     dpcgjax.emd(x, y); dpcgjax.chamfer(x, y, variant="l1"); dpcgjax.fscore(x, y)
     dpcgjax.read_points("scan.pcd"); dpcgjax.write_points("out.ply", dense)

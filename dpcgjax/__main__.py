@@ -9,6 +9,8 @@ import argparse
 import pathlib
 import sys
 
+from dpcgjax.api import DEFAULT_WEIGHTS
+
 OUT_FORMATS = (".pcd", ".ply", ".npy", ".xyz")
 
 
@@ -109,7 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="output file (.pcd/.ply/.npy/.xyz) for one input, a directory for several",
     )
     c.add_argument(
-        "--weights", default="cpu", help="shipped weights name, a weights .npz, or a run directory"
+        "--weights",
+        default=DEFAULT_WEIGHTS,
+        help=f"shipped weights name (default {DEFAULT_WEIGHTS}), a weights .npz or a run folder",
     )
     c.add_argument(
         "--model",
@@ -131,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="runs/demo",
         help="default: runs/demo (untracked); --out results/demo refreshes the committed figure",
     )
-    d.add_argument("--weights", default="cpu")
+    d.add_argument("--weights", default=DEFAULT_WEIGHTS)
     d.set_defaults(fn=cmd_demo)
     e = sub.add_parser("export-weights", help="pack trained runs into a small float16 weights file")
     e.add_argument("--ed", required=True)

@@ -24,6 +24,8 @@ from dpcgjax.data.pipeline import resample
 MIN_POINTS = 32
 MIN_EXTENT = 0.05  # a cloud inside the training box but smaller than this is rescaled (`auto`)
 WEIGHTS_DIR = pathlib.Path(__file__).parent / "weights"
+# What `load()`, `dpcgjax complete` and `dpcgjax demo` use: the longest-trained shipped pair.
+DEFAULT_WEIGHTS = "cpu-long"
 
 
 @dataclass(frozen=True)
@@ -113,7 +115,7 @@ class Completer:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | pathlib.Path = "cpu", *, model: str = "dpcg", batch_size: int = 8
+        cls, path: str | pathlib.Path = DEFAULT_WEIGHTS, *, model: str = "dpcg", batch_size: int = 8
     ) -> Completer:
         """Loads shipped weights by name (`"cpu"`), a weights `.npz`, a GAN run directory
         (its ED run is found through `ed.json`) or an ED run directory (`model="ned"`)."""
@@ -189,8 +191,9 @@ def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
-def load(name_or_path: str | pathlib.Path = "cpu", **kw) -> Completer:
-    """`dpcgjax.load("cpu")`: the shipped DPCG-Net trained on the embedded synthetic benchmark."""
+def load(name_or_path: str | pathlib.Path = DEFAULT_WEIGHTS, **kw) -> Completer:
+    """`dpcgjax.load()`: the shipped DPCG-Net trained longest (`DEFAULT_WEIGHTS`); `"cpu"` is
+    the pair that the experiments' tables compare at the baselines' budget."""
     return Completer.from_checkpoint(name_or_path, **kw)
 
 

@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+import dpcgjax
 from dpcgjax.api import (
     WEIGHTS_DIR,
     Completer,
@@ -285,3 +286,13 @@ def test_an_unknown_experiment_model_is_named_as_a_model(tmp_path, capsys):
         masking_sweep.main(argv)
     err = capsys.readouterr().err
     assert e.value.code == 2 and "--models" in err and "foo" in err and "--decoder" not in err
+
+
+def test_the_default_weights_are_shipped_and_used_by_load_and_the_cli():
+    from dpcgjax import __main__ as cli
+    from dpcgjax.api import DEFAULT_WEIGHTS, resolve_checkpoint
+
+    assert resolve_checkpoint(DEFAULT_WEIGHTS) == WEIGHTS_DIR / f"{DEFAULT_WEIGHTS}.npz"
+    args = cli.build_parser().parse_args(["complete", "scan.pcd", "-o", "out.ply"])
+    assert args.weights == DEFAULT_WEIGHTS
+    assert dpcgjax.load.__defaults__[0] == DEFAULT_WEIGHTS
