@@ -166,6 +166,12 @@ class Peak:
 # ----------------------------------------------------------------------------- timing
 
 
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages as a figure is taken: above the core count, the
+    machine was shared and the figure reads low."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
 def _timed(fn: Callable[[], object]) -> float:
     t0 = time.perf_counter()
     fn()
@@ -193,10 +199,12 @@ def interleaved(
 class JaxStep:
     """The real ED train step on a fixed batch, compiled once ahead of time; a call runs a step."""
 
-    def __init__(self, cfg: C.EDConfig, batch: dict):
+    def __init__(self, cfg: C.EDConfig, batch: dict, params=None):
         self.cfg = cfg
         self.batch = jax.device_put(batch)
         self.state = create_train_state(cfg, jax.random.key(cfg.seed))
+        if params is not None:
+            self.state = self.state.replace(params=params)
         t0 = time.perf_counter()
         self.compiled = make_train_step(cfg).lower(self.state, self.batch).compile()
         self.compile_s = time.perf_counter() - t0
@@ -233,6 +241,7 @@ def step_record(name: str, step: JaxStep, times: list[float], peak: float) -> di
         mfu_xla=step.flops_xla / t / peak,
         mfu_model=step.flops_model / t / peak,
         times_s=times,
+        load_avg=load_average(),
     )
 
 
@@ -252,17 +261,30 @@ def torch_record(
         samples_per_s=b / t,
         issue_samples_per_s=issue,
         times_s=times,
+        load_avg=load_average(),
     )
 
 
 # ----------------------------------------------------------------------------- sections
 
 
+def shipped_params(name: str):
+    """The shipped weights of preset `name` (float32), or None where none are shipped. A random
+    network's outputs bunch up, and the chamfer's kd-tree search then costs several times what
+    it costs in training; trained outputs keep the step's time what a training run sees."""
+    from dpcgjax.api import WEIGHTS_DIR, load_weights
+
+    path = WEIGHTS_DIR / f"{name}.npz"
+    if not path.exists():
+        return None
+    return jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), load_weights(path)[0])
+
+
 def bench_step(name: str, cfg: C.EDConfig, batch_size: int, steps: int, peak: Peak) -> dict:
     """Samples/s and MFU of the ED train step of `cfg` at `batch_size`."""
     cfg = dataclasses.replace(cfg, batch_size=batch_size)
     n_gt = cfg.n_gt or 16384
-    step = JaxStep(cfg, make_batch(batch_size, cfg.data.n_input, n_gt))
+    step = JaxStep(cfg, make_batch(batch_size, cfg.data.n_input, n_gt), shipped_params(name))
     peak.measure()
     times = interleaved({"jax": (step, 1)}, steps, desc=f"step[{name}]")["jax"]
     return step_record(name, step, times, peak.value)
@@ -340,6 +362,7 @@ def bench_inference(name: str, cfg: C.EDConfig, batch_size: int, reps: int, with
         clouds_per_s=batch_size / t,
         first_call_s=first,
         reps=reps,
+        load_avg=load_average(),
     )
 
 
@@ -425,12 +448,15 @@ def _bind(compiled, args):
 
 
 NOTES = [
-    "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) and "
-    "omits "
-    "custom calls (chamfer's cKDTree kNN is a pure_callback): a lower bound on the step's work",
+    "flops_xla counts a loop body once (Sinkhorn's lax.scan over sweeps, lax.map over pairs) "
+    "and omits custom calls (chamfer's cKDTree kNN is a pure_callback): a lower bound on the "
+    "step's work",
     "flops_model = 3 x the network's forward matmul FLOPs (forward_matmul_flops); losses not "
     "included",
-    "weights are random: times do not depend on them except through the kNN searches",
+    "the cpu step starts from the shipped cpu weights, the others from random weights: times "
+    "depend on them only through the kNN searches, which random outputs slow down",
+    "load_avg: the 1/5/15-minute load averages as each figure was taken (2 cores: above 2, the "
+    "machine was shared)",
 ]
 
 
@@ -503,6 +529,7 @@ def run(
                 batch=cfg.batch_size,
                 peak_flops=peak.measure(),
                 parts=profile_step(cfg, cfg.batch_size, reps=3),
+                load_avg=load_average(),
             )
             section_done()
     res["complete"] = True
@@ -551,14 +578,14 @@ def format_report(res: dict) -> str:
         "ED train step (forward + grad + Adam)",
         f"{'case':>6} {'fw':>5} {'B':>3} {'step s':>8} {'samples/s':>9} {'GFLOP xla':>9} "
         f"{'GFLOP mdl':>9} "
-        f"{'MFU xla':>7} {'MFU mdl':>7} {'compile s':>9}",
+        f"{'MFU xla':>7} {'MFU mdl':>7} {'compile s':>9} {'load':>5}",
     ]
     for r in res["train"]:
         lines.append(
             f"{r['case']:>6} {'jax':>5} {r['batch']:>3} {r['step_s']:>8.3f} "
             f"{r['samples_per_s']:>9.3f} "
             f"{r['flops_xla'] / gf:>9.1f} {r['flops_model'] / gf:>9.1f} {r['mfu_xla']:>7.1%} "
-            f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f}"
+            f"{r['mfu_model']:>7.1%} {r['compile_s']:>9.1f} {r.get('load_avg', ['-'])[0]:>5}"
         )
     for r in res["torch"]:
         lines.append(

@@ -2,6 +2,11 @@
 encoder-decoder (where it started) scored on the same validation items.
 
     python -m experiments.learning_curve [--run runs/ed-cpu-long] [--start cpu]
+        [--then runs/ed-cpu-wide]
+
+`--then` adds a later sitting that started (`--init-from`) from the run's best checkpoint. Its
+own validation rows are on its own data's validation split; its best and latest checkpoints are
+also scored on the first run's validation items, so that the curve stays on one set.
 
 Writes results/learning_curve.png and results/learning_curve.md.
 """
@@ -16,38 +21,54 @@ from dpcgjax import config as C
 from dpcgjax.train import loop
 
 
-def start_point(name: str, cfg: C.EDConfig) -> dict:
-    """The validation figures of the weights the run started from, with the run's own eval."""
-    from dpcgjax.api import load_weights, resolve_checkpoint
+def run_config(run: pathlib.Path) -> C.EDConfig:
+    return C.from_dict(C.EDConfig, json.loads((run / "config.json").read_text()))
+
+
+def validation_score(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
+    """EMD x10 and CD-L1 x1e3 of `params` on `cfg`'s validation items, with `cfg`'s eval."""
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.evaluation import evaluate
     from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
 
-    params, start_cfg, _, _ = load_weights(resolve_checkpoint(name))
     items = validation_items(load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed)
-    m = evaluate(_predictor(params, start_cfg.model), *items, eval_config(cfg))
+    m = evaluate(_predictor(params, model_cfg), *items, eval_config(cfg))
+    return {"emd_x10": m["emd_x10"], "cd_l1_x1e3": m["cd_l1_x1e3"]}
+
+
+def start_point(name: str, cfg: C.EDConfig) -> dict:
+    """The validation figures of the weights the run started from, with the run's own eval."""
+    from dpcgjax.api import load_weights, resolve_checkpoint
+
+    params, start_cfg, _, _ = load_weights(resolve_checkpoint(name))
     samples = start_cfg.num_steps * start_cfg.batch_size
-    return {"samples": samples, "emd_x10": m["emd_x10"], "cd_l1_x1e3": m["cd_l1_x1e3"]}
+    return {"samples": samples, **validation_score(params, start_cfg.model, cfg)}
 
 
-def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
-    """One row per validation step: samples seen in all (the start's, then this run's), wall
-    hours of this run (from the metrics' timestamps; sittings' gaps are left out)."""
-    rows = loop.read_metrics(run / "metrics.jsonl")
+def wall_hours(rows: list[dict]) -> dict[int, float]:
+    """Wall hours of training at each step, from the metrics' timestamps; a gap of over ten
+    minutes between rows is a pause between sittings and is left out."""
     t, last, wall = {}, None, 0.0
     for r in rows:
         if r["split"] == "train":
-            if (
-                last is not None and r["time"] - last < 600
-            ):  # a longer gap is a pause between sittings
+            if last is not None and r["time"] - last < 600:
                 wall += r["time"] - last
             last = r["time"]
         t[r["step"]] = wall
+    return t
+
+
+def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
+    """One row per validation step: samples seen in all (the start's, then this run's) and wall
+    hours of this run."""
+    rows = loop.read_metrics(run / "metrics.jsonl")
+    t = wall_hours(rows)
+    last = max(t.values(), default=0.0)
     return [
         {
             "step": r["step"],
             "samples": start_samples + r["step"] * cfg.batch_size,
-            "wall_h": t.get(r["step"], wall) / 3600,
+            "wall_h": t.get(r["step"], last) / 3600,
             "emd_x10": r["emd_x10"],
             "cd_l1_x1e3": r["cd_l1_x1e3"],
         }
@@ -56,17 +77,30 @@ def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
     ]
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", default="runs/ed-cpu-long")
-    p.add_argument("--start", default="cpu", help="the weights the run started from")
-    p.add_argument("--out", default="results")
-    args = p.parse_args(argv)
-    run = pathlib.Path(args.run)
-    cfg = C.from_dict(C.EDConfig, json.loads((run / "config.json").read_text()))
-    s = start_point(args.start, cfg)
-    rows = curve(run, cfg, s["samples"])
+def checkpoint_points(run: pathlib.Path, ref: C.EDConfig, start_samples: int) -> list[dict]:
+    """The run's best and latest checkpoints scored on `ref`'s validation items."""
+    import jax
 
+    from dpcgjax.train.ed import create_train_state, read_config
+
+    out = []
+    for which in ("best", "latest"):
+        state, cfg = loop.load_run(
+            run,
+            read_config,
+            lambda c: create_train_state(c, jax.random.key(0)),
+            which=which,
+            what="an encoder-decoder run",
+            hint="train it first",
+        )
+        step = int(state.step)
+        row = {"which": which, "step": step, "samples": start_samples + step * cfg.batch_size}
+        out.append({**row, **validation_score(state.params, cfg.model, ref)})
+    return out
+
+
+def plot(series: list[tuple[str, list[dict], str]], n_val: int, path: pathlib.Path) -> None:
+    """series: (label, rows with samples / emd_x10 / cd_l1_x1e3, matplotlib format)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -74,34 +108,84 @@ def main(argv=None) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     for ax, key, label in zip(axes, ("emd_x10", "cd_l1_x1e3"), ("EMD x10", "CD-L1 x1e3")):
-        ax.plot(
-            [s["samples"]] + [r["samples"] for r in rows],
-            [s[key]] + [r[key] for r in rows],
-            "o-",
-            label=f"{cfg.name} (from {args.start})",
-        )
-        ax.plot([s["samples"]], [s[key]], "s", color="k", label=f"shipped {args.start}")
-        ax.set(xlabel="samples seen", title=f"validation {label} ({cfg.n_val} shapes)")
-        ax.legend(fontsize=8)
+        for name, rows, fmt in series:
+            ax.plot([r["samples"] for r in rows], [r[key] for r in rows], fmt, label=name)
+        ax.set(xlabel="samples seen", title=f"validation {label} ({n_val} shapes)")
+        ax.legend(fontsize=7)
     fig.tight_layout()
-    out = pathlib.Path(args.out)
-    fig.savefig(out / "learning_curve.png", dpi=100)
+    fig.savefig(path, dpi=100)
+
+
+def table_row(name: str, r: dict) -> str:
+    wall = f"{r['wall_h']:.2f}" if "wall_h" in r else "-"
+    return (
+        f"| {name} | {r.get('step', '-')} | {r['samples']} | {wall} | {r['emd_x10']:.3f} | "
+        f"{r['cd_l1_x1e3']:.2f} |"
+    )
+
+
+HEAD = [
+    "| weights | step | samples seen | wall h (this run) | EMD x10 | CD-L1 x1e3 |",
+    "|---|---|---|---|---|---|",
+]
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", default="runs/ed-cpu-long")
+    p.add_argument("--start", default="cpu", help="the weights the run started from")
+    p.add_argument("--then", default=None, help="a later sitting started from the run's best")
+    p.add_argument("--out", default="results")
+    args = p.parse_args(argv)
+    run = pathlib.Path(args.run)
+    cfg = run_config(run)
+    s = start_point(args.start, cfg)
+    rows = curve(run, cfg, s["samples"])
+    series = [
+        (f"{cfg.name} (from {args.start})", [s] + rows, "o-"),
+        (f"shipped {args.start}", [s], "ks"),
+    ]
     lines = [
         f"# Validation curve of `{run}` ({cfg.n_val} validation shapes, view 0; EMD x10 exact on "
         f"{cfg.eval_points}-point subsets)",
         "",
-        "| weights | step | samples seen | wall h (this run) | EMD x10 | CD-L1 x1e3 |",
-        "|---|---|---|---|---|---|",
-        f"| shipped {args.start} | - | {s['samples']} | - | {s['emd_x10']:.3f} | "
-        f"{s['cd_l1_x1e3']:.2f} |",
+        *HEAD,
+        table_row(f"shipped {args.start}", s),
+        *(table_row(cfg.name, r) for r in rows),
     ]
-    lines += [
-        f"| {cfg.name} | {r['step']} | {r['samples']} | {r['wall_h']:.2f} | {r['emd_x10']:.3f} | "
-        f"{r['cd_l1_x1e3']:.2f} |"
-        for r in rows
-    ]
+    if args.then:
+        then = pathlib.Path(args.then)
+        then_cfg = run_config(then)
+        best = [r for r in rows if r["step"] == _best_step(run)]
+        begin = best[0]["samples"] if best else rows[-1]["samples"]
+        points = checkpoint_points(then, cfg, begin)
+        series.append((f"{then.name} (from {run.name} best)", best + points, "o--"))
+        own = curve(then, then_cfg, begin)
+        data = then_cfg.data.root or "the embedded set"
+        lines += [
+            "",
+            f"## Then `{then}`: from `{run}`'s best checkpoint, trained on {data}",
+            "",
+            f"On the validation items above ({cfg.n_val} shapes of `{run}`'s data):",
+            "",
+            *HEAD,
+            *(table_row(f"{then.name} {r['which']}", r) for r in points),
+            "",
+            f"Its own validation rows ({then_cfg.n_val} shapes of {data}'s validation split):",
+            "",
+            *HEAD,
+            *(table_row(then.name, r) for r in own),
+        ]
+    out = pathlib.Path(args.out)
+    plot(series, cfg.n_val, out / "learning_curve.png")
     (out / "learning_curve.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def _best_step(run: pathlib.Path) -> int | None:
+    best = run / "best"
+    steps = [int(d.name) for d in best.glob("*") if d.name.isdigit()] if best.exists() else []
+    return max(steps, default=None)
 
 
 if __name__ == "__main__":

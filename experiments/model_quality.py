@@ -93,6 +93,10 @@ def main(argv=None) -> None:
     p.add_argument(
         "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
     )
+    p.add_argument(
+        "--models", default="ned,dpcg", help="N-DPC (ned) and / or DPCG-Net (dpcg) of each weights"
+    )
+    p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
     p.add_argument("--out", default="results/model_quality")
     args = p.parse_args(argv)
     from dpcgjax.api import load
@@ -101,7 +105,8 @@ def main(argv=None) -> None:
     partials, masked80, completes, labels = test_inputs(args.per_category)
     results = {"inputs": {}, "n_shapes": len(completes), "eval_points": args.eval_points}
     # one Completer per (weights, model): each load reads and unpacks the weights file
-    completers = {(n, m): load(n, model=m) for n in names for m in ("ned", "dpcg")}
+    models = [m for m in args.models.split(",") if m]
+    completers = {(n, m): load(n, model=m) for n in names for m in models}
     for tag, inputs in (("depth", partials), ("masked80", masked80)):
         floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
         results["inputs"][tag] = {
@@ -133,10 +138,11 @@ def main(argv=None) -> None:
             )
         lines.append("")
     (out / "table.md").write_text("\n".join(lines))
-    real_scans_figure(
-        {n: completers[n, "dpcg"] for n in names}, pathlib.Path("results/real_scans.png")
-    )
-    print(f"wrote {out}/table.md and results/real_scans.png")
+    print(f"wrote {out}/table.md")
+    if args.figure:
+        model = "dpcg" if "dpcg" in models else models[0]
+        real_scans_figure({n: completers[n, model] for n in names}, pathlib.Path(args.figure))
+        print(f"wrote {args.figure}")
 
 
 if __name__ == "__main__":

@@ -137,3 +137,15 @@ def test_vs_torch_records_and_report():
     assert "torch_speedup_tiny" in res["checks"]
     report = B.format_report(res)
     assert "torch_speedup_tiny" in report and "tiny" in report
+
+
+def test_the_cpu_step_starts_from_the_shipped_weights():
+    from dpcgjax.api import WEIGHTS_DIR, load_weights
+
+    params = B.shipped_params("cpu")
+    want = load_weights(WEIGHTS_DIR / "cpu.npz")[0]
+    leaf, ref = jax.tree.leaves(params)[0], jax.tree.leaves(want)[0]
+    assert leaf.dtype == np.float32
+    np.testing.assert_array_equal(np.asarray(leaf), np.asarray(ref, np.float32))
+    assert B.shipped_params("paper") is None
+    assert len(B.load_average()) == 3
