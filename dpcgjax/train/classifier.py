@@ -29,6 +29,7 @@ import optax
 from flax.training import train_state
 
 from dpcgjax import config as C
+from dpcgjax.completion import map_batches
 from dpcgjax.config import ClassifierConfig
 from dpcgjax.data.pcn import CATEGORIES, PackedSplit, load_packed
 from dpcgjax.data.pipeline import epoch_order, resample
@@ -211,8 +212,8 @@ def predict_logits(
     """Class logits ``[K, n_classes]`` of K clouds of any sizes.
 
     Each cloud is resampled to ``n_points`` (`dpcgjax.data.pipeline.resample`, seeded by
-    ``seed``), then batches of a fixed size go through one compiled forward pass (the last
-    batch is padded by repeating its last cloud).
+    ``seed``), then batches of a fixed size go through one compiled forward pass
+    (`dpcgjax.completion.map_batches`).
     """
     clouds = _clouds(clouds)
     if int(n_points) != n_points or n_points < 1 or int(batch_size) != batch_size or batch_size < 1:
@@ -223,13 +224,7 @@ def predict_logits(
     fn = _logits_fn(model)
     rng = np.random.default_rng(seed)
     points = np.stack([resample(c, n_points, rng) for c in clouds]).astype(np.float32)
-    b = min(batch_size, len(points))
-    out = []
-    for start in range(0, len(points), b):
-        chunk = points[start : start + b]
-        padded = np.concatenate([chunk, np.repeat(chunk[-1:], b - len(chunk), axis=0)])
-        out.append(np.asarray(fn(params, padded))[: len(chunk)])
-    logits = np.concatenate(out)
+    logits = map_batches(lambda pts: fn(params, pts), points, min(batch_size, len(points)))
     chex.assert_shape(logits, (len(clouds), model.n_classes))
     return logits
 

@@ -22,10 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax.training import train_state
-from tqdm.auto import tqdm
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch, encode
+from dpcgjax.completion import complete_batch, encode, map_batches
 from dpcgjax.data.partials import mask_partial
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import resample
@@ -121,14 +120,11 @@ def make_gan_step(cfg: C.GANConfig):
 
 
 def _encode_all(ed_params, model_cfg, clouds: np.ndarray, batch_size: int, desc: str) -> np.ndarray:
+    """clouds [K, N, 3] -> GFVs [K, D], batch_size clouds per call of one compiled encoder."""
     enc = jax.jit(lambda p, pts: encode(p, model_cfg, pts))
-    n = len(clouds)
-    out = []
-    for start in tqdm(range(0, n, batch_size), desc=desc, leave=False):
-        idx = np.arange(start, min(start + batch_size, n))
-        padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
-        out.append(np.asarray(enc(ed_params, clouds[padded]))[: len(idx)])
-    return np.concatenate(out)
+    return map_batches(
+        lambda pts: enc(ed_params, pts), clouds, batch_size, progress=True, desc=desc
+    )
 
 
 def pair_views(packed: PackedSplit, max_pairs: int | None, seed: int) -> np.ndarray:

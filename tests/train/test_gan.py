@@ -6,7 +6,9 @@ import jax
 import numpy as np
 
 from dpcgjax import config as C
+from dpcgjax.completion import encode
 from dpcgjax.data.pcn import load_packed
+from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.train import ed, gan, loop
 
 
@@ -58,3 +60,14 @@ def test_train_and_evaluate_and_resume(tmp_path, tiny_ed_run):
     for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     assert n > 1
+
+
+def test_encode_all_batches_match_one_call():
+    """The frozen encoder's features do not depend on the batching (the last batch padded)."""
+    ed_cfg, _ = C.preset("tiny")
+    clouds = np.random.default_rng(0).normal(size=(6, ed_cfg.data.n_input, 3)).astype(np.float32)
+    params = AutoEncoder(ed_cfg.model).init(jax.random.key(0), clouds[:1])["params"]
+    batched = gan._encode_all(params, ed_cfg.model, clouds, 4, "encode")
+    whole = np.asarray(encode(params, ed_cfg.model, clouds))
+    assert batched.shape == whole.shape == (6, ed_cfg.model.gfv_dim)
+    np.testing.assert_allclose(batched, whole, rtol=1e-5, atol=1e-6)
