@@ -148,11 +148,9 @@ def main(argv: list[str] | None = None) -> None:
 
         return data_main(argv[1:])
     args = build_parser().parse_args(argv)
-    try:
-        args.fn(args)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        print(f"dpcgjax: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    from dpcgjax.train.loop import cli  # here: --help need not import orbax
+
+    cli(lambda: args.fn(args), prog="dpcgjax", errors=(ValueError, OSError))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ import argparse
 import dataclasses
 import json
 import pathlib
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -324,8 +323,4 @@ def finished(workdir: pathlib.Path) -> bool:
 
 def cli(run: Callable, build_args: Callable, argv=None):
     """An experiment's `main`: a user's mistake (a missing run, a bad option) is one line."""
-    try:
-        return run(build_args(argv))
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    return loop.cli(lambda: run(build_args(argv)), errors=(FileNotFoundError, ValueError))

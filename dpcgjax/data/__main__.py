@@ -42,23 +42,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _run(args: argparse.Namespace) -> None:
+    if args.cmd == "build":
+        start = time.perf_counter()
+        root = build(args.out, args.per_category, args.seed, args.workers, args.categories,
+                     not args.quiet, args.variety)
+        print(f"built {root} in {time.perf_counter() - start:.1f} s")
+    else:
+        from dpcgjax.viz import dataset_gallery
+
+        out = dataset_gallery(args.out, args.seed, args.partials, None, args.variety,
+                              args.models)
+        print(f"wrote {out}")
+
+
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        if args.cmd == "build":
-            start = time.perf_counter()
-            root = build(args.out, args.per_category, args.seed, args.workers, args.categories,
-                         not args.quiet, args.variety)
-            print(f"built {root} in {time.perf_counter() - start:.1f} s")
-        else:
-            from dpcgjax.viz import dataset_gallery
+    from dpcgjax.train.loop import cli  # here: --help need not import orbax
 
-            out = dataset_gallery(args.out, args.seed, args.partials, None, args.variety,
-                                  args.models)
-            print(f"wrote {out}")
-    except (ValueError, FileNotFoundError) as e:
-        print(f"python -m dpcgjax.data: error: {e}", file=sys.stderr)
-        raise SystemExit(2)
+    cli(lambda: _run(args), prog="python -m dpcgjax.data", errors=(ValueError, FileNotFoundError))
 
 
 if __name__ == "__main__":

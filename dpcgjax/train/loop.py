@@ -1,10 +1,11 @@
-"""Machinery shared by both training pipelines: checkpoints, metrics log, progress, curves.
+"""Machinery shared by the training pipelines: checkpoints, metrics log, progress, curves.
 
 Each pipeline (`ed.py`, `gan.py`, `classifier.py`) owns its model, loss and update step;
 everything about running a step loop safely lives here once: opening a run (lock the workdir,
 check the saved config, restore, only then write `config.json`), loading a finished run,
 orbax checkpoints (keep the last k and the best by a validation metric), signals that stop
-between steps, JSONL metrics, a tqdm bar, `curves.png` and the trainers' one-line CLI errors.
+between steps, JSONL metrics, a tqdm bar, `curves.png`, and `cli`, the one-line errors of every
+command line.
 """
 
 from __future__ import annotations
@@ -605,12 +606,27 @@ class _StopFlag:
         return lambda: [signal.signal(s, h) for s, h in old.items()]
 
 
-def cli(body: Callable[[], Any], workdir: str | pathlib.Path, prog: str) -> Any:
-    """Runs a trainer's command line body: a known error prints one line and exits with status 2;
-    an interrupt says what was saved and exits with 128 + the signal's number."""
+KNOWN_ERRORS = (ValueError, FileNotFoundError, WorkdirInUse)  # what a user can cause
+
+
+def cli(
+    body: Callable[[], Any],
+    workdir: str | pathlib.Path | None = None,
+    prog: str = "",
+    *,
+    errors: tuple[type[BaseException], ...] = KNOWN_ERRORS,
+) -> Any:
+    """Runs a command line body: a known error (one of `errors`) prints one line,
+    `<prog>: error: <message>`, and exits with status 2, never a traceback.
+
+    For a trainer (`workdir` given), an interrupt also says what was saved and exits with
+    128 + the signal's number; any other command lets an interrupt through as it is.
+    """
     try:
         return body()
     except Interrupted as e:
+        if workdir is None:
+            raise
         print(
             f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
             "re-run the same command to resume",
@@ -618,10 +634,12 @@ def cli(body: Callable[[], Any], workdir: str | pathlib.Path, prog: str) -> Any:
         )
         raise SystemExit(128 + int(e.signum)) from None
     except KeyboardInterrupt:
+        if workdir is None:
+            raise
         print(f"\n{prog}: interrupted before training began; nothing was saved", file=sys.stderr)
         raise SystemExit(128 + int(signal.SIGINT)) from None
-    except (ValueError, FileNotFoundError, WorkdirInUse) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+    except errors as e:
+        print(f"{prog + ': ' if prog else ''}error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

@@ -265,6 +265,30 @@ def test_cli_turns_known_errors_into_one_line_and_status_2(tmp_path, capsys):
     assert e.value.code == 128 + signal.SIGTERM and "step 7" in capsys.readouterr().err
 
 
+def test_cli_serves_a_command_that_trains_nothing(capsys):
+    """Without a workdir: the listed errors are one line and status 2 (the prefix optional);
+    an interrupt and an unlisted error go through as they are."""
+
+    def missing():
+        raise FileNotFoundError("no such run")
+
+    with pytest.raises(SystemExit) as e:
+        loop.cli(missing, prog="dpcgjax", errors=(ValueError, OSError))
+    assert e.value.code == 2 and capsys.readouterr().err == "dpcgjax: error: no such run\n"
+    with pytest.raises(SystemExit) as e:
+        loop.cli(missing)
+    assert e.value.code == 2 and capsys.readouterr().err == "error: no such run\n"
+
+    def stopped():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        loop.cli(stopped, prog="dpcgjax")
+    with pytest.raises(FileNotFoundError):
+        loop.cli(missing, prog="dpcgjax", errors=(ValueError,))
+    assert capsys.readouterr().err == ""
+
+
 def test_ed_refuses_another_data_root_on_resume(tmp_path, tiny_ed_cfg):
     short = dataclasses.replace(tiny_ed_cfg, num_steps=2, eval_every=2, ckpt_every=2)
     with mock.patch.object(ed, "evaluate", wraps=ed.evaluate) as spy:
