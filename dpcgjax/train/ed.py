@@ -42,27 +42,19 @@ def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
     return schedule
 
 
-def lr_schedule(cfg: C.EDConfig) -> optax.Schedule:
-    """The staircase decay every trainer uses (`loop.lr_schedule`), or a linear warm-up then a
-    cosine decay to lr_min at lr_decay_steps (`lr_kind="cosine"`)."""
-    if cfg.lr_kind == "cosine":
-        return optax.warmup_cosine_decay_schedule(
-            0.0,
-            cfg.lr,
-            max(cfg.warmup_steps, 1),
-            max(cfg.lr_decay_steps, cfg.warmup_steps + 1),
-            cfg.lr_min,
-        )
-    return loop.lr_schedule(cfg.lr, cfg.lr_decay_steps, cfg.lr_decay_rate)
-
-
 def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainState:
     model = AutoEncoder(cfg.model)
     dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
     params = model.init(rng, dummy)["params"]
-    return train_state.TrainState.create(
-        apply_fn=model.apply, params=params, tx=optax.adam(lr_schedule(cfg))
+    lr = loop.lr_schedule(
+        cfg.lr,
+        cfg.lr_decay_steps,
+        cfg.lr_decay_rate,
+        kind=cfg.lr_kind,
+        warmup_steps=cfg.warmup_steps,
+        lr_min=cfg.lr_min,
     )
+    return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
 
 
 def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):

@@ -384,8 +384,27 @@ def load_run(
 # Schedules shared by the trainers.
 
 
-def lr_schedule(lr: float, decay_steps: int, decay_rate: float) -> optax.Schedule:
-    """PCN's and PointNet's staircase decay: lr x decay_rate every decay_steps."""
+def lr_schedule(
+    lr: float,
+    decay_steps: int,
+    decay_rate: float,
+    *,
+    kind: str = "staircase",
+    warmup_steps: int = 0,
+    lr_min: float = 0.0,
+) -> optax.Schedule:
+    """The learning rate of every trainer, by `kind`:
+
+    - "staircase" (PCN's and PointNet's): lr x decay_rate every decay_steps;
+    - "cosine": a linear warm-up from 0 to lr over warmup_steps, then a cosine decay to lr_min
+      at step decay_steps (decay_rate unused).
+    """
+    if kind == "cosine":
+        return optax.warmup_cosine_decay_schedule(
+            0.0, lr, max(warmup_steps, 1), max(decay_steps, warmup_steps + 1), lr_min
+        )
+    if kind != "staircase":
+        raise ValueError(f"lr kind must be 'staircase' or 'cosine', got {kind!r}")
     return optax.exponential_decay(lr, decay_steps, decay_rate, staircase=True)
 
 

@@ -1,6 +1,7 @@
 """The long-training recipe: warm-up + cosine schedule, --init-from, augmentation in the stream."""
 
 import dataclasses
+from unittest import mock
 
 import jax
 import numpy as np
@@ -8,7 +9,16 @@ import pytest
 
 from dpcgjax import config as C
 from dpcgjax.data.pcn import load_packed
-from dpcgjax.train import ed
+from dpcgjax.train import ed, loop
+
+
+def _schedule(cfg: C.EDConfig):
+    """The learning-rate schedule that `ed.create_train_state` builds for cfg."""
+    small = dataclasses.replace(cfg, model=C.preset("tiny")[0].model)  # the same fields, fast
+    with mock.patch.object(loop, "lr_schedule", wraps=loop.lr_schedule) as spy:
+        ed.create_train_state(small, jax.random.key(0))
+    (call,) = spy.call_args_list
+    return loop.lr_schedule(*call.args, **call.kwargs)
 
 
 def test_cosine_schedule_warms_up_then_decays():
@@ -20,7 +30,7 @@ def test_cosine_schedule_warms_up_then_decays():
         lr_decay_steps=110,
         lr_min=1e-5,
     )
-    sched = ed.lr_schedule(cfg)
+    sched = _schedule(cfg)
     assert float(sched(0)) == pytest.approx(0.0)
     assert float(sched(5)) == pytest.approx(5e-4)
     assert float(sched(10)) == pytest.approx(1e-3)
@@ -30,7 +40,7 @@ def test_cosine_schedule_warms_up_then_decays():
 
 def test_default_schedule_is_unchanged():
     cfg = C.preset("cpu")[0]
-    sched = ed.lr_schedule(cfg)
+    sched = _schedule(cfg)
     assert float(sched(449)) == pytest.approx(3e-4)
     assert float(sched(450)) == pytest.approx(3e-4 * 0.7)
 
@@ -121,4 +131,4 @@ def test_command_line_overrides_reach_the_config():
     base = ed.config_from_args(ed.parse_args(["--config", "cpu-long"]))
     assert (base.num_steps, base.lr_decay_steps) == (4_000, 4_000)
     # the cosine then ends at the overridden step
-    assert float(ed.lr_schedule(cfg)(700)) == pytest.approx(cfg.lr_min)
+    assert float(_schedule(cfg)(700)) == pytest.approx(cfg.lr_min)
