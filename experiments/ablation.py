@@ -47,7 +47,7 @@ def run(args) -> dict:
             f"--losses {bad}: expected a comma-separated subset of {','.join(C.FEATURE_LOSSES)}"
         )
     check_chunks(chunks, ed_cfg.model.gfv_dim)
-    partials, completes, labels = registry.test_items(runs, args.per_category)
+    partials, completes, labels = registry.test_items(runs.data_root(), args.per_category)
     inputs = {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=args.seed)}
     results: dict = {}
     for loss, d in tqdm(variants(losses, chunks, gan_cfg.chunk), desc="ablation runs"):

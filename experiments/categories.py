@@ -25,7 +25,7 @@ COLUMN = {"watercraft": "vessel"}
 def run(args) -> dict:
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
-    partials, completes, labels = registry.test_items(runs, args.per_category)
+    partials, completes, labels = registry.test_items(runs.data_root(), args.per_category)
     results: dict = {}
     firsts: dict = {}
     for model in tqdm(models, desc="models"):

@@ -31,8 +31,6 @@ def classifier_for(
 ):
     """(params, ClassifierConfig, training metrics) of `<runs>/classifier-<name>[-s<steps>]`,
     trained on the train split's complete clouds unless that run is finished."""
-    from dpcgjax.train.ed import resolve_data
-
     cfg = clf.preset(name)
     if steps:
         cfg = dataclasses.replace(cfg, steps=steps)
@@ -46,7 +44,7 @@ def classifier_for(
             f"no finished classifier run in {workdir}; train it with "
             f"`python -m dpcgjax.train.classifier --config {name} --workdir {workdir}`"
         )
-    params, metrics = clf.train_classifier(cfg, resolve_data(runs.ed_config()), workdir)
+    params, metrics = clf.train_classifier(cfg, runs.data_root(), workdir)
     return params, cfg, dict(metrics, workdir=str(workdir))
 
 
@@ -57,7 +55,7 @@ def run(args) -> dict:
     params, ccfg, train_metrics = classifier_for(
         runs, args.classifier or args.config, args.classifier_steps, not args.no_train
     )
-    _, completes, labels = registry.test_items(runs, args.per_category)
+    _, completes, labels = registry.test_items(runs.data_root(), args.per_category)
     inputs = {r: masked_inputs(completes, r, seed=args.seed, method=args.method) for r in ratios}
 
     def classify(clouds):

@@ -22,7 +22,7 @@ def run(args) -> dict:
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     ratios = registry.parse_ratios(args.ratios)
-    _, completes, labels = registry.test_items(runs, args.per_category)
+    _, completes, labels = registry.test_items(runs.data_root(), args.per_category)
     inputs = {r: masked_inputs(completes, r, seed=args.seed, method=args.method) for r in ratios}
     results: dict = {}
     figure_rows: dict = {}

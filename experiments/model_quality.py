@@ -17,7 +17,7 @@ import pathlib
 import numpy as np
 
 from dpcgjax import metrics
-from dpcgjax.data.pcn import CATEGORIES, load_packed
+from dpcgjax.data.pcn import CATEGORIES
 from dpcgjax.points import resample
 
 DEMO = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pcn_demo"
@@ -27,11 +27,9 @@ def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):
     """(depth partials, 80 %-masked inputs, completes [M, G, 3], labels [M]) of the test split."""
     from dpcgjax.data.build import ensure_dataset
     from dpcgjax.evaluation import masked_inputs as masked
-    from dpcgjax.train.ed import validation_items
+    from experiments.registry import test_items
 
-    packed = load_packed(ensure_dataset(None), "test")
-    n = None if per_category is None else per_category * len(set(packed.labels.tolist()))
-    partials, completes, labels = validation_items(packed, n)
+    partials, completes, labels = test_items(ensure_dataset(None), per_category)
     return partials, masked(completes, ratio, seed), completes, labels
 
 

@@ -78,6 +78,12 @@ class Runs:
                 cfg = dataclasses.replace(cfg, num_steps=self.baseline_steps)
         return cfg
 
+    def data_root(self) -> pathlib.Path:
+        """The dataset the runs train on (the embedded synthetic set built first if absent)."""
+        from dpcgjax.train.ed import resolve_data
+
+        return resolve_data(self.ed_config())
+
 
 def import_shipped(runs: Runs) -> bool:
     """Where the preset has shipped weights and neither of its N-DPC / DPCG-Net runs exists (and
@@ -219,13 +225,12 @@ def first_per_category(
     return dict(zip(idx, dense))
 
 
-def test_items(runs: Runs, n_per_category: int | None = None):
+def test_items(root: str | pathlib.Path, n_per_category: int | None = None):
     """(depth partials (view 0) [K_i, 3] each, completes [M, G, 3], labels [M]) of the test
-    split."""
+    split of the dataset at `root` (`Runs.data_root()` for an experiment's runs)."""
     from dpcgjax.data.pcn import load_packed
-    from dpcgjax.train.ed import resolve_data, validation_items
+    from dpcgjax.train.ed import validation_items
 
-    root = resolve_data(runs.ed_config())
     packed = load_packed(root, "test")
     n = None if n_per_category is None else n_per_category * len(set(packed.labels.tolist()))
     partials, completes, labels = validation_items(packed, n)

@@ -84,7 +84,7 @@ def test_categories_table_i(env):
         )
     assert results["ned"]["emd_x10"] != results["dpcg"]["emd_x10"]  # G changes the completion
     # the same figure, scored directly on depth view 0 of the test split, for N-DPC
-    partials, completes, labels = registry.test_items(env.runs)
+    partials, completes, labels = registry.test_items(env.runs.data_root())
     predict, n_input = registry.predictor(env.runs, "ned", train_missing=False)
     direct = evaluate(
         predict,
@@ -110,7 +110,7 @@ def test_masking_sweep_tables_ii_iii_with_default_eval_points(env):
     out = env.tmp / "sweep" / "masking_sweep"
     _outputs(out, "fig5_grid.png")
     assert set(results) == {"ned", "dpcg"} and set(results["dpcg"]) == {"0.5", "0.8"}
-    _, completes, labels = registry.test_items(env.runs)
+    _, completes, labels = registry.test_items(env.runs.data_root())
     predict, n_input = registry.predictor(env.runs, "dpcg", train_missing=False)
     ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
     direct = evaluate(predict, masked_inputs(completes, 0.8), completes, labels, ecfg)
@@ -194,7 +194,7 @@ def test_classification_table_vii(env):
     from dpcgjax.train.classifier import load_classifier, predict_labels
 
     params, ccfg = load_classifier(env.runs.root / "classifier-tiny")
-    _, completes, labels = registry.test_items(env.runs)
+    _, completes, labels = registry.test_items(env.runs.data_root())
     pred = predict_labels(
         params, masked_inputs(completes, 0.8), n_points=ccfg.n_points, batch_size=ccfg.batch_size
     )
