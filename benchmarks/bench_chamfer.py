@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import resource
 import statistics
 import time
 
 from tqdm import tqdm
+
+from benchmarks.child import run_in_child
 
 BATCH = 8
 BACKENDS = ("kdtree", "brute")
@@ -113,19 +114,12 @@ def _child(n: int, backend: str, mode: str, reps: int, queue) -> None:
 
 
 def _run_case(n: int, backend: str, mode: str, reps: int) -> dict:
-    ctx = mp.get_context("spawn")  # a fresh interpreter: JAX state and RSS start clean
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(n, backend, mode, reps, queue))
-    proc.start()
-    try:
-        result = queue.get(timeout=1800)
-    finally:
-        proc.join()
-    if proc.exitcode != 0:
-        raise RuntimeError(
-            f"benchmark case n={n} {backend} {mode} exited with code {proc.exitcode}"
-        )
-    return result
+    return run_in_child(
+        _child,
+        (n, backend, mode, reps),
+        timeout_s=1800,
+        what=f"benchmark case n={n} {backend} {mode}",
+    )
 
 
 def run(quick: bool = False) -> list[dict]:

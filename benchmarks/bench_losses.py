@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from benchmarks.child import run_in_child
 from tests.helpers import SHAPES, surface_pair
 
 BATCH = 8
@@ -153,17 +154,9 @@ def _peak_rss_mb() -> float:
 
 def run_emd_case(n: int, batch: int, options: dict, train: bool = False) -> dict:
     """Runs `_emd_case` in a fresh interpreter (its ru_maxrss is then its own)."""
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_emd_case, args=(n, batch, options, train, queue))
-    proc.start()
-    try:
-        result = queue.get(timeout=3600)
-    finally:
-        proc.join()
-    if proc.exitcode != 0:
-        raise RuntimeError(f"EMD case n={n} {options} exited with code {proc.exitcode}")
-    return result
+    return run_in_child(
+        _emd_case, (n, batch, options, train), timeout_s=3600, what=f"EMD case n={n} {options}"
+    )
 
 
 def _exact_values(n: int, batch: int, pairs: int, quick: bool) -> tuple[list[float], list[float]]:

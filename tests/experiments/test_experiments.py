@@ -86,13 +86,8 @@ def test_categories_table_i(env):
     # the same figure, scored directly on depth view 0 of the test split, for N-DPC
     partials, completes, labels = registry.test_items(env.runs.data_root())
     predict, n_input = registry.predictor(env.runs, "ned", train_missing=False)
-    direct = evaluate(
-        predict,
-        partials,
-        completes,
-        labels,
-        EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8),
-    )
+    ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
+    direct = evaluate(predict, partials, completes, labels, ecfg)
     assert direct["emd_x10"] == pytest.approx(results["ned"]["emd_x10"])
     assert json.loads((out / "results.json").read_text())["categories"] == [
         "chair",
