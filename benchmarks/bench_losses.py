@@ -261,8 +261,8 @@ def run_emd(quick: bool = False) -> list[dict]:
 
 
 def run_ott(quick: bool) -> list[dict]:
-    """ott-jax Sinkhorn rows: fixed eps 3e-3 x diameter (the REFERENCE schedule's end), at
-    most 6000 iterations, on 2 pairs (1 with quick). 16384 is skipped (N^2 per iteration
+    """ott-jax Sinkhorn rows: fixed eps 3e-3 x diameter (where the eval `EMDOptions` schedule
+    ends), at most 6000 iterations, on 2 pairs (1 with quick). 16384 is skipped (N^2 per iteration
     and thousands of iterations: far beyond a few minutes)."""
     rows = []
     pairs = 1 if quick else 2

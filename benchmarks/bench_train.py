@@ -274,9 +274,7 @@ def bench_vs_torch(
     """The JAX step and the torch reference on the same batch, interleaved; returns their records.
 
     Torch runs with 1 thread and with one per core, alternately: its OpenMP threads lose
-    badly when other processes hold the cores (a half-width step with 2 threads took 2.8 s
-    here on a quiet machine, and 9 to 17 s under load, when 1 thread took 4 to 9 s), so the
-    faster of the two is the reference.
+    badly when other processes hold the cores, so the faster of the two is the reference.
     """
     from benchmarks import torch_reference
 
@@ -511,7 +509,7 @@ def run(
 
 
 def targets(res: dict) -> dict:
-    """The issue's targets against what was measured (None where a number was not measured)."""
+    """`TARGETS` against what was measured (None where a number was not measured)."""
     train = {r["case"]: r for r in res["train"]}
     torch = {}
     for r in res["torch"]:

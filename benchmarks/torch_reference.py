@@ -11,10 +11,9 @@ else is written the plain way, as a PyTorch user would:
 * folding: grid, L, C and G are tiled and concatenated into one [B, M g^2, 2 + L + 3 + D]
   tensor before the first layer (the JAX decoder factorises that layer instead);
 * chamfer (eq. 8): `torch.cdist` and a min in both directions. Above `CHAMFER_PAIR_ENTRIES`
-  entries a pair, the batch is looped over pairs: a [4, 16384, 16384] cdist and its
-  autograd intermediates would need about 13 GB (3.2 GB a pair), the loop peaks at about 7 GB.
-  (Activation checkpointing of each pair kept 4 GB less but made the step 1.6x slower, so it is
-  not used);
+  entries a pair, the batch is looped over pairs, so that a [4, 16384, 16384] cdist and its
+  autograd intermediates never live at once (activation checkpointing of each pair would save
+  more memory, at a cost in time, so it is not used);
 * EMD (eq. 7): a 20-iteration log-domain Sinkhorn at a fixed epsilon on the coarse points, its
   loss the transport cost <P, C>, differentiated by autograd through the iterations.
 

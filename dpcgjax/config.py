@@ -140,16 +140,16 @@ def _paper() -> tuple[EDConfig, GANConfig]:
 
 
 def _cpu() -> tuple[EDConfig, GANConfig]:
-    # The paper's topology and 16384 output points, narrower where the 2-core CPU pays most:
-    # 1024 inputs, local features k=8 with [32, 64, 128], dense MLP [256, 256]. Measured on
-    # 2 shared cores: the paper's local-feature widths alone cost ~2.4 s of a ~5.9 s step.
+    # The paper's topology and 16384 output points, narrower where a 2-core CPU pays most (the
+    # local features above all): 1024 inputs, local features k=8 with [32, 64, 128], dense MLP
+    # [256, 256].
     model = ModelConfig(local_k=8, local_mlp=(32, 64, 128), fold_mlp=(256, 256))
     ed = EDConfig(
         name="cpu",
         model=model,
         data=DataConfig(n_input=1024),
         batch_size=8,
-        num_steps=500,  # measured 2.5-5.5 s/step on 2 shared cores: 4000 samples, under one epoch
+        num_steps=500,  # 4000 samples: under one epoch
         lr=3e-4,
         lr_decay_steps=450,
         alpha_boundaries=(150, 300, 450),
@@ -157,8 +157,8 @@ def _cpu() -> tuple[EDConfig, GANConfig]:
         ckpt_every=50,
         n_val=64,
     )
-    # Encoding the frozen features dominates the GAN's cost here (~0.08 s a cloud), so the cpu
-    # preset trains on 4096 of the 10240 training views; G and D steps themselves take ms.
+    # Encoding the frozen features dominates the GAN's cost (its G and D steps are cheap), so the
+    # cpu preset trains on 4096 of the 10240 training views.
     gan = GANConfig(
         name="cpu", epochs=120, max_pairs=4096, eval_every=1_000, ckpt_every=500, n_val=64
     )

@@ -43,7 +43,7 @@ from dpcgjax.data.partials import N_VIEWS, depth_views
 from dpcgjax.data.pcn import SPLITS, cache_path, pack_split
 from dpcgjax.data.synthetic import CATEGORIES, N_COMPLETE, SIZE_M, SYNSETS, VARIETIES, make_model
 
-DEFAULT_PER_CATEGORY = 200  # 1600 models, 10240 train views (80 per category took 35-41 s on 2 shared cores)
+DEFAULT_PER_CATEGORY = 200  # 1600 models, 10240 train views
 VIEWS_PER_SPLIT = {"train": N_VIEWS, "val": 1, "test": 1}
 LIDAR_VIEWS = {"train": 2, "val": 1, "test": 1}  # the wide build's, after the depth views
 MANIFEST = "synthetic.json"

@@ -5,8 +5,8 @@ Only the argmin needs the N x M search. The indices come from a non-differentiab
 recomputed exactly from the gathered neighbours, so gradients flow to both clouds through the
 gather and reverse mode keeps O(B (N + M)) memory, never the N x M matrix.
 
-Variants (REFERENCE.md, "Metrics as the field implements them"), with d1 the squared nearest
-distances from x to y and d2 those from y to x:
+Variants, as the field implements them, with d1 the squared nearest distances from x to y and
+d2 those from y to x:
 
     "paper": mean(sqrt d1) + mean(sqrt d2)           (DPCG-Net eq. 8)
     "l1":    (mean(sqrt d1) + mean(sqrt d2)) / 2     (PCN / PoinTr CD-L1)
@@ -29,9 +29,9 @@ from dpcgjax.losses.checks import blocks, check_batches, check_cloud, is_concret
 VARIANTS = ("paper", "l1", "l2")
 BACKENDS = ("auto", "kdtree", "brute")
 
-# Shape of one distance tile of the brute-force search, (rows, entries). On this 2-core CPU
-# (128, 1024) tiles (512 KB, an L2) ran about as fast as any tried, and rows under 32 were up
-# to 2x slower; accelerators want big tiles to fill the device.
+# Shape of one distance tile of the brute-force search, (rows, entries). A CPU wants a tile that
+# stays in cache (128 x 1024 float32, 512 KB: an L2); accelerators want big tiles to fill the
+# device.
 _TILE = {"cpu": (128, 1 << 17)}
 _TILE_ACCEL = (1024, 1 << 25)
 
@@ -140,8 +140,7 @@ def _blocks(a, valid, size: int):
 def _first_min_index(d, d_min, axis: int):
     """First index along `axis` where d equals its min d_min.
 
-    A where + integer min vectorises; XLA's variadic argmin reduce on CPU does not (it ran
-    about 6x slower here).
+    A where + integer min vectorises; XLA's variadic argmin reduce on CPU does not.
     """
     iota = jax.lax.broadcasted_iota(jnp.int32, d.shape, axis)
     return jnp.min(jnp.where(d <= jnp.expand_dims(d_min, axis), iota, d.shape[axis]), axis=axis)
@@ -291,7 +290,7 @@ def _chamfer(x, y, x_mask, y_mask, variant, backend):
 def chamfer(x, y, variant: str = "paper", *, x_mask=None, y_mask=None, backend: str = "auto"):
     """Chamfer distance between batched clouds, paper eq. (8) and the field's CD-L1/CD-L2.
 
-    With d1 the squared nearest distances from x to y and d2 from y to x (REFERENCE.md):
+    With d1 the squared nearest distances from x to y and d2 from y to x:
     "paper" = mean(sqrt d1) + mean(sqrt d2) (eq. 8); "l1" = that / 2 (PCN / PoinTr CD-L1);
     "l2" = mean(d1) + mean(d2) (CD-L2). Means run over valid (unmasked) points only.
 

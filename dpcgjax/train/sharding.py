@@ -60,7 +60,7 @@ def _env_int(name: str) -> int | None:
 def data_mesh(devices: list | None = None) -> jax.sharding.Mesh:
     """A 1-D mesh named `data` over `devices` (default: every device of every process)."""
     devices = list(devices) if devices is not None else jax.devices()
-    # Auto axes: code under vmap / lax.map / while_loop must see sharded inputs (STYLE.md).
+    # Auto axes: code under vmap / lax.map / while_loop must see sharded inputs.
     return jax.sharding.Mesh(np.asarray(devices), ("data",), axis_types=(AxisType.Auto,))
 
 

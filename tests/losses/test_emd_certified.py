@@ -50,7 +50,7 @@ def test_certified_method_brackets_exact_within_1pct():
 
 @pytest.mark.heavy
 def test_16384_points_against_lsa():
-    # One bench pair at the paper's size against scipy's LSA (about 2-4 minutes).
+    # One bench pair at the paper's size against scipy's LSA (heavy: LSA of 16384 x 16384).
     x, y = surface_pair("sphere", 16384, "near", seed=0)
     cache = pathlib.Path("results/bench_losses_exact16384.json")
     ref = json.loads(cache.read_text())["exact"][0] if cache.exists() else exact(x, y)
