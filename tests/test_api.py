@@ -233,7 +233,8 @@ def test_complete_refuses_to_overwrite_its_input(tmp_path, capsys):
     before = scan.read_bytes()
     with pytest.raises(SystemExit) as e:
         main(["complete", str(scan), "-o", str(scan)])
-    assert e.value.code == 2 and "one of the inputs" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.startswith("dpcgjax: error: ") and "one of the inputs" in err
     assert scan.read_bytes() == before
 
 
@@ -284,4 +285,5 @@ def test_an_unknown_experiment_model_is_named_as_a_model(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         masking_sweep.main(argv)
     err = capsys.readouterr().err
-    assert e.value.code == 2 and "--models" in err and "foo" in err and "--decoder" not in err
+    assert e.value.code == 2 and err.startswith("error: ")
+    assert "--models" in err and "foo" in err and "--decoder" not in err

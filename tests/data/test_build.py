@@ -162,9 +162,12 @@ def test_cli(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         data_main(["build", "--categories", "bicycle"])
     assert e.value.code == 2
+    capsys.readouterr()  # argparse's usage and error
     with pytest.raises(SystemExit) as e:
         data_main(["build", "--out", str(tmp_path / "bad"), "--per-category", "2"])
-    assert e.value.code == 2 and "at least 3" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.startswith("python -m dpcgjax.data: error: ")
+    assert "at least 3" in err
 
 
 def test_plot_clouds(tmp_path):
