@@ -32,8 +32,9 @@ def sparser(partial: np.ndarray, keep: tuple[float, float], rng: np.random.Gener
     return partial[np.concatenate([kept, rng.choice(kept, n - k)])]
 
 
-def augment_view(partial: np.ndarray, complete: np.ndarray, cfg: AugmentConfig,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def augment_view(
+    partial: np.ndarray, complete: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """One view's (partial [N, 3], complete [G, 3]) -> augmented copies of the same shapes.
 
     The complete cloud is kept inside the unit box: if the transform pushes it out, both clouds
@@ -54,4 +55,6 @@ def augment_batch(batch: dict, cfg: AugmentConfig, rng: np.random.Generator) -> 
     if not cfg.enabled:
         return batch
     pairs = [augment_view(p, c, cfg, rng) for p, c in zip(batch["partial"], batch["complete"])]
-    return dict(batch, partial=np.stack([p for p, _ in pairs]), complete=np.stack([c for _, c in pairs]))
+    return dict(
+        batch, partial=np.stack([p for p, _ in pairs]), complete=np.stack([c for _, c in pairs])
+    )

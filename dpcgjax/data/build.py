@@ -91,7 +91,9 @@ def _check_variety(variety: str) -> str:
 def split_sizes(per_category: int) -> dict[str, int]:
     """Models per split for one category: val = test = max(1, round(0.1 N)), train the rest."""
     if per_category < 3:
-        raise ValueError(f"per_category must be at least 3 (one model per split), got {per_category}")
+        raise ValueError(
+            f"per_category must be at least 3 (one model per split), got {per_category}"
+        )
     n_eval = max(1, round(0.1 * per_category))
     return {"train": per_category - 2 * n_eval, "val": n_eval, "test": n_eval}
 
@@ -100,12 +102,15 @@ def _check_categories(categories: Sequence[str]) -> tuple[str, ...]:
     categories = tuple(categories)
     unknown = [c for c in categories if c not in CATEGORIES]
     if unknown or not categories:
-        raise ValueError(f"unknown or no categories {unknown or list(categories)}; choose from {CATEGORIES}")
+        raise ValueError(
+            f"unknown or no categories {unknown or list(categories)}; choose from {CATEGORIES}"
+        )
     return tuple(c for c in CATEGORIES if c in categories)  # PCN order, no repeats
 
 
-def plan(per_category: int, seed: int = 0, categories: Sequence[str] = CATEGORIES,
-         variety: str = "base") -> list[ModelTask]:
+def plan(
+    per_category: int, seed: int = 0, categories: Sequence[str] = CATEGORIES, variety: str = "base"
+) -> list[ModelTask]:
     """Every model of a build: per category, indices 0.. go to train, then val, then test."""
     sizes = split_sizes(per_category)
     _check_variety(variety)
@@ -178,10 +183,16 @@ def _write_model_job(args: tuple[str, ModelTask]) -> str:
     return write_model(pathlib.Path(args[0]), args[1])
 
 
-def _manifest(per_category: int, seed: int, categories: tuple[str, ...],
-              variety: str = "base") -> dict:
-    found = {"per_category": int(per_category), "seed": int(seed), "categories": list(categories),
-             "n_complete": N_COMPLETE, "views": VIEWS_PER_SPLIT}
+def _manifest(
+    per_category: int, seed: int, categories: tuple[str, ...], variety: str = "base"
+) -> dict:
+    found = {
+        "per_category": int(per_category),
+        "seed": int(seed),
+        "categories": list(categories),
+        "n_complete": N_COMPLETE,
+        "views": VIEWS_PER_SPLIT,
+    }
     if variety != "base":  # the base manifest stays as every existing build wrote it
         found.update(variety=variety, lidar_views=LIDAR_VIEWS)
     return found
@@ -196,22 +207,29 @@ def _check_manifest(root: pathlib.Path, wanted: dict) -> None:
     found = _read_manifest(root)
     if found is not None and found != wanted:
         raise ValueError(
-            f"{root} already holds a synthetic build with per_category={found.get('per_category')}, "
+            f"{root} already holds a synthetic build with "
+            f"per_category={found.get('per_category')}, "
             f"seed={found.get('seed')}, categories={found.get('categories')}, "
             f"variety={found.get('variety', 'base')}; asked for "
             f"per_category={wanted['per_category']}, seed={wanted['seed']}, "
             f"categories={wanted['categories']}, variety={wanted.get('variety', 'base')}. "
-            "Choose another output folder or delete this one.")
+            "Choose another output folder or delete this one."
+        )
     if found is None and root.exists() and any(root.iterdir()):
-        raise ValueError(f"{root} exists, is not empty and is not a synthetic build (no {MANIFEST}); "
-                         "choose an empty or new output folder")
+        raise ValueError(
+            f"{root} exists, is not empty and is not a synthetic build (no {MANIFEST}); "
+            "choose an empty or new output folder"
+        )
 
 
 def write_split_file(root: pathlib.Path, tasks: Sequence[ModelTask]) -> pathlib.Path:
     """Write ``root/PCN.json``: a list of {taxonomy_id, taxonomy_name, train, val, test}."""
     entries = []
     for category in dict.fromkeys(t.category for t in tasks):
-        ids = {s: [t.model_id for t in tasks if t.category == category and t.split == s] for s in SPLITS}
+        ids = {
+            s: [t.model_id for t in tasks if t.category == category and t.split == s]
+            for s in SPLITS
+        }
         entries.append({"taxonomy_id": SYNSETS[category], "taxonomy_name": category, **ids})
     path = root / "PCN.json"
     tmp = path.with_name(path.name + ".tmp")
@@ -256,8 +274,13 @@ def build(
     root.mkdir(parents=True, exist_ok=True)
     (root / MANIFEST).write_text(json.dumps(wanted, indent=2))
     todo = [t for t in tasks if not is_done(root, t)]
-    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="synthetic models", unit="model",
-               disable=not progress)
+    bar = tqdm(
+        total=len(tasks),
+        initial=len(tasks) - len(todo),
+        desc="synthetic models",
+        unit="model",
+        disable=not progress,
+    )
     with bar:
         if workers == 1 or len(todo) <= 1:
             for task in todo:
@@ -266,7 +289,9 @@ def build(
         else:
             # spawn, not fork: the caller may have started JAX's threads
             with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
-                for _ in pool.imap_unordered(_write_model_job, [(str(root), t) for t in todo], chunksize=1):
+                for _ in pool.imap_unordered(
+                    _write_model_job, [(str(root), t) for t in todo], chunksize=1
+                ):
                     bar.update()
     shutil.rmtree(root / ".tmp", ignore_errors=True)
     write_split_file(root, tasks)
@@ -286,24 +311,50 @@ def _spawn_is_safe() -> bool:
     return spec is not None and spec.name.split(".")[0] == "dpcgjax"
 
 
-def _build_in_subprocess(root: pathlib.Path, per_category: int, seed: int, workers: int,
-                         categories: tuple[str, ...], progress: bool) -> pathlib.Path:
+def _build_in_subprocess(
+    root: pathlib.Path,
+    per_category: int,
+    seed: int,
+    workers: int,
+    categories: tuple[str, ...],
+    progress: bool,
+) -> pathlib.Path:
     """`python -m dpcgjax.data build` in a child process, whose workers never see user code."""
     env = dict(os.environ)
     package_parent = str(pathlib.Path(__file__).resolve().parents[2])  # the folder above dpcgjax/
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
-    cmd = [sys.executable, "-m", "dpcgjax.data", "build", "--out", str(root),
-           "--per-category", str(per_category), "--seed", str(seed), "--workers", str(workers),
-           "--categories", ",".join(categories)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "dpcgjax.data",
+        "build",
+        "--out",
+        str(root),
+        "--per-category",
+        str(per_category),
+        "--seed",
+        str(seed),
+        "--workers",
+        str(workers),
+        "--categories",
+        ",".join(categories),
+    ]
     done = subprocess.run(cmd + ([] if progress else ["--quiet"]), env=env)
     if done.returncode != 0:
-        raise ValueError(f"building the synthetic data in {root} failed (status {done.returncode}; "
-                         "its error is above); re-run to resume it")
+        raise ValueError(
+            f"building the synthetic data in {root} failed (status {done.returncode}; "
+            "its error is above); re-run to resume it"
+        )
     return root
 
 
-def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int | None = None,
-             categories: Sequence[str] | None = CATEGORIES, variety: str | None = None) -> bool:
+def is_built(
+    root: str | os.PathLike,
+    per_category: int | None = None,
+    seed: int | None = None,
+    categories: Sequence[str] | None = CATEGORIES,
+    variety: str | None = None,
+) -> bool:
     """True when `root` holds a finished build (with these parameters, where not None)."""
     root = pathlib.Path(root)
     found = _read_manifest(root)
@@ -311,16 +362,25 @@ def is_built(root: str | os.PathLike, per_category: int | None = None, seed: int
         return False
     found = {"variety": "base", **found}
     wanted_categories = None if categories is None else list(_check_categories(categories))
-    for key, value in (("per_category", per_category), ("seed", seed),
-                       ("categories", wanted_categories), ("variety", variety)):
+    for key, value in (
+        ("per_category", per_category),
+        ("seed", seed),
+        ("categories", wanted_categories),
+        ("variety", variety),
+    ):
         if value is not None and found.get(key) != value:
             return False
     return all(cache_path(root, s).exists() for s in SPLITS)
 
 
-def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | None = None, seed: int | None = None,
-                   workers: int | None = None, progress: bool = True,
-                   variety: str | None = None) -> pathlib.Path:
+def ensure_dataset(
+    root: str | os.PathLike | None = None,
+    per_category: int | None = None,
+    seed: int | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    variety: str | None = None,
+) -> pathlib.Path:
     """The synthetic benchmark's root, built (or resumed) first if it is not finished.
 
     With `root=None` the default build (`DEFAULT_PER_CATEGORY`, seed 0) lives at
@@ -334,11 +394,17 @@ def ensure_dataset(root: str | os.PathLike | None = None, per_category: int | No
         base = default_root("base" if variety is None else variety)
         n = DEFAULT_PER_CATEGORY if per_category is None else per_category
         s = 0 if seed is None else seed
-        root = base if (n, s) == (DEFAULT_PER_CATEGORY, 0) else base.with_name(f"{base.name}-n{n}-s{s}")
+        root = (
+            base
+            if (n, s) == (DEFAULT_PER_CATEGORY, 0)
+            else base.with_name(f"{base.name}-n{n}-s{s}")
+        )
         per_category, seed = n, s
     root = pathlib.Path(root)
     found = _read_manifest(root) or {}
-    per_category = found.get("per_category", DEFAULT_PER_CATEGORY) if per_category is None else per_category
+    per_category = (
+        found.get("per_category", DEFAULT_PER_CATEGORY) if per_category is None else per_category
+    )
     seed = found.get("seed", 0) if seed is None else seed
     variety = found.get("variety", "base") if variety is None else variety
     if is_built(root, per_category, seed, variety=variety):

@@ -26,9 +26,10 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -40,8 +41,11 @@ _CAR_ID = re.compile(r"^frame_(\d+)_car_(\d+)$")
 
 # Velodyne HDL-64E: an upper block of 32 lasers (+2 to -8.33 deg, ~1/3 deg apart) and a lower
 # block of 32 (-8.87 to -24.8 deg, ~1/2 deg apart).
-HDL64_ELEVATIONS = tuple(np.round(np.concatenate([np.linspace(2.0, -8.33, 32),
-                                                  np.linspace(-8.87, -24.8, 32)]), 4).tolist())
+HDL64_ELEVATIONS = tuple(
+    np.round(
+        np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.8, 32)]), 4
+    ).tolist()
+)
 
 
 @dataclass(frozen=True)
@@ -97,16 +101,28 @@ class KittiCar(NamedTuple):
 # Boxes and the normalisation
 
 
-def box_corners(center: Sequence[float], yaw: float, length: float, width: float, height: float) -> np.ndarray:
+def box_corners(
+    center: Sequence[float], yaw: float, length: float, width: float, height: float
+) -> np.ndarray:
     """The 8 corners ``[8, 3]`` of a box standing on the xy plane, yawed about z.
 
     Corner order, in the box frame (x forward, y left, z up): bottom face
     0 (-l/2, +w/2), 1 (-l/2, -w/2), 2 (+l/2, -w/2), 3 (+l/2, +w/2), then 4-7 the same on top.
     So ``corner[3] - corner[0]`` is the length vector, as PCN's normalisation reads it.
     """
-    l, w, h = length / 2, width / 2, height / 2
-    local = np.array([[-l, w, -h], [-l, -w, -h], [l, -w, -h], [l, w, -h],
-                      [-l, w, h], [-l, -w, h], [l, -w, h], [l, w, h]])
+    hl, hw, hh = length / 2, width / 2, height / 2
+    local = np.array(
+        [
+            [-hl, hw, -hh],
+            [-hl, -hw, -hh],
+            [hl, -hw, -hh],
+            [hl, hw, -hh],
+            [-hl, hw, hh],
+            [-hl, -hw, hh],
+            [hl, -hw, hh],
+            [hl, hw, hh],
+        ]
+    )
     t = KittiTransform(tuple(center), yaw, 1.0)
     return local @ t.rotation.T + np.asarray(center, np.float64)
 
@@ -121,8 +137,10 @@ def transform_from_box(corners: np.ndarray) -> KittiTransform:
     yaw = float(np.arctan2(d[1], d[0]))
     scale = float(np.hypot(d[0], d[1]))  # = (box @ R)[3, 0] - (box @ R)[0, 0] in PCN's code
     if scale <= 0:
-        raise ValueError("box corners 0 and 3 coincide in xy; expected corner[3] - corner[0] "
-                         "to be the box's length vector")
+        raise ValueError(
+            "box corners 0 and 3 coincide in xy; expected corner[3] - corner[0] "
+            "to be the box's length vector"
+        )
     return KittiTransform(tuple(center.tolist()), yaw, scale)
 
 
@@ -204,8 +222,9 @@ def read_bbox(path: str | os.PathLike) -> np.ndarray:
     except ValueError as e:
         raise ValueError(f"{path}: not a box file of numbers ({e})") from None
     if corners.shape != (8, 3) or not np.isfinite(corners).all():
-        raise ValueError(f"{path}: expected 8 rows of 3 finite numbers (box corners), got "
-                         f"{list(corners.shape)}")
+        raise ValueError(
+            f"{path}: expected 8 rows of 3 finite numbers (box corners), got {list(corners.shape)}"
+        )
     return corners
 
 
@@ -226,7 +245,9 @@ def read_tracklet(path: str | os.PathLike) -> list[str]:
     names = [line.strip() for line in path.read_text().splitlines() if line.strip()]
     for no, name in enumerate(names, 1):
         if not _CAR_ID.match(name):
-            raise ValueError(f"{path}: line {no} is {name!r}; expected a car id 'frame_<f>_car_<c>'")
+            raise ValueError(
+                f"{path}: line {no} is {name!r}; expected a car id 'frame_<f>_car_<c>'"
+            )
     if not names:
         raise ValueError(f"{path}: empty tracklet; expected one car id per line")
     return names
@@ -236,7 +257,10 @@ def write_poses(path: str | os.PathLike, poses: dict[str, np.ndarray]) -> Path:
     """One line per car: its id and the top 3x4 of its ``[4, 4]`` pose, row-major."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = [f"{name} " + " ".join(f"{v:.17g}" for v in np.asarray(p)[:3].ravel()) for name, p in poses.items()]
+    lines = [
+        f"{name} " + " ".join(f"{v:.17g}" for v in np.asarray(p)[:3].ravel())
+        for name, p in poses.items()
+    ]
     path.write_text("".join(f"{ln}\n" for ln in lines))
     return path
 
@@ -256,8 +280,10 @@ def read_poses(path: str | os.PathLike) -> dict[str, np.ndarray]:
         except ValueError:
             mat = np.empty(0)
         if not _CAR_ID.match(name) or mat.size != 12:
-            raise ValueError(f"{path}: line {no} must be '<frame_f_car_c> r00 r01 r02 tx ... tz' "
-                             "(a car id and 12 numbers)")
+            raise ValueError(
+                f"{path}: line {no} must be '<frame_f_car_c> r00 r01 r02 tx ... tz' "
+                "(a car id and 12 numbers)"
+            )
         out[name] = np.vstack([mat.reshape(3, 4), [0.0, 0.0, 0.0, 1.0]])
     return out
 
@@ -266,7 +292,9 @@ def read_car(root: str | os.PathLike, name: str) -> KittiCar:
     """One car: its points (``cars/<name>.pcd``) and box (``bboxes/<name>.txt``)."""
     root = Path(root)
     parse_car_id(name)
-    return KittiCar(name, read_points(root / "cars" / f"{name}.pcd"), read_bbox(root / "bboxes" / f"{name}.txt"))
+    return KittiCar(
+        name, read_points(root / "cars" / f"{name}.pcd"), read_bbox(root / "bboxes" / f"{name}.txt")
+    )
 
 
 def iter_tracklets(root: str | os.PathLike) -> Iterator[tuple[int, list[KittiCar]]]:
@@ -274,8 +302,12 @@ def iter_tracklets(root: str | os.PathLike) -> Iterator[tuple[int, list[KittiCar
     root = Path(root)
     folder = root / "tracklets"
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: no tracklets folder; expected PCN's KITTI layout under {root}")
-    files = sorted(folder.glob("tracklet_*.txt"), key=lambda p: int(re.sub(r"\D", "", p.stem) or -1))
+        raise FileNotFoundError(
+            f"{folder}: no tracklets folder; expected PCN's KITTI layout under {root}"
+        )
+    files = sorted(
+        folder.glob("tracklet_*.txt"), key=lambda p: int(re.sub(r"\D", "", p.stem) or -1)
+    )
     for path in files:
         yield int(path.stem.split("_")[1]), [read_car(root, n) for n in read_tracklet(path)]
 
@@ -320,13 +352,17 @@ def lidar_rays(lidar: Lidar, phase_deg: float = 0.0) -> np.ndarray:
     return np.stack(np.broadcast_arrays(ce * ca, ce * sa, se + 0 * ca), axis=-1).reshape(-1, 3)
 
 
-def _facing_rays(directions: np.ndarray, boxes: Sequence[np.ndarray], margin_deg: float = 1.0) -> np.ndarray:
+def _facing_rays(
+    directions: np.ndarray, boxes: Sequence[np.ndarray], margin_deg: float = 1.0
+) -> np.ndarray:
     """Which beams can reach any box: the azimuth window of each box, plus a margin."""
     az = np.arctan2(directions[:, 1], directions[:, 0])
     keep = np.zeros(len(directions), bool)
     for corners in boxes:
         centre = np.arctan2(*corners[:, :2].mean(0)[::-1])
-        spread = np.abs(np.angle(np.exp(1j * (np.arctan2(corners[:, 1], corners[:, 0]) - centre)))).max()
+        spread = np.abs(
+            np.angle(np.exp(1j * (np.arctan2(corners[:, 1], corners[:, 0]) - centre)))
+        ).max()
         keep |= np.abs(np.angle(np.exp(1j * (az - centre)))) <= spread + np.deg2rad(margin_deg)
     return keep
 
@@ -353,7 +389,10 @@ def simulate_frame(
     from dpcgjax.data.partials import ray_intersector
 
     if len(meshes) != len(poses) or not meshes:
-        raise ValueError(f"simulate_frame needs one pose per mesh, got {len(meshes)} meshes and {len(poses)} poses")
+        raise ValueError(
+            f"simulate_frame needs one pose per mesh, got {len(meshes)} meshes and "
+            f"{len(poses)} poses"
+        )
     rng = np.random.default_rng(0) if rng is None else rng
     placed = [place(m, p) for m, p in zip(meshes, poses)]
     scene = trimesh.util.concatenate(placed)
@@ -362,7 +401,8 @@ def simulate_frame(
     directions = directions[_facing_rays(directions, [box_of(m, p) for m, p in zip(meshes, poses)])]
     origins = np.zeros_like(directions)
     locations, ray, tri = ray_intersector(scene).intersects_location(
-        origins, directions, multiple_hits=False)
+        origins, directions, multiple_hits=False
+    )
     dist = np.linalg.norm(locations, axis=1)
     if lidar.range_noise > 0:
         dist = dist + rng.normal(0.0, lidar.range_noise, size=dist.shape)
@@ -371,8 +411,11 @@ def simulate_frame(
     return [points[ok & (owner[tri] == i)].astype(np.float32) for i in range(len(placed))]
 
 
-def simulate_scan(mesh, pose: KittiTransform, lidar: Lidar = Lidar(), rng: np.random.Generator | None = None) -> np.ndarray:
-    """The LiDAR points ``[K, 3] float32`` (sensor frame) of one canonical car placed at ``pose``."""
+def simulate_scan(
+    mesh, pose: KittiTransform, lidar: Lidar = Lidar(), rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """The LiDAR points ``[K, 3] float32`` (sensor frame) of one canonical car placed at
+    ``pose``."""
     return simulate_frame([mesh], [pose], lidar, rng)[0]
 
 
@@ -395,8 +438,10 @@ def lidar_partial(
     ``min_points`` hits is redrawn, at most ``tries`` times.
     """
     if size_m <= 0 or not 0 < distance[0] <= distance[1] or min_points < 1 or tries < 1:
-        raise ValueError("lidar_partial needs size_m > 0, 0 < distance[0] <= distance[1], "
-                         "min_points >= 1 and tries >= 1")
+        raise ValueError(
+            "lidar_partial needs size_m > 0, 0 < distance[0] <= distance[1], "
+            "min_points >= 1 and tries >= 1"
+        )
     height = float(mesh.extents[1]) * size_m
     for _ in range(tries):
         d = size_m * rng.uniform(*distance)
@@ -406,8 +451,10 @@ def lidar_partial(
         scan = simulate_scan(mesh, pose, lidar, rng)
         if len(scan) >= min_points:
             return to_box_frame(scan, pose)
-    raise ValueError(f"lidar_partial: fewer than {min_points} hits in {tries} draws; the mesh is "
-                     "too small or thin at this size and distance")
+    raise ValueError(
+        f"lidar_partial: fewer than {min_points} hits in {tries} draws; the mesh is "
+        "too small or thin at this size and distance"
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -442,12 +489,18 @@ def _plan_tracks(n_tracklets: int, n_frames: int, rng: np.random.Generator):
             s0 = rng.choice([-1, 1]) * rng.uniform(10.0, 35.0)
             s = s0 + step * np.arange(n_frames)
             others = [t[2] for t in tracks if t[0] == d]
-            if np.abs(s).min() >= 8.0 and np.abs(s).max() <= 60.0 and all(abs(s0 - o) >= 8.0 for o in others):
+            if (
+                np.abs(s).min() >= 8.0
+                and np.abs(s).max() <= 60.0
+                and all(abs(s0 - o) >= 8.0 for o in others)
+            ):
                 tracks.append((d, direction, s0, step))
                 break
         else:
-            raise ValueError(f"cannot place {n_tracklets} tracklets of {n_frames} frames on "
-                             f"{len(_LANES)} lanes; use fewer tracklets or frames")
+            raise ValueError(
+                f"cannot place {n_tracklets} tracklets of {n_frames} frames on "
+                f"{len(_LANES)} lanes; use fewer tracklets or frames"
+            )
     return tracks
 
 
@@ -517,7 +570,24 @@ def build_kitti(
     if not counts:
         raise ValueError(f"{out}: no car got {min_points} LiDAR points; nothing was written")
     names = [n for m in members for n in m]
-    (out / "KITTI.json").write_text(json.dumps(
-        [{"taxonomy_id": "kitti-car", "taxonomy_name": "Car", "train": [], "val": [], "test": names}], indent=1))
-    return {"cars": len(counts), "points_mean": float(np.mean(counts)), "points_min": int(min(counts)),
-            "points_max": int(max(counts)), "tracklets": sum(bool(m) for m in members)}
+    (out / "KITTI.json").write_text(
+        json.dumps(
+            [
+                {
+                    "taxonomy_id": "kitti-car",
+                    "taxonomy_name": "Car",
+                    "train": [],
+                    "val": [],
+                    "test": names,
+                }
+            ],
+            indent=1,
+        )
+    )
+    return {
+        "cars": len(counts),
+        "points_mean": float(np.mean(counts)),
+        "points_min": int(min(counts)),
+        "points_max": int(max(counts)),
+        "tracklets": sum(bool(m) for m in members),
+    }

@@ -43,14 +43,25 @@ class Camera:
     def ray_directions(self) -> np.ndarray:
         """[H * W, 3] unit world directions through the pixel centres, row-major."""
         v, u = np.mgrid[0 : self.height, 0 : self.width]
-        cam = np.stack([(u + 0.5 - self.width / 2) / self.focal, (v + 0.5 - self.height / 2) / self.focal,
-                        np.ones_like(u, dtype=float)], -1).reshape(-1, 3)
+        cam = np.stack(
+            [
+                (u + 0.5 - self.width / 2) / self.focal,
+                (v + 0.5 - self.height / 2) / self.focal,
+                np.ones_like(u, dtype=float),
+            ],
+            -1,
+        ).reshape(-1, 3)
         world = cam @ self.rotation.T
         return world / np.linalg.norm(world, axis=1, keepdims=True)
 
 
-def look_at(position: np.ndarray, target: np.ndarray | None = None, width: int = WIDTH, height: int = HEIGHT,
-            fov_deg: float = FOV_DEG) -> Camera:
+def look_at(
+    position: np.ndarray,
+    target: np.ndarray | None = None,
+    width: int = WIDTH,
+    height: int = HEIGHT,
+    fov_deg: float = FOV_DEG,
+) -> Camera:
     """An upright camera (+y up in the image where possible) at `position` looking at `target`."""
     position = np.asarray(position, float)
     target = np.zeros(3) if target is None else np.asarray(target, float)
@@ -76,8 +87,13 @@ def random_direction(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def random_camera(rng: np.random.Generator, width: int = WIDTH, height: int = HEIGHT, fov_deg: float = FOV_DEG,
-                  distance: float = DISTANCE) -> Camera:
+def random_camera(
+    rng: np.random.Generator,
+    width: int = WIDTH,
+    height: int = HEIGHT,
+    fov_deg: float = FOV_DEG,
+    distance: float = DISTANCE,
+) -> Camera:
     """A camera at a uniformly random viewpoint at `distance` from the origin, looking at it."""
     if distance <= 0:
         raise ValueError(f"distance must be positive, got {distance}")
@@ -104,30 +120,51 @@ def render_depth(mesh: trimesh.Trimesh, camera: Camera, intersector=None) -> np.
     dirs = camera.ray_directions()
     origins = np.broadcast_to(camera.position, dirs.shape).copy()
     intersector = ray_intersector(mesh) if intersector is None else intersector
-    _, ray_idx, hits = intersector.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+    _, ray_idx, hits = intersector.intersects_id(
+        origins, dirs, multiple_hits=False, return_locations=True
+    )
     depth = np.zeros(camera.height * camera.width)
     depth[ray_idx] = (hits - camera.position) @ camera.rotation[:, 2]
     return depth.reshape(camera.height, camera.width).astype(np.float32)
 
 
 def backproject(depth: np.ndarray, camera: Camera) -> np.ndarray:
-    """Back-project the non-zero pixels of a z-depth image into object coordinates, [K, 3] float32."""
+    """Back-project the non-zero pixels of a z-depth image into object coordinates,
+    [K, 3] float32."""
     depth = np.asarray(depth)
     if depth.shape != (camera.height, camera.width):
-        raise ValueError(f"depth image has shape {depth.shape}; the camera expects {(camera.height, camera.width)}")
+        raise ValueError(
+            f"depth image has shape {depth.shape}; the camera expects "
+            f"{(camera.height, camera.width)}"
+        )
     v, u = np.nonzero(depth > 0)
     z = depth[v, u].astype(float)
-    cam = np.stack([(u + 0.5 - camera.width / 2) / camera.focal * z, (v + 0.5 - camera.height / 2) / camera.focal * z, z], -1)
+    cam = np.stack(
+        [
+            (u + 0.5 - camera.width / 2) / camera.focal * z,
+            (v + 0.5 - camera.height / 2) / camera.focal * z,
+            z,
+        ],
+        -1,
+    )
     return (camera.position + cam @ camera.rotation.T).astype(np.float32)
 
 
 def view_partial(mesh: trimesh.Trimesh, camera: Camera, intersector=None) -> np.ndarray:
-    """The partial cloud `camera` sees: render its depth image and back-project it, [K, 3] float32."""
+    """The partial cloud `camera` sees: render its depth image and back-project it,
+    [K, 3] float32."""
     return backproject(render_depth(mesh, camera, intersector), camera)
 
 
-def depth_partial(mesh: trimesh.Trimesh, rng: np.random.Generator, width: int = WIDTH, height: int = HEIGHT,
-                  fov_deg: float = FOV_DEG, distance: float = DISTANCE, intersector=None) -> np.ndarray:
+def depth_partial(
+    mesh: trimesh.Trimesh,
+    rng: np.random.Generator,
+    width: int = WIDTH,
+    height: int = HEIGHT,
+    fov_deg: float = FOV_DEG,
+    distance: float = DISTANCE,
+    intersector=None,
+) -> np.ndarray:
     """One depth back-projection from a random viewpoint (paper IV-A1), [K, 3] float32, K varies.
 
     Equivalent to `view_partial(mesh, random_camera(rng, width, height, fov_deg, distance))`.
@@ -135,18 +172,27 @@ def depth_partial(mesh: trimesh.Trimesh, rng: np.random.Generator, width: int = 
     camera = random_camera(rng, width, height, fov_deg, distance)
     points = view_partial(mesh, camera, intersector)
     if len(points) == 0:
-        raise ValueError(f"the camera at {camera.position} sees nothing; is the mesh normalised to [-0.5, 0.5]^3?")
+        raise ValueError(
+            f"the camera at {camera.position} sees nothing; is the mesh normalised to "
+            "[-0.5, 0.5]^3?"
+        )
     return points
 
 
-def depth_views(mesh: trimesh.Trimesh, n_views: int = N_VIEWS, rng: np.random.Generator | None = None,
-                **camera_kwargs) -> list[np.ndarray]:
+def depth_views(
+    mesh: trimesh.Trimesh,
+    n_views: int = N_VIEWS,
+    rng: np.random.Generator | None = None,
+    **camera_kwargs,
+) -> list[np.ndarray]:
     """`n_views` depth partials from independent random viewpoints (PCN renders 8 per model)."""
     if n_views < 1:
         raise ValueError(f"n_views must be at least 1, got {n_views}")
     rng = np.random.default_rng() if rng is None else rng
     intersector = ray_intersector(mesh)
-    return [depth_partial(mesh, rng, intersector=intersector, **camera_kwargs) for _ in range(n_views)]
+    return [
+        depth_partial(mesh, rng, intersector=intersector, **camera_kwargs) for _ in range(n_views)
+    ]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -156,17 +202,23 @@ def depth_views(mesh: trimesh.Trimesh, n_views: int = N_VIEWS, rng: np.random.Ge
 
 def _n_removed(n: int, ratio: float) -> int:
     if not 0.0 <= ratio < 1.0:
-        raise ValueError(f"ratio is the fraction of points to remove and must lie in [0, 1), got {ratio}")
+        raise ValueError(
+            f"ratio is the fraction of points to remove and must lie in [0, 1), got {ratio}"
+        )
     k = int(round(ratio * n))
     if k >= n:
-        raise ValueError(f"removing {k} of {n} points leaves nothing; use a smaller ratio than {ratio}")
+        raise ValueError(
+            f"removing {k} of {n} points leaves nothing; use a smaller ratio than {ratio}"
+        )
     return k
 
 
 def _as_cloud(points: np.ndarray) -> np.ndarray:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"expected a non-empty point cloud of shape [N, 3], got shape {points.shape}")
+        raise ValueError(
+            f"expected a non-empty point cloud of shape [N, 3], got shape {points.shape}"
+        )
     return points
 
 
@@ -181,7 +233,8 @@ def remove_nearest(points: np.ndarray, center: np.ndarray, k: int) -> np.ndarray
 
 
 def mask_partial(complete: np.ndarray, ratio: float, rng: np.random.Generator) -> np.ndarray:
-    """The paper's masking test: remove the round(ratio * N) points nearest a random point of the cloud.
+    """The paper's masking test: remove the round(ratio * N) points nearest a random point of the
+    cloud.
 
     Args:
       complete: [N, 3] ground truth.
@@ -196,8 +249,12 @@ def mask_partial(complete: np.ndarray, ratio: float, rng: np.random.Generator) -
     return remove_nearest(complete, complete[rng.integers(len(complete))], k)
 
 
-def viewpoint_crop(complete: np.ndarray, ratio: float, rng: np.random.Generator,
-                   viewpoint: np.ndarray | None = None) -> np.ndarray:
+def viewpoint_crop(
+    complete: np.ndarray,
+    ratio: float,
+    rng: np.random.Generator,
+    viewpoint: np.ndarray | None = None,
+) -> np.ndarray:
     """PF-Net / PoinTr cropping: remove the round(ratio * N) points nearest a viewpoint.
 
     Args:

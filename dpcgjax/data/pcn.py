@@ -24,10 +24,11 @@ import json
 import os
 import struct
 import zipfile
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Iterable, Iterator, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -93,7 +94,10 @@ def load_split_file(path: str | os.PathLike) -> list[dict]:
         if tid in seen:
             raise ValueError(f"{where}: taxonomy_id {tid!r} appears twice")
         seen.add(tid)
-        clean = {"taxonomy_id": tid, "taxonomy_name": str(entry.get("taxonomy_name", TAXONOMY.get(tid, tid)))}
+        clean = {
+            "taxonomy_id": tid,
+            "taxonomy_name": str(entry.get("taxonomy_name", TAXONOMY.get(tid, tid))),
+        }
         if not any(s in entry for s in SPLITS):
             raise ValueError(f"{where} ({tid}): has none of the split lists {SPLITS}")
         for split in SPLITS:
@@ -114,7 +118,8 @@ def iter_pcn(
     split_file: str | os.PathLike | None = None,
     taxonomies: Iterable[str] | None = None,
 ) -> Iterator[Sample]:
-    """Yields every (partial view, ground truth) pair of a split: all views in train, one in val/test.
+    """Yields every (partial view, ground truth) pair of a split: all views in train, one in
+    val/test.
 
     Args:
       root: the dataset folder (holding ``train/ val/ test/``).
@@ -160,7 +165,9 @@ class PackedSplit:
         if self.complete.ndim != 3 or self.complete.shape[2] != 3:
             problems.append(f"complete has shape {self.complete.shape}, expected [M, G, 3]")
         if self.partial_points.ndim != 2 or self.partial_points.shape[1] != 3:
-            problems.append(f"partial_points has shape {self.partial_points.shape}, expected [P, 3]")
+            problems.append(
+                f"partial_points has shape {self.partial_points.shape}, expected [P, 3]"
+            )
         if self.partial_offsets.shape != (v + 1,) or self.partial_view.shape != (v,):
             problems.append("partial_offsets / partial_view do not match partial_model's length")
         elif self.partial_offsets[0] != 0 or self.partial_offsets[-1] != len(self.partial_points):
@@ -191,7 +198,7 @@ class PackedSplit:
         if not -len(self) <= i < len(self):
             raise IndexError(f"view {i} out of range for a split of {len(self)} views")
         i = int(i) % len(self)
-        return self.partial_points[self.partial_offsets[i]:self.partial_offsets[i + 1]]
+        return self.partial_points[self.partial_offsets[i] : self.partial_offsets[i + 1]]
 
 
 def cache_path(root: str | os.PathLike, split: str) -> Path:
@@ -229,17 +236,23 @@ def pack_split(
         raise ValueError(f"{root}: split {split!r} lists no models; nothing to pack")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    raw = {k: out.with_name(f"{out.name}.{k}-{os.getpid()}") for k in ("complete", "partial_points")}
+    raw = {
+        k: out.with_name(f"{out.name}.{k}-{os.getpid()}") for k in ("complete", "partial_points")
+    }
     offsets, view_model, view_ids, size = [0], [], [], None
     try:
         # Stream both big arrays to raw files first; the zip gets them when their shapes are known.
         with open(raw["complete"], "wb") as fc, open(raw["partial_points"], "wb") as fp:
-            for m, (tid, mid) in enumerate(tqdm(models, desc=f"pack {split}", unit="model", disable=not progress)):
+            for m, (tid, mid) in enumerate(
+                tqdm(models, desc=f"pack {split}", unit="model", disable=not progress)
+            ):
                 complete, views = _read_model(root, split, tid, mid)
                 size = len(complete) if size is None else size
                 if len(complete) != size:
-                    raise ValueError(f"{_complete_path(root, split, tid, mid)}: has {len(complete)} "
-                                     f"points, earlier ground truths have {size}; a split needs one size")
+                    raise ValueError(
+                        f"{_complete_path(root, split, tid, mid)}: has {len(complete)} "
+                        f"points, earlier ground truths have {size}; a split needs one size"
+                    )
                 fc.write(complete.astype("<f4").tobytes())
                 for view, partial in views:
                     fp.write(partial.astype("<f4").tobytes())
@@ -258,7 +271,10 @@ def pack_split(
         }
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
             for name, shape in shapes.items():
-                with zf.open(f"{name}.npy", "w", force_zip64=True) as f, open(raw[name], "rb") as src:
+                with (
+                    zf.open(f"{name}.npy", "w", force_zip64=True) as f,
+                    open(raw[name], "rb") as src,
+                ):
                     _write_npy_header(f, shape, np.float32)
                     while chunk := src.read(1 << 24):
                         f.write(chunk)
@@ -300,8 +316,9 @@ def load_packed(
     stale = not path.exists() or (sf is not None and path.stat().st_mtime < sf.stat().st_mtime)
     if not stale:
         with np.load(path, allow_pickle=False) as z:
-            stale = (int(z["version"]) != _CACHE_VERSION if "version" in z else True) or \
-                str(z["source"]) != _fingerprint(root, split_file, split)
+            stale = (int(z["version"]) != _CACHE_VERSION if "version" in z else True) or str(
+                z["source"]
+            ) != _fingerprint(root, split_file, split)
     if stale:
         pack_split(root, split, split_file, out=path, progress=progress)
     return read_packed(path, mmap=mmap)
@@ -317,10 +334,14 @@ def read_packed(path: str | os.PathLike, mmap: bool = True) -> PackedSplit:
         with np.load(path, allow_pickle=False) as z:
             missing = [n for n in names if n not in z]
             if missing:
-                raise ValueError(f"{path}: not a packed split (missing {missing}); delete it to rebuild")
+                raise ValueError(
+                    f"{path}: not a packed split (missing {missing}); delete it to rebuild"
+                )
             arrays = {n: z[n] for n in names if not (mmap and n in ("complete", "partial_points"))}
         if mmap:
-            arrays.update({n: _mmap_member(path, f"{n}.npy") for n in ("complete", "partial_points")})
+            arrays.update(
+                {n: _mmap_member(path, f"{n}.npy") for n in ("complete", "partial_points")}
+            )
     except (zipfile.BadZipFile, OSError, EOFError) as e:
         raise ValueError(f"{path}: corrupt packed cache ({e}); delete it to rebuild") from e
     return PackedSplit(**arrays)
@@ -336,8 +357,10 @@ def _check_split(root: Path, split: str) -> None:
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: dataset folder not found")
     if not (root / split).is_dir():
-        raise FileNotFoundError(f"{root / split}: split folder not found; expected the PCN layout "
-                                f"{split}/partial/<synset>/... under {root}")
+        raise FileNotFoundError(
+            f"{root / split}: split folder not found; expected the PCN layout "
+            f"{split}/partial/<synset>/... under {root}"
+        )
 
 
 def _split_file(root: Path, split_file) -> Path | None:
@@ -369,8 +392,9 @@ def _wanted(taxonomies, entries: dict[str, str]) -> set[str] | None:
         elif t in by_name:
             wanted.add(by_name[t])
         else:
-            raise ValueError(f"unknown taxonomy {t!r}; expected one of {sorted(entries)} or "
-                             f"{sorted(by_name)}")
+            raise ValueError(
+                f"unknown taxonomy {t!r}; expected one of {sorted(entries)} or {sorted(by_name)}"
+            )
     return wanted
 
 
@@ -387,9 +411,17 @@ def _model_list(root: Path, split: str, split_file, taxonomies) -> list[tuple[st
     else:
         if not partial_dir.is_dir():
             raise FileNotFoundError(f"{partial_dir}: not found (and no PCN.json in {root})")
-        listed = {d.name: sorted({p.name if p.is_dir() else p.stem for p in d.iterdir()
-                                  if p.is_dir() or p.suffix.lower() in POINT_EXTS})
-                  for d in sorted(partial_dir.iterdir()) if d.is_dir()}
+        listed = {
+            d.name: sorted(
+                {
+                    p.name if p.is_dir() else p.stem
+                    for p in d.iterdir()
+                    if p.is_dir() or p.suffix.lower() in POINT_EXTS
+                }
+            )
+            for d in sorted(partial_dir.iterdir())
+            if d.is_dir()
+        }
         names = {t: TAXONOMY.get(t, t) for t in listed}
     wanted = _wanted(taxonomies, names)
     models = []
@@ -397,20 +429,27 @@ def _model_list(root: Path, split: str, split_file, taxonomies) -> list[tuple[st
         if (wanted is not None and tid not in wanted) or not ids:
             continue
         if not (partial_dir / tid).is_dir():
-            raise FileNotFoundError(f"{partial_dir / tid}: taxonomy folder missing ({names[tid]}, "
-                                    f"{len(ids)} {split} models listed in {sf})")
+            raise FileNotFoundError(
+                f"{partial_dir / tid}: taxonomy folder missing ({names[tid]}, "
+                f"{len(ids)} {split} models listed in {sf})"
+            )
         models.extend((tid, mid) for mid in ids)
     return models
 
 
 def _complete_path(root: Path, split: str, tid: str, mid: str) -> Path:
     base = root / split
-    for cand in (base / "complete" / tid / f"{mid}.pcd", base / "gt" / tid / f"{mid}.h5",
-                 base / "complete" / tid / f"{mid}.h5"):
+    for cand in (
+        base / "complete" / tid / f"{mid}.pcd",
+        base / "gt" / tid / f"{mid}.h5",
+        base / "complete" / tid / f"{mid}.h5",
+    ):
         if cand.is_file():
             return cand
-    raise FileNotFoundError(f"{base / 'complete' / tid / (mid + '.pcd')}: ground truth of model "
-                            f"{tid}/{mid} ({split}) not found (nor Completion3D's gt/{tid}/{mid}.h5)")
+    raise FileNotFoundError(
+        f"{base / 'complete' / tid / (mid + '.pcd')}: ground truth of model "
+        f"{tid}/{mid} ({split}) not found (nor Completion3D's gt/{tid}/{mid}.h5)"
+    )
 
 
 def _view_paths(root: Path, split: str, tid: str, mid: str) -> list[tuple[int, Path]]:
@@ -418,16 +457,23 @@ def _view_paths(root: Path, split: str, tid: str, mid: str) -> list[tuple[int, P
     base = root / split / "partial" / tid
     folder = base / mid
     if folder.is_dir():
-        views = sorted((int(p.stem), p) for p in folder.iterdir()
-                       if p.stem.isdigit() and p.suffix.lower() in POINT_EXTS)
+        views = sorted(
+            (int(p.stem), p)
+            for p in folder.iterdir()
+            if p.stem.isdigit() and p.suffix.lower() in POINT_EXTS
+        )
         if not views:
-            raise FileNotFoundError(f"{folder}: holds no view files NN.pcd (model {tid}/{mid}, {split})")
+            raise FileNotFoundError(
+                f"{folder}: holds no view files NN.pcd (model {tid}/{mid}, {split})"
+            )
         return views if split == "train" else views[:1]
     for ext in (".pcd", ".h5"):  # PCN's original test layout; Completion3D
         if (base / f"{mid}{ext}").is_file():
             return [(0, base / f"{mid}{ext}")]
-    raise FileNotFoundError(f"{folder}: partial views of model {tid}/{mid} ({split}) not found "
-                            f"(nor {mid}.pcd / {mid}.h5 beside it)")
+    raise FileNotFoundError(
+        f"{folder}: partial views of model {tid}/{mid} ({split}) not found "
+        f"(nor {mid}.pcd / {mid}.h5 beside it)"
+    )
 
 
 def _read_model(root: Path, split: str, tid: str, mid: str):
@@ -449,8 +495,11 @@ def _iter_models(root, split, split_file, taxonomies):
 
 
 def _write_npy_header(f, shape: tuple[int, ...], dtype) -> None:
-    header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype).newbyteorder("<")),
-              "fortran_order": False, "shape": tuple(int(s) for s in shape)}
+    header = {
+        "descr": np.lib.format.dtype_to_descr(np.dtype(dtype).newbyteorder("<")),
+        "fortran_order": False,
+        "shape": tuple(int(s) for s in shape),
+    }
     np.lib.format.write_array_header_2_0(f, header)
 
 
@@ -468,8 +517,10 @@ def _mmap_member(path: Path, name: str) -> np.ndarray:
         name_len, extra_len = struct.unpack("<HH", local[26:30])
         f.seek(info.header_offset + 30 + name_len + extra_len)
         version = np.lib.format.read_magic(f)
-        read_header = {(1, 0): np.lib.format.read_array_header_1_0,
-                       (2, 0): np.lib.format.read_array_header_2_0}[version]
+        read_header = {
+            (1, 0): np.lib.format.read_array_header_1_0,
+            (2, 0): np.lib.format.read_array_header_2_0,
+        }[version]
         shape, fortran, dtype = read_header(f)
         offset = f.tell()
     if fortran:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Iterator
+from collections.abc import Iterator
 
 import chex
 import numpy as np
@@ -57,13 +57,16 @@ def make_batch(
       "index": [B] i32}``.
     """
     models = packed.partial_model[index]
-    partial = np.stack([resample(packed.partial(i), n_input, rng) for i in index]).astype(np.float32)
+    partial = np.stack([resample(packed.partial(i), n_input, rng) for i in index]).astype(
+        np.float32
+    )
     if n_gt is None:
         complete = np.asarray(packed.complete[models], dtype=np.float32)
     else:
         g = packed.complete.shape[1]
-        complete = np.stack([packed.complete[m][np.sort(rng.choice(g, n_gt, replace=False))]
-                             for m in models]).astype(np.float32)
+        complete = np.stack(
+            [packed.complete[m][np.sort(rng.choice(g, n_gt, replace=False))] for m in models]
+        ).astype(np.float32)
     return {
         "partial": partial,
         "complete": complete,
@@ -113,15 +116,19 @@ def batch_iterator(
     if n_gt is not None and not 0 < n_gt <= g:
         raise ValueError(f"n_gt={n_gt} must lie in [1, {g}] (the ground-truth size)")
     if drop_last and v < batch_size:
-        raise ValueError(f"the split has {v} views, fewer than batch_size={batch_size}; lower the "
-                         "batch size or pass drop_last=False")
+        raise ValueError(
+            f"the split has {v} views, fewer than batch_size={batch_size}; lower the "
+            "batch size or pass drop_last=False"
+        )
     n_batches = steps_per_epoch(packed, batch_size, drop_last)
     order = np.resize(epoch_order(v, seed, epoch, shuffle), n_batches * batch_size)  # cycles
     valid = np.arange(n_batches * batch_size) < v
 
     def produce(b: int) -> dict[str, np.ndarray]:
         sl = slice(b * batch_size, (b + 1) * batch_size)
-        batch = make_batch(packed, order[sl], n_input, np.random.default_rng([seed, epoch, 1, b]), n_gt)
+        batch = make_batch(
+            packed, order[sl], n_input, np.random.default_rng([seed, epoch, 1, b]), n_gt
+        )
         batch["valid"] = valid[sl].copy()
         chex.assert_shape(batch["partial"], (batch_size, n_input, 3))
         chex.assert_shape(batch["complete"], (batch_size, n_gt or g, 3))

@@ -795,7 +795,8 @@ def _cabinet(p: Params) -> Parts:
 # SUV / van / sports; the cabin narrows above the belt line; four wheels.
 # ----------------------------------------------------------------------------------------------
 
-# Cabin key stations (fractions of length from the nose): windscreen base, roof start, roof end, rear base.
+# Cabin key stations (fractions of length from the nose): windscreen base, roof start, roof end,
+# rear base.
 _CAR_PROFILES = {
     "sedan": (0.30, 0.45, 0.70, 0.86),
     "hatch": (0.30, 0.44, 0.85, 0.99),
@@ -1143,7 +1144,8 @@ _AIRPLANE_KINDS = {
 def _airplane_params(rng: np.random.Generator, variety: str = "base") -> Params:
     kinds, probs = _AIRPLANE_KINDS[variety]
     kind = _pick(rng, kinds, p=probs)
-    ranges = {  # fus_r, span, root chord, taper, sweep, dihedral, wing position, wing height (x fus_r)
+    # fus_r, span, root chord, taper, sweep, dihedral, wing position, wing height (x fus_r)
+    ranges = {
         "airliner": (
             (0.045, 0.065),
             (0.85, 1.1),
@@ -1247,7 +1249,8 @@ def _airplane_params(rng: np.random.Generator, variety: str = "base") -> Params:
 
 
 def _airfoil(le: Sequence[float], chord: float, thick: float, plane: str = "xy") -> np.ndarray:
-    """[8, 3] lens-shaped airfoil ring from leading edge `le` running aft (-x), thickness in y or z."""
+    """[8, 3] lens-shaped airfoil ring from leading edge `le` running aft (-x), thickness in y
+    or z."""
     s = np.array([0.0, 0.1, 0.3, 0.6, 1.0, 0.6, 0.3, 0.1])
     half = (
         thick
@@ -1271,7 +1274,8 @@ def _wing_pair(
     dihedral: float,
     thick: float,
 ) -> Parts:
-    """Left and right wing panels lofted from a root airfoil at z=0 to tip airfoils at z = +-span/2."""
+    """Left and right wing panels lofted from a root airfoil at z=0 to tip airfoils at
+    z = +-span/2."""
     le = np.asarray(le, float)
     half = span / 2
     tip_le = le + [-np.tan(np.radians(sweep)) * half, np.tan(np.radians(dihedral)) * half, 0.0]
@@ -1285,7 +1289,8 @@ def _wing_pair(
 def _fin(
     root_le: Sequence[float], height: float, chord: float, sweep: float, cant: float = 0.0
 ) -> trimesh.Trimesh:
-    """A vertical fin from `root_le` up by `height`, swept back, tilted outward by `cant` (z per height)."""
+    """A vertical fin from `root_le` up by `height`, swept back, tilted outward by `cant`
+    (z per height)."""
     root_le = np.asarray(root_le, float)
     tip_le = root_le + [-np.tan(np.radians(sweep)) * height, height, cant * height]
     return loft([_airfoil(root_le, chord, 0.1, "xz"), _airfoil(tip_le, 0.6 * chord, 0.1, "xz")])
@@ -1691,7 +1696,8 @@ def make_mesh(category: str, rng: np.random.Generator, variety: str = "base") ->
 def sample_complete(
     mesh: trimesh.Trimesh, n: int = N_COMPLETE, rng: np.random.Generator | int | None = None
 ) -> np.ndarray:
-    """Sample the ground truth: `n` points uniform on the surface (area-weighted), [n, 3] float32."""
+    """Sample the ground truth: `n` points uniform on the surface (area-weighted),
+    [n, 3] float32."""
     if n <= 0:
         raise ValueError(f"n must be a positive number of points, got {n}")
     points, _ = trimesh.sample.sample_surface(mesh, n, seed=rng)
@@ -1701,7 +1707,8 @@ def sample_complete(
 def make_model(
     category: str, seed: int | Sequence[int], n: int = N_COMPLETE, variety: str = "base"
 ) -> tuple[trimesh.Trimesh, np.ndarray]:
-    """A (mesh, complete [n, 3] float32) pair, deterministic by `seed` (an int or a list of ints)."""
+    """A (mesh, complete [n, 3] float32) pair, deterministic by `seed` (an int or a list of
+    ints)."""
     rng = np.random.default_rng(seed)
     mesh = make_mesh(category, rng, variety)
     return mesh, sample_complete(mesh, n, rng)

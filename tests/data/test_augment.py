@@ -20,7 +20,9 @@ def test_rotation_keeps_up_axis_and_horizontal_radius():
     pts = rng.normal(size=(50, 3))
     out = pts @ m.T
     np.testing.assert_allclose(out[:, 1], pts[:, 1], atol=1e-12)
-    np.testing.assert_allclose(np.hypot(out[:, 0], out[:, 2]), np.hypot(pts[:, 0], pts[:, 2]), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.hypot(out[:, 0], out[:, 2]), np.hypot(pts[:, 0], pts[:, 2]), rtol=1e-12
+    )
     assert not np.allclose(out, pts)
 
 
@@ -53,8 +55,9 @@ def test_stays_in_the_unit_box_and_is_seeded():
 
 
 def test_sparser_partial_keeps_a_fraction():
-    cfg = AugmentConfig(enabled=True, keep=(0.3, 0.3), jitter=0.0, scale=(1.0, 1.0), rotate_deg=0.0,
-                        mirror=False)
+    cfg = AugmentConfig(
+        enabled=True, keep=(0.3, 0.3), jitter=0.0, scale=(1.0, 1.0), rotate_deg=0.0, mirror=False
+    )
     rng = np.random.default_rng(2)
     partial, complete = _pair(rng)
     p2, _ = augment_view(partial, complete, cfg, np.random.default_rng(0))
@@ -67,4 +70,6 @@ def test_disabled_is_the_identity():
     batch = {"partial": partial[None], "complete": complete[None]}
     assert augment_batch(batch, AugmentConfig(), rng) is batch
     on = augment_batch(batch, dataclasses.replace(AugmentConfig(), enabled=True), rng)
-    assert on["partial"].shape == (1, 256, 3) and not np.array_equal(on["complete"], batch["complete"])
+    assert on["partial"].shape == (1, 256, 3) and not np.array_equal(
+        on["complete"], batch["complete"]
+    )

@@ -40,12 +40,16 @@ def rng():
 
 def test_normalize_matches_pcn_and_inverts(rng):
     for _ in range(5):
-        corners = kitti.box_corners(rng.uniform(-30, 30, 3), rng.uniform(-np.pi, np.pi), *rng.uniform(1.5, 5, 3))
+        corners = kitti.box_corners(
+            rng.uniform(-30, 30, 3), rng.uniform(-np.pi, np.pi), *rng.uniform(1.5, 5, 3)
+        )
         pts = rng.uniform(-30, 30, (200, 3))
         norm, t = kitti.normalize(pts, corners)
         np.testing.assert_allclose(norm, pcn_normalize(pts, corners), atol=1e-5)
         np.testing.assert_allclose(kitti.denormalize(norm, t), pts, atol=1e-4)  # float32 at |p|~30
-        np.testing.assert_allclose(kitti.normalize(kitti.denormalize(norm, t), corners)[0], norm, atol=1e-5)
+        np.testing.assert_allclose(
+            kitti.normalize(kitti.denormalize(norm, t), corners)[0], norm, atol=1e-5
+        )
 
 
 def test_normalized_box_is_pcn_frame():
@@ -59,10 +63,15 @@ def test_normalized_box_is_pcn_frame():
 
 def test_files_round_trip(tmp_path, rng):
     corners = kitti.box_corners((1.5, 2.5, -1.0), 0.3, 4.1, 1.7, 1.4)
-    np.testing.assert_array_equal(kitti.read_bbox(kitti.write_bbox(tmp_path / "b.txt", corners)), corners)
+    np.testing.assert_array_equal(
+        kitti.read_bbox(kitti.write_bbox(tmp_path / "b.txt", corners)), corners
+    )
     names = [kitti.car_id(f, 3) for f in range(4)]
     assert kitti.read_tracklet(kitti.write_tracklet(tmp_path / "t.txt", names)) == names
-    poses = {"frame_0_car_1": kitti.KittiTransform((1.0, 2.0, 3.0), 0.7, 4.0).pose, "frame_0_car_2": np.eye(4)}
+    poses = {
+        "frame_0_car_1": kitti.KittiTransform((1.0, 2.0, 3.0), 0.7, 4.0).pose,
+        "frame_0_car_2": np.eye(4),
+    }
     back = kitti.read_poses(kitti.write_poses(tmp_path / "p.txt", poses))
     assert list(back) == list(poses)
     for k in poses:
@@ -119,12 +128,17 @@ def test_cars_occlude_each_other_and_noise_is_along_the_beam(rng):
     alone = kitti.simulate_scan(car, behind, lidar, np.random.default_rng(1))
     shared = kitti.simulate_frame([car, car], [front, behind], lidar, np.random.default_rng(1))
     assert len(shared[1]) < 0.5 * len(alone)
-    noisy = kitti.simulate_scan(car, behind, kitti.Lidar(range_noise=0.02), np.random.default_rng(1))
+    noisy = kitti.simulate_scan(
+        car, behind, kitti.Lidar(range_noise=0.02), np.random.default_rng(1)
+    )
     assert len(noisy) == len(alone)
     delta = np.linalg.norm(noisy, axis=1) - np.linalg.norm(alone, axis=1)
     assert 0.01 < delta.std() < 0.03
-    np.testing.assert_allclose(noisy / np.linalg.norm(noisy, axis=1, keepdims=True),
-                               alone / np.linalg.norm(alone, axis=1, keepdims=True), atol=1e-5)
+    np.testing.assert_allclose(
+        noisy / np.linalg.norm(noisy, axis=1, keepdims=True),
+        alone / np.linalg.norm(alone, axis=1, keepdims=True),
+        atol=1e-5,
+    )
 
 
 def test_embree_and_numpy_intersectors_agree(rng):
@@ -134,8 +148,13 @@ def test_embree_and_numpy_intersectors_agree(rng):
 
     mesh = kitti.place(box_car(), kitti.KittiTransform((8.0, 1.0, -1.0), 0.5, 4.2))
     assert isinstance(ray_intersector(mesh), Embree)
-    rays = kitti.lidar_rays(kitti.Lidar(elevations_deg=tuple(np.linspace(0, -15, 12)), azimuth_res_deg=1.0))
-    hits = [cls(mesh).intersects_location(np.zeros_like(rays), rays, multiple_hits=False) for cls in (Embree, Numpy)]
+    rays = kitti.lidar_rays(
+        kitti.Lidar(elevations_deg=tuple(np.linspace(0, -15, 12)), azimuth_res_deg=1.0)
+    )
+    hits = [
+        cls(mesh).intersects_location(np.zeros_like(rays), rays, multiple_hits=False)
+        for cls in (Embree, Numpy)
+    ]
     (pa, ra, _), (pb, rb, _) = hits
     assert 20 < len(ra) == len(rb)
     np.testing.assert_allclose(pa[np.argsort(ra)], pb[np.argsort(rb)], atol=1e-4)
@@ -144,7 +163,9 @@ def test_embree_and_numpy_intersectors_agree(rng):
 def test_lidar_pattern():
     lidar = kitti.Lidar()
     assert len(lidar.elevations_deg) == 64
-    assert max(lidar.elevations_deg) == pytest.approx(2.0) and min(lidar.elevations_deg) == pytest.approx(-24.8)
+    assert max(lidar.elevations_deg) == pytest.approx(2.0) and min(
+        lidar.elevations_deg
+    ) == pytest.approx(-24.8)
     rays = kitti.lidar_rays(lidar)
     assert rays.shape == (64 * 1800, 3)
     np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-12)
@@ -167,7 +188,9 @@ def test_build_kitti_writes_the_format(tmp_path):
         gt = cKDTree(read_points(root / "complete" / f"tracklet_{k}.pcd"))
         for c in cars:
             t = kitti.transform_from_box(c.corners)
-            pose = kitti.read_poses(root / "poses" / f"frame_{kitti.parse_car_id(c.name)[0]}.txt")[c.name]
+            pose = kitti.read_poses(root / "poses" / f"frame_{kitti.parse_car_id(c.name)[0]}.txt")[
+                c.name
+            ]
             np.testing.assert_allclose(t.pose, pose, atol=1e-9)  # the box says where the car is
             assert 3.8 <= t.scale <= 4.8
             norm, _ = kitti.normalize(c.points, c.corners)
@@ -178,7 +201,9 @@ def test_build_kitti_writes_the_format(tmp_path):
         assert all(0.35 < s < 1.25 for s in steps)
     again = tmp_path / "again"
     kitti.build_kitti(again, n_tracklets=3, frames_per_tracklet=3, seed=1, progress=False)
-    assert (again / "cars" / "frame_2_car_1.pcd").read_bytes() == (root / "cars" / "frame_2_car_1.pcd").read_bytes()
+    assert (again / "cars" / "frame_2_car_1.pcd").read_bytes() == (
+        root / "cars" / "frame_2_car_1.pcd"
+    ).read_bytes()
 
 
 def test_to_box_frame_inverts_denormalize(rng):

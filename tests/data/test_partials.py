@@ -26,7 +26,9 @@ def test_camera_looks_at_the_centre():
     np.testing.assert_allclose(cam.rotation.T @ cam.rotation, np.eye(3), atol=1e-12)
     assert np.linalg.det(cam.rotation) == pytest.approx(1.0)  # right-handed: right, down, forward
     dirs = cam.ray_directions().reshape(cam.height, cam.width, 3)
-    mid = dirs[cam.height // 2 - 1 : cam.height // 2 + 1, cam.width // 2 - 1 : cam.width // 2 + 1].mean((0, 1))
+    mid = dirs[
+        cam.height // 2 - 1 : cam.height // 2 + 1, cam.width // 2 - 1 : cam.width // 2 + 1
+    ].mean((0, 1))
     np.testing.assert_allclose(mid / np.linalg.norm(mid), -cam.position / P.DISTANCE, atol=1e-9)
 
 
@@ -41,7 +43,8 @@ def test_depth_partial_is_the_visible_surface(chair):
     # (trimesh's pure-numpy triangle intersector, independent of the embree path used to render)
     dirs = pts - cam.position
     _, ray_idx, hits = TriangleIntersector(chair).intersects_id(
-        np.broadcast_to(cam.position, dirs.shape), dirs, multiple_hits=False, return_locations=True)
+        np.broadcast_to(cam.position, dirs.shape), dirs, multiple_hits=False, return_locations=True
+    )
     assert len(ray_idx) >= 0.999 * len(pts)
     err = np.linalg.norm(hits - pts[ray_idx], axis=1)
     assert np.quantile(err, 0.999) < 1e-4
@@ -82,8 +85,10 @@ def test_depth_partials_deterministic_and_sized_like_pcn():
     assert 500 < np.mean(sizes) < 2000  # PCN: ~1100 on average (paper: 1104)
     # depth_partial is view_partial from random_camera with the same stream
     mesh = make_mesh("car", np.random.default_rng(0))
-    np.testing.assert_array_equal(P.depth_partial(mesh, np.random.default_rng(9)),
-                                  P.view_partial(mesh, P.random_camera(np.random.default_rng(9))))
+    np.testing.assert_array_equal(
+        P.depth_partial(mesh, np.random.default_rng(9)),
+        P.view_partial(mesh, P.random_camera(np.random.default_rng(9))),
+    )
 
 
 @pytest.mark.parametrize("ratio", [0.3, 0.5, 0.6, 0.8])

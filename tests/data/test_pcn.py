@@ -1,4 +1,5 @@
-"""PCN layout reading, the split file, and the packed cache, on the real PCN.json and a fake tree."""
+"""PCN layout reading, the split file, and the packed cache, on the real PCN.json and a fake
+tree."""
 
 import json
 import os
@@ -10,8 +11,16 @@ import pytest
 from dpcgjax.data import pcn
 from dpcgjax.io import read_points, write_points
 
-TRAIN_COUNTS = {"airplane": 3795, "cabinet": 1322, "car": 5677, "chair": 5750, "lamp": 2068,
-                "sofa": 2923, "table": 5750, "watercraft": 1689}
+TRAIN_COUNTS = {
+    "airplane": 3795,
+    "cabinet": 1322,
+    "car": 5677,
+    "chair": 5750,
+    "lamp": 2068,
+    "sofa": 2923,
+    "table": 5750,
+    "watercraft": 1689,
+}
 G = 16384
 
 
@@ -24,8 +33,18 @@ def make_tree(root, n_train=(2, 1), n_val=1, views=8, seed=0, split_file=True):
     taxa = ["02691156", "02958343"]
     written, entries = {}, []
     for t, tid in enumerate(taxa):
-        entry = {"taxonomy_id": tid, "taxonomy_name": pcn.TAXONOMY[tid], "train": [], "val": [], "test": []}
-        for split, count, nv in (("train", n_train[t], views), ("val", n_val, 1), ("test", n_val, 1)):
+        entry = {
+            "taxonomy_id": tid,
+            "taxonomy_name": pcn.TAXONOMY[tid],
+            "train": [],
+            "val": [],
+            "test": [],
+        }
+        for split, count, nv in (
+            ("train", n_train[t], views),
+            ("val", n_val, 1),
+            ("test", n_val, 1),
+        ):
             for m in range(count):
                 mid = f"{split}{t}{m}abc"
                 complete = rng.normal(size=(G, 3)).astype(np.float32)
@@ -54,7 +73,16 @@ def test_real_split_file(shared_data):
     assert sum(len(e["train"]) for e in entries) == 28974
     assert {e["taxonomy_name"]: len(e["train"]) for e in entries} == TRAIN_COUNTS
     assert all(len(e["val"]) == 100 and len(e["test"]) == 150 for e in entries)
-    assert pcn.CATEGORIES == ("airplane", "cabinet", "car", "chair", "lamp", "sofa", "table", "watercraft")
+    assert pcn.CATEGORIES == (
+        "airplane",
+        "cabinet",
+        "car",
+        "chair",
+        "lamp",
+        "sofa",
+        "table",
+        "watercraft",
+    )
 
 
 def test_taxonomy_agrees_with_synthetic():
@@ -63,15 +91,21 @@ def test_taxonomy_agrees_with_synthetic():
     assert {v: k for k, v in synthetic.SYNSETS.items()} == pcn.TAXONOMY
 
 
-@pytest.mark.parametrize("text, message", [
-    ("{not json", "not valid JSON"),
-    ("{}", "non-empty JSON list"),
-    ('[{"taxonomy_name": "car", "train": []}]', "string 'taxonomy_id'"),
-    ('[{"taxonomy_id": "a", "train": ["x"]}, {"taxonomy_id": "a", "train": []}]', "appears twice"),
-    ('[{"taxonomy_id": "a", "train": ["x", "x"]}]', "'x' is listed twice in 'train'"),
-    ('[{"taxonomy_id": "a", "train": "x"}]', "must be a list of model id strings"),
-    ('[{"taxonomy_id": "a"}]', "has none of the split lists"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("{not json", "not valid JSON"),
+        ("{}", "non-empty JSON list"),
+        ('[{"taxonomy_name": "car", "train": []}]', "string 'taxonomy_id'"),
+        (
+            '[{"taxonomy_id": "a", "train": ["x"]}, {"taxonomy_id": "a", "train": []}]',
+            "appears twice",
+        ),
+        ('[{"taxonomy_id": "a", "train": ["x", "x"]}]', "'x' is listed twice in 'train'"),
+        ('[{"taxonomy_id": "a", "train": "x"}]', "must be a list of model id strings"),
+        ('[{"taxonomy_id": "a"}]', "has none of the split lists"),
+    ],
+)
 def test_bad_split_files(tmp_path, text, message):
     path = tmp_path / "PCN.json"
     path.write_text(text)
@@ -98,7 +132,9 @@ def test_iter_pcn_yields_all_8_train_views_and_one_val_view(tree):
 def test_iter_pcn_without_split_file_lists_the_tree(tmp_path):
     written = make_tree(tmp_path, split_file=False)
     got = {(s.taxonomy_id, s.model_id, s.view) for s in pcn.iter_pcn(tmp_path, "train")}
-    assert got == {(t, m, v) for (sp, t, m), (_, parts) in written.items() if sp == "train" for v in parts}
+    assert got == {
+        (t, m, v) for (sp, t, m), (_, parts) in written.items() if sp == "train" for v in parts
+    }
 
 
 def test_original_pcn_test_layout_and_completion3d_h5(tmp_path):
@@ -109,7 +145,10 @@ def test_original_pcn_test_layout_and_completion3d_h5(tmp_path):
     c3d_partial, c3d_gt = rng.random((2048, 3), np.float32), rng.random((2048, 3), np.float32)
     write_points(tmp_path / "val" / "partial" / "04256520" / "s1.h5", c3d_partial)
     write_points(tmp_path / "val" / "gt" / "04256520" / "s1.h5", c3d_gt)
-    split = [{"taxonomy_id": "03001627", "test": ["m1"]}, {"taxonomy_id": "04256520", "val": ["s1"]}]
+    split = [
+        {"taxonomy_id": "03001627", "test": ["m1"]},
+        {"taxonomy_id": "04256520", "val": ["s1"]},
+    ]
     (tmp_path / "PCN.json").write_text(json.dumps(split))
     (s,) = pcn.iter_pcn(tmp_path, "test")
     np.testing.assert_array_equal(s.partial, partial)
@@ -130,7 +169,9 @@ def test_iter_pcn_errors(tree):
     with pytest.raises(FileNotFoundError, match="02958343/train10abc"):
         list(pcn.iter_pcn(root, "train"))
     (root / "val" / "partial" / "02691156" / "val00abc" / "00.pcd").write_bytes(
-        b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 0\nHEIGHT 1\nPOINTS 0\nDATA binary\n")
+        b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 0\nHEIGHT 1\n"
+        b"POINTS 0\nDATA binary\n"
+    )
     with pytest.raises(ValueError, match=r"val00abc.00\.pcd: has zero points"):
         list(pcn.iter_pcn(root, "val"))
     for sub in ("partial", "complete"):
@@ -156,8 +197,11 @@ def test_pack_and_load_round_trip(tree):
     np.testing.assert_array_equal(packed.labels, [0, 0, 2])  # airplane, airplane, car
     for v, sample in enumerate(pcn.iter_pcn(root, "train")):
         m = packed.partial_model[v]
-        assert (packed.taxonomy_ids[m], packed.model_ids[m], packed.partial_view[v]) == \
-            (sample.taxonomy_id, sample.model_id, sample.view)
+        assert (packed.taxonomy_ids[m], packed.model_ids[m], packed.partial_view[v]) == (
+            sample.taxonomy_id,
+            sample.model_id,
+            sample.view,
+        )
         np.testing.assert_array_equal(packed.partial(v), sample.partial)
         np.testing.assert_array_equal(packed.complete[m], sample.complete)
     eager = pcn.load_packed(root, "train", mmap=False)
@@ -203,9 +247,15 @@ def test_views_follow_the_files_present(tree):
 
 def test_inconsistent_packed_split_is_refused():
     with pytest.raises(ValueError, match="partial_offsets do not span"):
-        pcn.PackedSplit(np.zeros((1, 4, 3), np.float32), np.zeros((5, 3), np.float32),
-                        np.array([0, 4]), np.array([0], np.int32), np.array([0], np.int16),
-                        np.array(["a"]), np.array(["b"]))
+        pcn.PackedSplit(
+            np.zeros((1, 4, 3), np.float32),
+            np.zeros((5, 3), np.float32),
+            np.array([0, 4]),
+            np.array([0], np.int32),
+            np.array([0], np.int16),
+            np.array(["a"]),
+            np.array(["b"]),
+        )
 
 
 def test_read_points_on_real_pcn_tree_file(shared_data, tmp_path):

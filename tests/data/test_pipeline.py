@@ -46,7 +46,11 @@ def test_pad_with_mask():
 
 
 def test_batches_have_fixed_shapes_and_cover_all_views(packed):
-    assert len(packed) == 32 and steps_per_epoch(packed, 5) == 6 and steps_per_epoch(packed, 5, False) == 7
+    assert (
+        len(packed) == 32
+        and steps_per_epoch(packed, 5) == 6
+        and steps_per_epoch(packed, 5, False) == 7
+    )
     batches = list(batch_iterator(packed, 5, 64, seed=0, epoch=0))
     assert len(batches) == 6
     for b in batches:
