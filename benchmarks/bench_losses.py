@@ -11,6 +11,15 @@ ru_maxrss of its own image; ru_maxrss itself is in the JSON too).
 The chamfer rows come from `benchmarks.bench_chamfer.run` when it is importable.
 
     python -m benchmarks.bench_losses [--quick] [--no-chamfer] [--out results/bench_losses.json]
+    python -m benchmarks.bench_losses --certified-only [--kinds good blob wrong]
+
+The certified rows time `emd(x, y, method="certified")` on completion pairs at 16384 points
+(`benchmarks.emd_pairs`: a good completion, an under-trained blob, the wrong category, the
+resampled partial, two samples of one surface) with each bracket, time, CPU time and peak
+memory. The exact LSA value is read from the pair's cache (/tmp/emd_pairs, written by
+`python -m benchmarks.emd_pairs --lsa 16384`) where present; else the certified bracket
+itself is the reference (lower from a dual over all N^2 pairs, upper from a permutation).
+--certified-only writes them alone to results/bench_losses_certified.json.
 
 --quick skips the exact LSA at 16384, using results/bench_losses_exact16384.json (written by a
 full run), and runs ott-jax on one pair only.
@@ -32,6 +41,7 @@ from tests.helpers import SHAPES, surface_pair
 BATCH = 8
 RESULTS = pathlib.Path("results")
 EXACT_CACHE = RESULTS / "bench_losses_exact16384.json"
+CERTIFIED_KINDS = ("good", "blob", "wrong", "partial", "surface")
 
 
 # ----------------------------------------------------------------------------- shapes
@@ -263,7 +273,74 @@ def run_emd(quick: bool = False) -> list[dict]:
             "entropic dual; time is forward+grad",
         )
     )
+    rows += run_certified(CERTIFIED_KINDS)
     rows += run_ott(quick)
+    return rows
+
+
+def _certified_case(kind: str, n: int, root: str, queue) -> None:
+    """Child process: the certified solver on one completion pair (second call, the first
+    compiles), with wall and CPU time and the peak RSS."""
+    import os
+
+    from benchmarks.emd_pairs import build_pair, load_pair
+    from dpcgjax.losses import emd
+
+    path = pathlib.Path(root)
+    if (path / f"{kind}.npz").exists():
+        x, y, ref = load_pair(path, kind, n)
+    else:
+        (x, y), ref = build_pair(kind), None
+        x, y = x[:n], y[:n]
+    run = lambda: [
+        float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
+    ]
+    t0 = time.perf_counter()
+    run()
+    first = time.perf_counter() - t0
+    c0, t0 = time.process_time(), time.perf_counter()
+    value, lower, upper = run()
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    queue.put(
+        dict(
+            loss="emd",
+            setting=f"certified on completion pair: {kind}",
+            n=n,
+            batch=1,
+            value=value,
+            lower=lower,
+            upper=upper,
+            gap=(upper - lower) / upper,
+            lsa=ref,
+            value_vs_lsa=None if ref is None else value / ref - 1.0,
+            time_s=seconds,
+            cpu_s=cpu,
+            first_call_s=first,
+            peak_rss_mb=_peak_rss_mb(),
+            loadavg=os.getloadavg()[0],
+        )
+    )
+
+
+def run_certified(kinds, n: int = 16384, root: str = "/tmp/emd_pairs") -> list[dict]:
+    """The certified rows (see the module docstring), one fresh child process per pair."""
+    rows = []
+    ctx = mp.get_context("spawn")
+    for kind in kinds:
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_certified_case, args=(kind, n, root, queue))
+        proc.start()
+        try:
+            rows.append(queue.get(timeout=7200))
+        finally:
+            proc.join()
+        r = rows[-1]
+        print(
+            f"{n:>6} {kind:<8} lower {r['lower']:.6f} upper {r['upper']:.6f} gap "
+            f"{100 * r['gap']:.2f}% LSA {r['lsa']} {r['time_s']:.1f} s (cpu {r['cpu_s']:.1f} s, "
+            f"load {r['loadavg']:.1f}) peak {r['peak_rss_mb']:.0f} MB",
+            flush=True,
+        )
     return rows
 
 
@@ -355,8 +432,17 @@ def main(argv=None) -> None:
         "--quick", action="store_true", help="reuse the cached 16384 exact value; ott on one pair"
     )
     parser.add_argument("--no-chamfer", action="store_true", help="skip the chamfer rows")
-    parser.add_argument("--out", default=str(RESULTS / "bench_losses.json"))
+    parser.add_argument("--out", default=None, help="default results/bench_losses.json")
+    parser.add_argument("--certified-only", action="store_true", help="only the certified rows")
+    parser.add_argument("--kinds", nargs="*", default=list(CERTIFIED_KINDS))
+    parser.add_argument("--n", type=int, default=16384, help="--certified-only: points per cloud")
     args = parser.parse_args(argv)
+    if args.certified_only:
+        out = pathlib.Path(args.out or RESULTS / "bench_losses_certified.json")
+        out.write_text(json.dumps(run_certified(args.kinds, args.n), indent=1))
+        print(f"wrote {out}")
+        return
+    args.out = args.out or str(RESULTS / "bench_losses.json")
     rows = run_emd(args.quick)
     print(
         "EMD, batch 8 of sphere/torus/box pairs (near/far); error vs scipy LSA; speedup = LSA "

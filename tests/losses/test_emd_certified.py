@@ -1,4 +1,5 @@
-"""The certified EMD solver (auction + column generation) against scipy's exact assignment."""
+"""The certified EMD solver (auction + column generation) against scipy's exact assignment,
+on completion-like pairs of the kinds of issue 12 (built from the synthetic meshes)."""
 
 import json
 import pathlib
@@ -13,6 +14,8 @@ from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
 from tests.helpers import surface_pair
 
+KINDS = ("good", "blob", "wrong", "partial", "surface")
+
 
 def exact(x, y):
     cost = cdist(x.astype(np.float64), y.astype(np.float64))
@@ -20,15 +23,54 @@ def exact(x, y):
     return cost[r, c].mean()
 
 
+def completion_pair(kind: str, n: int, seed: int = 0):
+    """A pair like a completion against its truth y (a car mesh's surface sample):
+    good: another sample with noise 0.01; blob: a Gaussian of the truth's mean and spread;
+    wrong: a chair's sample; partial: the half with x above the median, resampled to n;
+    surface: another sample of the same mesh. -> x, y [n, 3] float32."""
+    from dpcgjax.data.synthetic import make_mesh, sample_complete
+
+    rng = np.random.default_rng(seed)
+    car = make_mesh("car", rng)
+    y = sample_complete(car, n, rng).astype(np.float64)
+    if kind == "blob":
+        x = y.mean(0) + y.std(0) * rng.normal(size=y.shape)
+    elif kind == "wrong":
+        x = sample_complete(make_mesh("chair", rng), n, rng)
+    elif kind == "partial":
+        half = y[y[:, 0] > np.median(y[:, 0])]
+        x = half[rng.integers(len(half), size=n)]
+    else:
+        x = sample_complete(car, n, rng)
+        if kind == "good":
+            x = x + 0.01 * rng.normal(size=x.shape)
+    return np.asarray(x, np.float32), y.astype(np.float32)
+
+
+def dual_lower_bound(x, y, price, rows=512):
+    """The lower bound of the prices, recomputed in float64 over every pair (blocks of rows):
+    mean_i min_j (C_ij + p_j) - mean_j p_j."""
+    x, y, p = (np.asarray(a, np.float64) for a in (x, y, price))
+    f = np.concatenate([(cdist(x[i : i + rows], y) + p).min(1) for i in range(0, len(x), rows)])
+    return f.mean() - p.mean()
+
+
+def check_certificate(x, y, out, ref=None):
+    """The bracket is an actual permutation's cost and a feasible dual's value."""
+    n = len(x)
+    assert np.array_equal(np.sort(out.perm), np.arange(n))
+    cost = np.linalg.norm(x.astype(np.float64) - y[out.perm].astype(np.float64), axis=1).mean()
+    np.testing.assert_allclose(out.upper, cost, rtol=1e-12)
+    assert out.lower <= dual_lower_bound(x, y, out.price) + 1e-5
+    if ref is not None:
+        assert out.lower <= ref * (1 + 1e-6) and out.upper >= ref * (1 - 1e-9)
+
+
 def test_auction_assignment_is_a_permutation_and_the_bracket_holds():
     x, y = surface_pair("torus", 128, "far", seed=0)
     x, y = x - x.mean(0), y - x.mean(0)
     out = C.certified_pair(x, y, options_for("eval"))
-    assert sorted(out.perm.tolist()) == list(range(128))
-    ref = exact(x, y)
-    upper = np.linalg.norm(x.astype(np.float64) - y[out.perm], axis=1).mean()
-    np.testing.assert_allclose(out.upper, upper, rtol=1e-12)
-    assert out.lower <= ref * (1 + 1e-6) and out.upper >= ref * (1 - 1e-9)
+    check_certificate(x, y, out, exact(x, y))
 
 
 def test_complete_permutation_fills_unassigned_rows_exactly():
@@ -38,22 +80,45 @@ def test_complete_permutation_fills_unassigned_rows_exactly():
     assert sorted(perm.tolist()) == list(range(6)) and perm[0] == 2 and perm[5] == 5
 
 
+@pytest.mark.parametrize("kind,n", [(k, 1024) for k in KINDS] + [("blob", 2048), ("partial", 2048)])
+def test_certified_brackets_lsa_within_1pct_on_completion_pairs(kind, n):
+    x, y = completion_pair(kind, n)
+    c = np.concatenate([x, y]).mean(0)
+    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
+    check_certificate(x - c, y - c, out, exact(x, y))
+    assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
+
+
 def test_certified_method_brackets_exact_within_1pct():
     x, y = surface_pair("box", 512, "far", seed=1)
     value, lower, upper = (
         float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
     )
     ref = exact(x, y)
-    assert lower <= ref * (1 + 1e-6) <= upper * (1 + 1e-6)
+    assert lower <= ref * (1 + 1e-6) <= upper * (1 + 1e-6) and value == upper
     assert (upper - lower) / upper <= 0.01, (lower, upper, ref)
 
 
 @pytest.mark.heavy
 def test_16384_points_against_lsa():
-    # One bench pair at the paper's size against scipy's LSA (about 2-4 minutes).
+    # One bench pair at the paper's size against scipy's LSA (minutes, or its cached value).
     x, y = surface_pair("sphere", 16384, "near", seed=0)
     cache = pathlib.Path("results/bench_losses_exact16384.json")
     ref = json.loads(cache.read_text())["exact"][0] if cache.exists() else exact(x, y)
-    value, lower, upper = (float(v[0]) for v in emd(x[None], y[None], return_bounds=True))
+    value, lower, upper = (
+        float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
+    )
     assert lower <= ref * (1 + 1e-6) <= upper * (1 + 1e-6)
     assert (upper - lower) / upper <= 0.01, (lower, upper, ref)
+
+
+@pytest.mark.heavy
+@pytest.mark.parametrize("kind", KINDS)
+def test_16384_points_certificate_on_completion_pairs(kind):
+    # At the paper's size LSA takes minutes per pair; the certificate is checked instead: a
+    # permutation's cost above, a float64 dual over all N^2 pairs below, within 1 %.
+    x, y = completion_pair(kind, 16384)
+    c = np.concatenate([x, y]).mean(0)
+    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
+    check_certificate(x - c, y - c, out)
+    assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)

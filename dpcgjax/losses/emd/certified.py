@@ -36,12 +36,14 @@ from dpcgjax.losses.emd.sparse import _padded_view, candidate_sets, coarse_guide
 
 
 class Bracket(NamedTuple):
-    """A certified bracket of one pair: lower <= EMD <= upper, and the permutation whose mean
-    cost is upper (perm[i] is the y matched to x_i), with the rounds of column generation."""
+    """A certified bracket of one pair: lower <= EMD <= upper, the permutation whose mean
+    cost is upper (perm[i] is the y matched to x_i), the column prices p whose dual gives
+    lower (mean_i min_j (C_ij + p_j) - mean_j p_j), and the rounds of column generation."""
 
     lower: float
     upper: float
     perm: np.ndarray
+    price: np.ndarray
     rounds: int
 
 
@@ -64,37 +66,51 @@ def best_columns(x, y, price, tiles=(256, 8192)):
     return blockwise(x, y, (), (price, jnp.arange(n, dtype=jnp.int32)), step, init, tiles)
 
 
-@functools.partial(jax.jit, static_argnames=("max_iter",))
-def auction(idx, cost, price, eps, span, max_iter: int):
-    """One Jacobi auction phase at eps on a padded sparse graph (minimising cost).
+@functools.partial(jax.jit, static_argnames=("max_iter", "width"))
+def auction(idx, cost, price, person, eps, span, tail, max_iter: int, width: int):
+    """One auction phase at eps on a padded sparse graph (minimising cost), from a partial
+    assignment whose assigned rows are eps-complementary-slack (all -1: a fresh phase).
+
+    Each round, up to `width` unassigned rows bid at once for their best column and each
+    column takes its highest bid. Bidding on a compacted set keeps a round's work at
+    width x K: the last rounds of a phase have only a few unassigned rows.
 
     Args:
       idx: [N, K] int32 candidate columns of each row; cost: [N, K] their costs (inf on
-        padding); price: [N] starting column prices; eps: bid increment; span: the increment
-        of a row with a single candidate (any length above the cost range).
+        padding); price: [N] column prices; person: [N] int32 the column of each row, -1 if
+        unassigned; eps: bid increment; span: the increment of a row with a single
+        candidate (any length above the cost range); tail: the phase ends once at most this
+        many rows are unassigned (the last rounds displace one row at a time; the caller
+        matches the rest exactly).
       max_iter: most bidding rounds (a graph without a perfect matching never finishes).
+      width: most rows bidding in one round.
     Returns:
-      (person [N] int32: the column of each row, -1 if unassigned; price [N]; rounds).
+      (person [N] int32, -1 where still unassigned; price [N]; rounds).
     """
-    n = price.shape[0]
+    n, k = idx.shape
     rows = jnp.arange(n, dtype=jnp.int32)
+    owner = jnp.full(n + 1, -1, jnp.int32).at[jnp.where(person >= 0, person, n)].set(rows)[:n]
 
     def cond(s):
-        return (s[0] < max_iter) & jnp.any(s[1] < 0)
+        return (s[0] < max_iter) & (jnp.sum(s[1] < 0) > tail)
 
     def body(s):
         it, person, owner, price = s
-        val = -(cost + price[idx])
+        ids = jnp.nonzero(person < 0, size=width, fill_value=n)[0].astype(jnp.int32)
+        valid = ids < n
+        safe = jnp.where(valid, ids, 0)
+        cand = idx[safe]
+        val = -(cost[safe] + price[cand])
         k1 = jnp.argmax(val, axis=1)
         w1 = jnp.take_along_axis(val, k1[:, None], axis=1)[:, 0]
-        w2 = jnp.max(jnp.where(jnp.arange(idx.shape[1])[None, :] == k1[:, None], -jnp.inf, val), 1)
+        w2 = jnp.max(jnp.where(jnp.arange(k)[None, :] == k1[:, None], -jnp.inf, val), 1)
         w2 = jnp.where(jnp.isfinite(w2), w2, w1 - span)
-        col = idx[rows, k1]
+        col = jnp.take_along_axis(cand, k1[:, None], axis=1)[:, 0]
         bid = price[col] + (w1 - w2) + eps
-        target = jnp.where(person < 0, col, n)  # n: a slot for rows that do not bid
+        target = jnp.where(valid, col, n)  # n: a slot for padding
         top = jnp.full(n + 1, -jnp.inf, price.dtype).at[target].max(bid)
-        wins = (person < 0) & (bid >= top[target])
-        winner = jnp.full(n + 1, n, jnp.int32).at[jnp.where(wins, target, n)].min(rows)[:n]
+        wins = valid & (bid >= top[target])
+        winner = jnp.full(n + 1, n, jnp.int32).at[jnp.where(wins, target, n)].min(ids)[:n]
         got = winner < n
         loser = jnp.where(got, owner, -1)
         person = person.at[jnp.where(loser >= 0, loser, n)].set(-1, mode="drop")
@@ -103,30 +119,70 @@ def auction(idx, cost, price, eps, span, max_iter: int):
         price = jnp.where(got, top[:n], price)
         return it + 1, person, owner, price
 
-    init = (jnp.int32(0), jnp.full(n, -1, jnp.int32), jnp.full(n, -1, jnp.int32), price)
-    it, person, _, price = lax.while_loop(cond, body, init)
+    it, person, _, price = lax.while_loop(cond, body, (jnp.int32(0), person, owner, price))
     return person, price, it
 
 
-def complete_permutation(x: np.ndarray, y: np.ndarray, person: np.ndarray) -> np.ndarray:
+@jax.jit
+def slack(idx, cost, price, person):
+    """Per row [N] each: the slack (C_i,person(i) + p_person(i)) - min_k (C_ik + p_k) >= 0
+    of its column over its best candidate, that best value min_k (C_ik + p_k), and its
+    column's cost C_i,person(i) (inf where unassigned)."""
+    z = cost + price[idx]
+    best = jnp.min(z, axis=1)
+    mine = idx == person[:, None]
+    own = jnp.min(jnp.where(mine, cost, jnp.inf), axis=1)
+    reduced = jnp.min(jnp.where(mine, z, jnp.inf), axis=1)
+    return reduced - best, best, own
+
+
+def complete_permutation(
+    x: np.ndarray,
+    y: np.ndarray,
+    person: np.ndarray,
+    graph: tuple[np.ndarray, np.ndarray] | None = None,
+    hops: int = 2,
+    fan: int = 6,
+    limit: int = 3000,
+) -> np.ndarray:
     """The auction's partial assignment person [N] (-1: unassigned) completed to a
-    permutation: the unassigned rows and free columns are matched exactly (scipy LSA)."""
+    permutation, exactly on a neighbourhood of the unassigned rows (scipy LSA).
+
+    With the candidate graph (idx [N, K], cost [N, K]), the rows re-solved are the unassigned
+    ones and, `hops` times over, the owners of their `fan` cheapest candidate columns (while
+    at most `limit` rows); they are matched exactly to the columns they held and the free
+    ones. Without the graph only the unassigned rows are.
+    """
     perm = person.copy()
-    free_rows = np.flatnonzero(perm < 0)
-    if free_rows.size:
-        taken = np.zeros(len(perm), bool)
-        taken[perm[perm >= 0]] = True
-        free_cols = np.flatnonzero(~taken)
-        _, c = linear_sum_assignment(cdist(x[free_rows], y[free_cols]))
-        perm[free_rows] = free_cols[c]
+    rows = np.flatnonzero(perm < 0)
+    if not rows.size:
+        return perm
+    owner = np.full(len(perm), -1)
+    owner[perm[perm >= 0]] = np.flatnonzero(perm >= 0)
+    for _ in range(hops if graph is not None else 0):
+        idx, cost = graph
+        near = np.take_along_axis(idx[rows], np.argsort(cost[rows], axis=1)[:, :fan], axis=1)
+        grown = np.union1d(rows, owner[near.ravel()][owner[near.ravel()] >= 0])
+        if len(grown) > limit:
+            break
+        rows = grown
+    cols = np.concatenate([perm[rows][perm[rows] >= 0], np.flatnonzero(owner < 0)])
+    _, c = linear_sum_assignment(cdist(x[rows], y[cols]))
+    perm[rows] = cols[c]
     return perm
 
 
-def _eps_levels(start: float, end: float, factor: float) -> list[float]:
-    levels = [start]
-    while levels[-1] * factor > end:
-        levels.append(levels[-1] * factor)
-    return levels + [end] if levels[-1] > end else levels
+def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """Permutations [N] matching the k-th point of x to the k-th of y in the order of each
+    principal axis of both clouds (3 of them)."""
+    both = np.concatenate([x, y])
+    axes = np.linalg.svd(both - both.mean(0), full_matrices=False)[2]
+    out = []
+    for a in axes:
+        perm = np.empty(len(x), np.int64)
+        perm[np.argsort(x @ a)] = np.argsort(y @ a)
+        out.append(perm)
+    return out
 
 
 def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
@@ -142,34 +198,68 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
     fin = np.isfinite(rcost)
     rows = np.broadcast_to(np.arange(n)[:, None], ridx.shape)[fin].astype(np.int64)
     cols = ridx[fin].astype(np.int64)
+    # Rank matchings along the principal axes: with them the graph has a perfect matching
+    # whatever the candidates (a blob's kNN graph may have none: mass has to travel far).
+    ranks = rank_matchings(x64, y64)
+    rows = np.concatenate([rows, np.tile(np.arange(n), len(ranks))])
+    cols = np.concatenate([cols, np.concatenate(ranks)])
     span = float(np.linalg.norm(np.ptp(np.concatenate([x64, y64]), axis=0))) + 1.0
     price = -jnp.asarray(guide[1], jnp.float32)  # the coarse column potential as a start
-    levels = _eps_levels(opts.auction_eps_start * span, opts.auction_eps_end * span, 0.25)
-    lower, upper, perm, best_perm = -np.inf, np.inf, None, None
+    width, iters = min(n, opts.auction_width), opts.auction_iters
+    tail = jnp.int32(int(opts.auction_tail * n))
+    eps, floor = opts.auction_eps_start * span, opts.auction_eps_end * span
+    person = jnp.full(n, -1, jnp.int32)
+    idx, cost = _graph(x64, y64, rows, cols, n)
+    lower, upper, best_perm = -np.inf, np.inf, None
     for rnd in range(opts.rounds):
-        idx, cost = _graph(x64, y64, rows, cols, n)
-        for eps in levels if rnd == 0 else levels[-1:]:
+        done = rnd + 1
+        # Epsilon scaling, each phase warm-started from the rows still eps-slack, down to an
+        # eps that costs at most half the gap budget (the assignment is eps-optimal).
+        while True:
             person, price, _ = auction(
-                idx, cost, price, jnp.float32(eps), jnp.float32(span), opts.auction_iters
+                idx, cost, price, person, jnp.float32(eps), jnp.float32(span), tail, iters, width
             )
-        perm = complete_permutation(x64, y64, np.asarray(person))
+            row_slack, best, own = (
+                np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
+            )
+            est = own[np.isfinite(own)].mean()
+            if not np.isfinite(est):
+                est = 0.0
+            if eps <= max(floor, 0.5 * opts.gap * est):
+                break
+            eps = max(0.25 * eps, floor)
+            person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
+        perm = complete_permutation(
+            x64, y64, np.asarray(person), (np.asarray(idx), np.asarray(cost))
+        )
         up = float(np.linalg.norm(x64 - y64[perm], axis=1).mean())
         if up < upper:
             upper, best_perm = up, perm
         f, arg = best_columns(xj, yj, price)
         f, arg = np.asarray(f, np.float64), np.asarray(arg)
-        lower = max(lower, float(f.mean() - np.asarray(price, np.float64).mean()))
+        low = float(f.mean() - np.asarray(price, np.float64).mean())
+        if low > lower:
+            lower, best_price = low, np.asarray(price)
         if upper - lower <= opts.gap * upper:
             break
-        # Rows whose best column over all pairs is no candidate: add it (column generation).
-        pr = np.asarray(price, np.float64)
-        own = np.min(np.asarray(cost, np.float64) + pr[np.asarray(idx)], axis=1)
-        new = f < own - levels[-1]
-        if not new.any():
+        # Rows whose best column over all pairs is no candidate: add it (column generation),
+        # and let them bid again.
+        new = f < best - eps
+        if new.any():
+            rows = np.concatenate([rows, np.flatnonzero(new)])
+            cols = np.concatenate([cols, arg[new]])
+            idx, cost = _graph(x64, y64, rows, cols, n)
+            person = jnp.where(jnp.asarray(new), -1, person)
+        elif eps > floor:
+            eps = max(0.25 * eps, floor)
+            person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
+        else:
             break
-        rows = np.concatenate([rows, np.flatnonzero(new)])
-        cols = np.concatenate([cols, arg[new]])
-    return Bracket(min(lower, upper), upper, best_perm, rnd + 1)
+    return Bracket(min(lower, upper), upper, best_perm, best_price, done)
+
+
+def _host(arrays):
+    return tuple(np.asarray(a, np.float64) for a in arrays)
 
 
 def _graph(x, y, rows, cols, n):

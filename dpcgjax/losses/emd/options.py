@@ -45,9 +45,13 @@ class EMDOptions:
         anneals coarse_eps -> refine_mid, candidates are rebuilt from its plan, the second
         anneals 2 refine_mid -> refine_end, with refine_sweeps per level (the sparse sweep is
         cheap, so many) and refine_final at the end.
-      auction_eps_start, auction_eps_end: certified: the auction's bid increments, fractions
-        of the pair's diameter, decreasing by 4 per phase.
+      auction_eps_start, auction_eps_end: certified: the auction's first and smallest bid
+        increments, fractions of the pair's diameter; eps decreases by 4 per phase and stops
+        once it is at most gap / 2 times the assignment's mean cost.
       auction_iters: certified: most bidding rounds per phase.
+      auction_width: certified: most rows bidding in one auction round.
+      auction_tail: certified: a phase ends once at most this fraction of the rows is
+        unassigned; the last phase's leftover rows are matched exactly (scipy LSA).
       rounds: certified: most rounds of column generation (full N^2 passes).
       gap: certified: the relative bracket (upper - lower) / upper at which to stop.
       progress: a tqdm bar over the pairs of the sparse and exact methods (None: when N is
@@ -77,10 +81,12 @@ class EMDOptions:
     refine_sweeps: int = 40
     refine_final: int = 200
     progress: bool | None = None
-    auction_eps_start: float = 1e-3
+    auction_eps_start: float = 0.05
     auction_eps_end: float = 1e-6
-    auction_iters: int = 20000
-    rounds: int = 4
+    auction_iters: int = 5000
+    auction_width: int = 512
+    auction_tail: float = 0.004
+    rounds: int = 8
     gap: float = 0.005
 
     def __post_init__(self):
