@@ -250,6 +250,9 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
             cols = np.concatenate([cols, arg[new]])
             idx, cost = _graph(x64, y64, rows, cols, n)
             person = jnp.where(jnp.asarray(new), -1, person)
+            # Their bids displace rows along long chains: at a small eps each step of such a
+            # chain is a round, so the eps rises again (warm) and falls by 4 per phase.
+            eps = min(16 * eps, opts.auction_eps_start * span)
         elif eps > floor:
             eps = max(0.25 * eps, floor)
             person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)

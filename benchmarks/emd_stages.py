@@ -1,0 +1,72 @@
+"""Stage timings of the certified EMD solver on saved completion pairs (benchmarks.emd_pairs).
+
+    python -m benchmarks.emd_stages N KIND... [option=value ...]
+
+prints, per pair, the bracket, the LSA value cached in the pair file, wall and CPU time, the
+load average and the peak RSS, then each stage's wall time and calls and the auction rounds
+of each phase (the solver's functions wrapped with timers; one call per pair, compile
+included).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import pathlib
+import resource
+import sys
+import time
+
+import jax
+import numpy as np
+
+from benchmarks.emd_pairs import load_pair
+from dpcgjax.losses.emd import certified as C
+from dpcgjax.losses.emd.options import options_for
+
+STAGES = ("coarse_guide", "candidate_sets", "auction", "complete_permutation", "best_columns")
+STAGES += ("_graph", "slack")
+
+
+def timed(name, fn, log):
+    def run(*args, **kw):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args, **kw))
+        log[name].append(time.perf_counter() - t0)
+        if name == "auction":
+            log["auction_rounds"].append(int(out[2]))
+        return out
+
+    return run
+
+
+def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    n, kinds = int(argv[0]), [a for a in argv[1:] if "=" not in a]
+    base = options_for("eval")
+    over = dict(a.split("=") for a in argv[1:] if "=" in a)
+    opts = options_for("eval", **{k: type(getattr(base, k))(v) for k, v in over.items()})
+    log = collections.defaultdict(list)
+    for name in STAGES:
+        setattr(C, name, timed(name, getattr(C, name), log))
+    for kind in kinds:
+        x, y, ref = load_pair(pathlib.Path("/tmp/emd_pairs"), kind, n)
+        c = np.concatenate([x, y]).astype(np.float64).mean(0)
+        log.clear()
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = C.certified_pair(x - c, y - c, opts)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        gap = (out.upper - out.lower) / out.upper
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(
+            f"{kind:8s} n={n} lower={out.lower:.6f} upper={out.upper:.6f} lsa={ref} "
+            f"gap={100 * gap:.2f}% rounds={out.rounds} wall={wall:.1f}s cpu={cpu:.1f}s "
+            f"load={os.getloadavg()[0]:.2f} maxrss={rss:.0f}MB",
+            flush=True,
+        )
+        stages = {k: f"{sum(v):.2f}s/{len(v)}" for k, v in log.items() if k != "auction_rounds"}
+        print("   ", stages, "auction rounds", log["auction_rounds"], flush=True)
+
+
+if __name__ == "__main__":
+    main()
