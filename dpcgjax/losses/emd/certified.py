@@ -226,6 +226,19 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
             if not np.isfinite(est):
                 est = 0.0
             if eps <= max(floor, 0.5 * opts.gap * est):
+                # The last rows of the last phase displace one row at a time: a narrow set of
+                # bidders makes those rounds cheap; the rows still left are repaired exactly.
+                person, price, _ = auction(
+                    idx,
+                    cost,
+                    price,
+                    person,
+                    jnp.float32(eps),
+                    jnp.float32(span),
+                    0,
+                    opts.auction_iters // 2,
+                    min(n, 64),
+                )
                 break
             eps = max(0.25 * eps, floor)
             person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
