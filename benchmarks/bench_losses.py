@@ -163,16 +163,21 @@ def _peak_rss_mb() -> float:
 
 def run_emd_case(n: int, batch: int, options: dict, train: bool = False) -> dict:
     """Runs `_emd_case` in a fresh interpreter (its ru_maxrss is then its own)."""
+    return _in_child(_emd_case, (n, batch, options, train), f"EMD case n={n} {options}", 3600)
+
+
+def _in_child(target, args: tuple, name: str, timeout: float) -> dict:
+    """target(*args, queue) in a spawned interpreter -> what it put on the queue."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_emd_case, args=(n, batch, options, train, queue))
+    proc = ctx.Process(target=target, args=(*args, queue))
     proc.start()
     try:
-        result = queue.get(timeout=3600)
+        result = queue.get(timeout=timeout)
     finally:
         proc.join()
     if proc.exitcode != 0:
-        raise RuntimeError(f"EMD case n={n} {options} exited with code {proc.exitcode}")
+        raise RuntimeError(f"{name} exited with code {proc.exitcode}")
     return result
 
 
@@ -325,15 +330,8 @@ def _certified_case(kind: str, n: int, root: str, queue) -> None:
 def run_certified(kinds, n: int = 16384, root: str = "/tmp/emd_pairs") -> list[dict]:
     """The certified rows (see the module docstring), one fresh child process per pair."""
     rows = []
-    ctx = mp.get_context("spawn")
     for kind in kinds:
-        queue = ctx.Queue()
-        proc = ctx.Process(target=_certified_case, args=(kind, n, root, queue))
-        proc.start()
-        try:
-            rows.append(queue.get(timeout=7200))
-        finally:
-            proc.join()
+        rows.append(_in_child(_certified_case, (kind, n, root), f"certified {kind}", 7200))
         r = rows[-1]
         print(
             f"{n:>6} {kind:<8} lower {r['lower']:.6f} upper {r['upper']:.6f} gap "
