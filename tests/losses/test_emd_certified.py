@@ -82,7 +82,7 @@ def test_complete_permutation_fills_unassigned_rows_exactly():
 
 @pytest.mark.parametrize("kind,n", [(k, 1024) for k in KINDS] + [("blob", 2048)])
 def test_certified_brackets_lsa_on_completion_pairs(kind, n):
-    # The certificate holds on every kind; the 1 % is not met on every kind yet (the
+    # The certificate holds on every kind; the 1 % target is not met on every kind yet (the
     # partial and same-surface pairs read 1-3 % at 2048 points, docs/emd.md), so the default
     # suite asserts 5 % and the heavy tests the 1 % target.
     x, y = completion_pair(kind, n)

@@ -24,8 +24,8 @@ def pairwise_dist(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
 def _dist_block(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     """Distances of a block by |a|^2 + |b|^2 - 2ab: a [T, 3], b [Tc, 3] -> [T, Tc].
 
-    A matmul, 3-6x faster than differences here; the caller centres the clouds, which keeps
-    the float32 error below ~1e-6 at distances above 1e-2 (5e-4 at worst, near 0).
+    A matmul rather than differences (it runs at matmul speed); the caller centres the clouds,
+    which keeps the float32 cancellation error small except near 0.
     """
     d2 = jnp.sum(a * a, axis=1)[:, None] + jnp.sum(b * b, axis=1)[None, :] - 2.0 * (a @ b.T)
     return jnp.sqrt(jnp.maximum(d2, 0.0))

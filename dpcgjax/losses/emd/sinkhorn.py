@@ -137,8 +137,8 @@ def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
 
 @functools.partial(jax.jit, static_argnames=("opts", "with_bounds"))
 def sinkhorn_emd(x, y, opts: EMDOptions = EVAL, with_bounds: bool = False):
-    """Batched Sinkhorn EMD, pairs looped with `lax.map` (each pair's cost stays in cache;
-    a vmap over 8 pairs at 2048 was 2.7x slower per pair here).
+    """Batched Sinkhorn EMD, pairs looped with `lax.map` so that each pair's cost stays in
+    cache (a vmap over the pairs is slower per pair; docs/benchmarks.md).
 
     Args:
       x, y: [B, N, 3]; opts: the schedule and readout; with_bounds: also return bounds.

@@ -95,7 +95,7 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int, cap: int | None = No
         rows.append(r.reshape(-1))
         cols.append(c.reshape(-1))
     key = np.sort(np.concatenate(rows).astype(np.int64) * n + np.concatenate(cols))
-    key = key[np.r_[True, key[1:] != key[:-1]]]  # unique; np.unique's hashing was 10x slower
+    key = key[np.r_[True, key[1:] != key[:-1]]]  # unique, on the sorted keys
     r, c = key // n, key % n
     cost = np.linalg.norm(x[r] - y[c], axis=1)
     if cap:
