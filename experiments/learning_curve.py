@@ -22,7 +22,9 @@ from dpcgjax.train import loop
 
 
 def run_config(run: pathlib.Path) -> C.EDConfig:
-    return C.from_dict(C.EDConfig, json.loads((run / "config.json").read_text()))
+    from dpcgjax.train.ed import read_config
+
+    return read_config(json.loads((run / "config.json").read_text()))
 
 
 def validation_score(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
@@ -79,20 +81,11 @@ def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
 
 def checkpoint_points(run: pathlib.Path, ref: C.EDConfig, start_samples: int) -> list[dict]:
     """The run's best and latest checkpoints scored on `ref`'s validation items."""
-    import jax
-
-    from dpcgjax.train.ed import create_train_state, read_config
+    from dpcgjax.train.ed import load_ed_state
 
     out = []
     for which in ("best", "latest"):
-        state, cfg = loop.load_run(
-            run,
-            read_config,
-            lambda c: create_train_state(c, jax.random.key(0)),
-            which=which,
-            what="an encoder-decoder run",
-            hint="train it first",
-        )
+        state, cfg = load_ed_state(run, which)
         step = int(state.step)
         row = {"which": which, "step": step, "samples": start_samples + step * cfg.batch_size}
         out.append({**row, **validation_score(state.params, cfg.model, ref)})
@@ -156,7 +149,8 @@ def main(argv=None) -> None:
     if args.then:
         then = pathlib.Path(args.then)
         then_cfg = run_config(then)
-        best = [r for r in rows if r["step"] == _best_step(run)]
+        best_step = _best_step(run)  # where --init-from started the later sitting
+        best = [r for r in rows if r["step"] == best_step]
         begin = best[0]["samples"] if best else rows[-1]["samples"]
         points = checkpoint_points(then, cfg, begin)
         series.append((f"{then.name} (from {run.name} best)", best + points, "o--"))
@@ -182,10 +176,11 @@ def main(argv=None) -> None:
     print("\n".join(lines))
 
 
-def _best_step(run: pathlib.Path) -> int | None:
-    best = run / "best"
-    steps = [int(d.name) for d in best.glob("*") if d.name.isdigit()] if best.exists() else []
-    return max(steps, default=None)
+def _best_step(run: pathlib.Path) -> int:
+    """The step of the run's best checkpoint (where a later sitting's --init-from starts)."""
+    from dpcgjax.train.ed import load_ed_state
+
+    return int(load_ed_state(run, "best")[0].step)
 
 
 if __name__ == "__main__":

@@ -239,9 +239,9 @@ def read_config(d: dict) -> C.EDConfig:
     return C.from_dict(C.EDConfig, d)
 
 
-def load_ed(workdir: str | pathlib.Path, which: str = "best"):
-    """(params, EDConfig) of a trained encoder-decoder run."""
-    state, cfg = loop.load_run(
+def load_ed_state(workdir: str | pathlib.Path, which: str = "best"):
+    """(TrainState, EDConfig) of a trained encoder-decoder run; `which` is "best" or "latest"."""
+    return loop.load_run(
         workdir,
         read_config,
         lambda c: create_train_state(c, jax.random.key(0)),
@@ -249,6 +249,11 @@ def load_ed(workdir: str | pathlib.Path, which: str = "best"):
         what="an encoder-decoder run",
         hint="run `make train-ed` first",
     )
+
+
+def load_ed(workdir: str | pathlib.Path, which: str = "best"):
+    """(params, EDConfig) of a trained encoder-decoder run."""
+    state, cfg = load_ed_state(workdir, which)
     return state.params, cfg
 
 
