@@ -15,7 +15,7 @@ from __future__ import annotations
 from tqdm.auto import tqdm
 
 from dpcgjax import config as C
-from dpcgjax.evaluation import EvalConfig, evaluate, masked_inputs
+from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate, masked_inputs
 from experiments import output, registry
 
 LOSS_COLUMN = {"none": "No", "l1": "With-L1", "l2": "With-L2"}
@@ -89,6 +89,7 @@ def run(args) -> dict:
         "default_chunk": gan_cfg.chunk,
         "epochs": epochs,
         "results": results,
+        "emd": emd_protocol(args.eval_points),
     }
     output.write_results(
         out, "Ablation of the feature loss and of d (paper Tables V and VI)", tables, data, notes

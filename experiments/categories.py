@@ -14,7 +14,7 @@ from __future__ import annotations
 from tqdm.auto import tqdm
 
 from dpcgjax.data.synthetic import CATEGORIES
-from dpcgjax.evaluation import EvalConfig, evaluate
+from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate
 from experiments import output, registry
 
 # Table I's column order; the paper calls watercraft "vessel".
@@ -61,7 +61,7 @@ def run(args) -> dict:
         out,
         "EMD x10 per category on depth partials (paper Table I)",
         {"Table I: EMD x10 per category (depth partials)": table},
-        {"categories": cats, "results": results},
+        {"categories": cats, "results": results, "emd": emd_protocol(args.eval_points)},
         notes,
     )
     _figure(out / "depth_grid.png", partials, completes, labels, firsts, models)

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from dpcgjax import registration as reg
 from dpcgjax.data import kitti
 from dpcgjax.data.synthetic import CATEGORIES
-from dpcgjax.evaluation import EvalConfig, evaluate
+from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate
 from dpcgjax.io import read_points
 from experiments import output, registry
 
@@ -166,6 +166,7 @@ def run(args) -> dict:
         "points_mean": float(np.mean(n_pts)),
         "results": rows,
         "fidelity": fidelity,
+        "emd": emd_protocol(args.eval_points) if fidelity else None,
         "pairs": {
             n: [{k: v for k, v in p.items() if k not in ("R", "t", "R_gt", "t_gt")} for p in ps]
             for n, ps in pairs.items()

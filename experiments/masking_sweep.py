@@ -14,7 +14,7 @@ from __future__ import annotations
 from tqdm.auto import tqdm
 
 from dpcgjax.data.synthetic import CATEGORIES
-from dpcgjax.evaluation import EvalConfig, evaluate, masked_inputs
+from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate, masked_inputs
 from experiments import output, registry
 
 
@@ -58,7 +58,7 @@ def run(args) -> dict:
         out,
         "Masking test (paper Tables II and III)",
         tables,
-        {"ratios": ratios, "results": results},
+        {"ratios": ratios, "results": results, "emd": emd_protocol(args.eval_points)},
         notes,
     )
     _figure(

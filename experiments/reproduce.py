@@ -208,6 +208,16 @@ HEADINGS = {
     "VI": "Table VI: chunk size d of the discriminator",
     "VII": "Table VII: classification accuracy (%)",
 }
+# The experiment whose results.json records how a table's EMD was computed (Table IV: the
+# completion fidelity beside the registration errors; Table VII has no EMD).
+EMD_SOURCE = {
+    "I": "categories",
+    "II": "masking_sweep",
+    "III": "masking_sweep",
+    "IV": "kitti_registration",
+    "V": "ablation",
+    "VI": "ablation",
+}
 HOLDS, PARTLY, FAILS, MISSING = "holds", "partly holds", "does not hold", "not measured"
 
 
@@ -559,6 +569,9 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     for key, heading in HEADINGS.items():
         lines += [f"## {heading}", ""]
         lines += sections.get(key, ["Not run yet: `python -m experiments.reproduce` runs it."])
+        source = found.get(EMD_SOURCE.get(key, ""))
+        if key in sections and source and (key != "IV" or source.get("fidelity")):
+            lines += ["", emd_line(source.get("emd"), fidelity=key == "IV")]
         lines += ["", f"Claim: {CLAIM_TEXT[key]}: **{verdicts[key][0]}** ({verdicts[key][1]}).", ""]
     lines += [
         "Per-experiment details (notes, CD, per-pair errors): `"
@@ -566,6 +579,25 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
         + "`."
     ]
     return "\n".join(lines) + "\n", verdicts
+
+
+def emd_line(protocol: dict | None, fidelity: bool = False) -> str:
+    """The sentence under a table that says which EMD it uses (`evaluation.emd_protocol`)."""
+    what = "The completion fidelity's EMD" if fidelity else "EMD"
+    if not protocol:
+        return f"{what}: how it was computed is not recorded with these results."
+    solver = (
+        "exact (the optimal assignment, scipy LSA)"
+        if protocol["solver"] == "exact"
+        else "the certified lower bound of the multiscale Sinkhorn"
+    )
+    on = (
+        f"random {protocol['points']}-point subsets of output and ground truth, not the "
+        "paper's full 16384 points"
+        if protocol["points"]
+        else "the full clouds"
+    )
+    return f"{what}: {solver} on {on}."
 
 
 def write_report(out: pathlib.Path, preset: str) -> pathlib.Path:

@@ -10,7 +10,7 @@ from scipy.spatial.distance import cdist
 from dpcgjax.completion import map_batches
 from dpcgjax.data.partials import mask_partial, viewpoint_crop
 from dpcgjax.data.synthetic import CATEGORIES
-from dpcgjax.evaluation import EvalConfig, emd_points, evaluate, masked_inputs
+from dpcgjax.evaluation import EvalConfig, emd_points, emd_protocol, evaluate, masked_inputs
 
 N_INPUT = 48
 
@@ -103,6 +103,9 @@ def test_evaluate_with_eval_points_above_the_output_size():
     assert got == want
     assert emd_points(2048, 64, 200) == 64 and emd_points(None, 300, 200) == 200
     assert emd_points(32, 64, 200) == 32
+    # what the tables record: exact LSA up to the default exact_max, the sparse bound above
+    assert emd_protocol(1024) == {"points": 1024, "solver": "exact"}
+    assert emd_protocol(4096)["solver"] == emd_protocol(None)["solver"] == "sparse"
 
 
 def test_evaluate_batches_pad_to_one_shape():

@@ -285,3 +285,12 @@ def test_reproduce_writes_report(env):
         assert f"Claim: {reproduce.CLAIM_TEXT[key]}: **{verdict}**" in text
     # ours / paper: the paper's 80 % DPCG-Net EMD sits beside ours
     assert " / 0.845 |" in text
+    # each table with an EMD (I-VI) says which EMD it uses
+    assert text.count(f"exact (the optimal assignment, scipy LSA) on random {EVAL_POINTS}-") == 6
+
+
+def test_report_states_each_tables_emd():
+    assert "not recorded" in reproduce.emd_line(None)
+    sparse = reproduce.emd_line({"points": None, "solver": "sparse"}, fidelity=True)
+    assert sparse.startswith("The completion fidelity's EMD: the certified lower bound")
+    assert sparse.endswith("on the full clouds.")
