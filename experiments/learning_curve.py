@@ -2,11 +2,12 @@
 encoder-decoder (where it started) scored on the same validation items.
 
     python -m experiments.learning_curve [--run runs/ed-cpu-long] [--start cpu]
-        [--then runs/ed-cpu-wide]
+        [--then runs/ed-cpu-wide [--then runs/ed-cpu-s3 ...]]
 
-`--then` adds a later sitting that started (`--init-from`) from the run's best checkpoint. Its
-own validation rows are on its own data's validation split; its best and latest checkpoints are
-also scored on the first run's validation items, so that the curve stays on one set.
+Each `--then` adds a later sitting that started (`--init-from`) from the best checkpoint of the
+run before it. Its own validation rows are on its own data's validation split; its best and
+latest checkpoints are also scored on the first run's validation items, so that the curve
+stays on one set.
 
 Writes results/learning_curve.png and results/learning_curve.md.
 """
@@ -127,7 +128,12 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", default="runs/ed-cpu-long")
     p.add_argument("--start", default="cpu", help="the weights the run started from")
-    p.add_argument("--then", default=None, help="a later sitting started from the run's best")
+    p.add_argument(
+        "--then",
+        action="append",
+        default=[],
+        help="a later sitting, started from the best of the run before it (repeatable, in order)",
+    )
     p.add_argument("--out", default="results")
     args = p.parse_args(argv)
     run = pathlib.Path(args.run)
@@ -146,19 +152,21 @@ def main(argv=None) -> None:
         table_row(f"shipped {args.start}", s),
         *(table_row(cfg.name, r) for r in rows),
     ]
-    if args.then:
-        then = pathlib.Path(args.then)
+    prev, prev_begin, prev_cfg = run, s["samples"], cfg
+    prev_best = None  # the previous sitting's best, scored on the first run's items
+    for then in (pathlib.Path(t) for t in args.then):
         then_cfg = run_config(then)
-        best_step = _best_step(run)  # where --init-from started the later sitting
-        best = [r for r in rows if r["step"] == best_step]
-        begin = best[0]["samples"] if best else rows[-1]["samples"]
+        best_step = _best_step(prev)  # where --init-from started this sitting
+        begin = prev_begin + best_step * prev_cfg.batch_size
+        if prev_best is None:
+            prev_best = [r for r in rows if r["step"] == best_step] or rows[-1:]
         points = checkpoint_points(then, cfg, begin)
-        series.append((f"{then.name} (from {run.name} best)", best + points, "o--"))
+        series.append((f"{then.name} (from {prev.name} best)", prev_best + points, "o--"))
         own = curve(then, then_cfg, begin)
         data = then_cfg.data.root or "the embedded set"
         lines += [
             "",
-            f"## Then `{then}`: from `{run}`'s best checkpoint, trained on {data}",
+            f"## Then `{then}`: from `{prev}`'s best checkpoint, trained on {data}",
             "",
             f"On the validation items above ({cfg.n_val} shapes of `{run}`'s data):",
             "",
@@ -170,6 +178,8 @@ def main(argv=None) -> None:
             *HEAD,
             *(table_row(then.name, r) for r in own),
         ]
+        prev, prev_begin, prev_cfg = then, begin, then_cfg
+        prev_best = [r for r in points if r["which"] == "best"]
     out = pathlib.Path(args.out)
     plot(series, cfg.n_val, out / "learning_curve.png")
     (out / "learning_curve.md").write_text("\n".join(lines) + "\n")

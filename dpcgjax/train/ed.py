@@ -147,9 +147,12 @@ def eval_config(cfg: C.EDConfig) -> EvalConfig:
     )
 
 
-def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
-    """Trains (or resumes) the encoder-decoder in `workdir`; returns the final validation
-    metrics."""
+def train_and_evaluate(
+    cfg: C.EDConfig, workdir: str | pathlib.Path, time_limit_s: float | None = None
+) -> dict:
+    """Trains (or resumes) the encoder-decoder in `workdir`; returns the summary (step, wall
+    seconds, the final validation metrics). With `time_limit_s`, this sitting stops (evaluated
+    and saved) once that many seconds of training are spent; calling again goes on."""
     workdir = pathlib.Path(workdir)
     run = loop.open_run(
         workdir,
@@ -192,6 +195,7 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
         meta=meta,
         postfix=lambda m: {"loss": f"{m['loss']:.4f}", "alpha": f"{m['alpha']:.2f}"},
         desc=f"train-ed[{cfg.name}]",
+        time_limit_s=time_limit_s,
     )
     t0 = time.perf_counter()
     batches = (sharding.shard_batch(b, mesh) for b in batches_from(train, cfg, start))
@@ -208,6 +212,8 @@ def train_and_evaluate(cfg: C.EDConfig, workdir: str | pathlib.Path) -> dict:
         {"train": ["loss", "emd_coarse", "cd_dense"], "val": ["emd_x10", "cd_paper_x1e3"]},
     )
     summary = {"step": int(state.step), "wall_s": wall, "val": final}
+    if summary["step"] < cfg.num_steps:
+        summary["stopped"] = f"time limit ({time_limit_s:g} s) at step {summary['step']}"
     (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -288,11 +294,22 @@ def parse_args(argv=None) -> argparse.Namespace:
         "with a fresh optimiser; ignored when the workdir resumes",
     )
     p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        metavar="M",
+        help="end this sitting after M minutes of training (evaluated and saved); re-running "
+        "the same command goes on",
+    )
+    p.add_argument(
         "--distributed",
         action="store_true",
         help="multi-host: call jax.distributed.initialize() first",
     )
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.max_minutes is not None and args.max_minutes <= 0:
+        p.error(f"--max-minutes must be > 0, got {args.max_minutes:g}")
+    return args
 
 
 def config_from_args(args: argparse.Namespace) -> C.EDConfig:
@@ -318,11 +335,13 @@ def main(argv=None) -> None:
     sharding.initialize(args.distributed)
     cfg = config_from_args(args)
     workdir = args.workdir or f"runs/ed-{args.config}"
-    summary = loop.cli(lambda: train_and_evaluate(cfg, workdir), workdir, "train-ed")
+    limit = None if args.max_minutes is None else 60 * args.max_minutes
+    summary = loop.cli(lambda: train_and_evaluate(cfg, workdir, limit), workdir, "train-ed")
     v = summary["val"]
+    done = "stopped" if "stopped" in summary else "done"
     print(
-        f"done: {workdir}  step {summary['step']}  val EMD x10 {v['emd_x10']:.4f}  CD(paper) "
-        f"x1e3 {v['cd_paper_x1e3']:.3f}"
+        f"{done}: {workdir}  step {summary['step']}/{cfg.num_steps}  val EMD x10 "
+        f"{v['emd_x10']:.4f}  CD(paper) x1e3 {v['cd_paper_x1e3']:.3f}"
     )
 
 

@@ -525,6 +525,9 @@ class LoopSpec:
     meta: dict  # saved with every checkpoint (the config, the preset name)
     postfix: Callable[[dict], dict]  # metrics -> what the progress bar shows
     desc: str = "train"
+    # A sitting's wall budget (seconds of the loop): once spent, the step is evaluated and
+    # saved and the loop returns; re-running the same command goes on from there.
+    time_limit_s: float | None = None
 
 
 class Interrupted(KeyboardInterrupt):
@@ -557,12 +560,15 @@ def run_loop(
     stop = _StopFlag()
     restore_signals = stop.install()
     t_last, n_last = time.perf_counter(), step
+    t_end = None if spec.time_limit_s is None else t_last + spec.time_limit_s
     try:
         while step < spec.num_steps:
             batch = next(batches)
             state, metrics = step_fn(state, batch)
             step += 1
-            if step % 10 == 0 or step == spec.num_steps:
+            out_of_time = t_end is not None and time.perf_counter() >= t_end
+            last = step == spec.num_steps or out_of_time
+            if step % 10 == 0 or last:
                 metrics = jax.device_get(metrics)
                 now = time.perf_counter()
                 rate = (step - n_last) * spec.batch_size / max(now - t_last, 1e-9)
@@ -570,7 +576,7 @@ def run_loop(
                 log.write(step, "train", dict(metrics, samples_per_s=rate))
                 bar.set_postfix(dict(spec.postfix(metrics), **{"samples/s": f"{rate:.1f}"}))
             bar.update(1)
-            if step % spec.eval_every == 0 or step == spec.num_steps:
+            if step % spec.eval_every == 0 or last:
                 values, score = evaluate(state, step)
                 log.write(step, "val", values)
                 ckpts.save_best(step, state, spec.meta, score)
@@ -580,10 +586,13 @@ def run_loop(
                         f"{k}={_fmt(v)}" for k, v in values.items() if not isinstance(v, dict)
                     )
                 )
-            if step % spec.ckpt_every == 0 or step == spec.num_steps:
+            if step % spec.ckpt_every == 0 or last:
                 ckpts.save(step, state, spec.meta)
             if stop.signum is not None:
                 raise Interrupted(step, stop.signum)
+            if out_of_time and step < spec.num_steps:
+                bar.write(f"[{spec.desc}] time limit reached at step {step}: re-run to go on")
+                break
     except KeyboardInterrupt as e:
         bar.write(f"[{spec.desc}] interrupted at step {step}: saving a checkpoint before exit")
         ckpts.save(step, state, spec.meta, force=True)

@@ -132,3 +132,24 @@ def test_command_line_overrides_reach_the_config():
     assert (base.num_steps, base.lr_decay_steps) == (4_000, 4_000)
     # the cosine then ends at the overridden step
     assert float(_schedule(cfg)(700)) == pytest.approx(cfg.lr_min)
+
+
+def test_time_limit_ends_a_sitting_that_the_next_one_continues(tmp_path, tiny_ed_cfg, tiny_ed_run):
+    """A spent time limit stops after one step, evaluated and saved; the next call goes on to
+    the same parameters as one straight run."""
+    first = ed.train_and_evaluate(tiny_ed_cfg, tmp_path, time_limit_s=0.0)
+    assert first["step"] == 1 and first["stopped"].endswith("at step 1")
+    rows = loop.read_metrics(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in rows if r["split"] == "val"] == [1]
+    last = ed.train_and_evaluate(tiny_ed_cfg, tmp_path)
+    assert last["step"] == tiny_ed_cfg.num_steps and "stopped" not in last
+    resumed, _ = ed.load_ed(tmp_path, which="latest")
+    straight, _ = ed.load_ed(tiny_ed_run, which="latest")
+    for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(straight)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_max_minutes_must_be_positive():
+    assert ed.parse_args(["--max-minutes", "1.5"]).max_minutes == 1.5
+    with pytest.raises(SystemExit):
+        ed.parse_args(["--max-minutes", "0"])

@@ -1,0 +1,52 @@
+"""experiments.recipe_study: variants trained for one wall budget, scored on one validation set."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from dpcgjax import config as C
+from experiments import recipe_study as rs
+
+
+def test_variants_change_what_they_say_and_run_until_the_time_limit():
+    base = C.preset("cpu-long")[0]
+    lr3 = rs.study_config(base, "lr-x3", scratch=False)
+    assert lr3.lr == pytest.approx(3 * base.lr) and lr3.init_from == base.init_from
+    assert lr3.num_steps > 10**6 and lr3.warmup_steps == rs.WARMUP_STEPS
+    assert rs.study_config(base, "batch-half", scratch=True).batch_size == base.batch_size // 2
+    assert rs.study_config(base, "base", scratch=True).init_from is None
+    alpha = rs.study_config(base, "alpha-paper", scratch=False)
+    assert alpha.alpha_values[0] == 0.01 and len(alpha.alpha_boundaries) == 3
+    with pytest.raises(ValueError, match="--scratch"):
+        rs.study_config(dataclasses.replace(base, init_from=None), "base", scratch=False)
+
+
+def test_bad_variants_are_refused_in_one_line():
+    with pytest.raises(ValueError, match="unknown"):
+        rs.parse_variants("base,nope", scratch=False)
+    with pytest.raises(ValueError, match="from scratch"):
+        rs.parse_variants("paper-widths", scratch=False)
+    assert rs.parse_variants("paper-widths,base", scratch=True) == ["paper-widths", "base"]
+    with pytest.raises(SystemExit):
+        rs.build_args(["--minutes", "0"])
+
+
+def test_study_trains_each_variant_once_and_scores_it(tmp_path, tiny_root):
+    argv = ["--config", "tiny", "--data", str(tiny_root), "--minutes", "0.0005", "--scratch"]
+    argv += ["--variants", "base,lr-x3", "--n-val", "4", "--eval-points", "64"]
+    argv += ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]
+    first = rs.run(rs.build_args(argv))
+    assert list(first) == ["base", "lr-x3"]
+    for row in first.values():
+        assert row["steps"] >= 1 and np.isfinite(row["emd_x10"]) and row["cd_l1_x1e3"] > 0
+    runs = tmp_path / "runs" / "recipe-scratch"
+    lrs = {n: json.loads((runs / n / "config.json").read_text())["lr"] for n in first}
+    assert lrs["lr-x3"] == pytest.approx(3 * lrs["base"])
+    table = (tmp_path / "out" / "recipe_study-scratch" / "table.md").read_text()
+    assert "| lr-x3 | learning rate x3 |" in table
+    # a second call scores the finished variants without training them again
+    log = (runs / "base" / "metrics.jsonl").read_text()
+    again = rs.run(rs.build_args(argv))
+    assert again == first and (runs / "base" / "metrics.jsonl").read_text() == log
