@@ -25,7 +25,7 @@ from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
 
 STAGES = ("coarse_guide", "candidate_sets", "auction", "complete_permutation", "best_columns")
-STAGES += ("_graph", "slack")
+STAGES += ("_graph", "add_edges", "slack")
 
 
 def timed(name, fn, log):
@@ -54,7 +54,8 @@ def main(argv=None) -> None:
         c = np.concatenate([x, y]).astype(np.float64).mean(0)
         log.clear()
         c0, t0 = time.process_time(), time.perf_counter()
-        out = C.certified_pair(x - c, y - c, opts)
+        trace = []
+        out = C.certified_pair(x - c, y - c, opts, trace)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         gap = (out.upper - out.lower) / out.upper
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -66,6 +67,8 @@ def main(argv=None) -> None:
         )
         stages = {k: f"{sum(v):.2f}s/{len(v)}" for k, v in log.items() if k != "auction_rounds"}
         print("   ", stages, "auction rounds", log["auction_rounds"], flush=True)
+        for t in trace:
+            print("    round", {k: f"{v:.6g}" for k, v in t.items()}, flush=True)
 
 
 if __name__ == "__main__":

@@ -125,3 +125,47 @@ def test_16384_points_certificate_on_completion_pairs(kind):
     out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
     check_certificate(x - c, y - c, out)
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
+
+
+def test_dual_pair_is_the_double_c_transform_over_all_pairs():
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=(300, 3)), rng.normal(size=(300, 3)) + 0.3
+    price = 0.1 * rng.normal(size=300)
+    f, arg, g = (
+        np.asarray(a, np.float64)
+        for a in C.dual_pair(np.float32(x), np.float32(y), np.float32(price))
+    )
+    cost = cdist(x, y)
+    np.testing.assert_allclose(f, (cost + price).min(1), atol=1e-5)
+    j = arg.astype(int)
+    np.testing.assert_allclose(cost[np.arange(300), j] + price[j], f, atol=1e-5)
+    np.testing.assert_allclose(g, (cost - f[:, None]).min(0), atol=1e-5)
+    assert (f[:, None] + g[None, :] <= cost + 1e-5).all()
+    # The second pass never loses: g >= -p, so the bound is at least the one-sided one.
+    assert (g >= -price - 1e-5).all() and f.mean() + g.mean() >= f.mean() - price.mean() - 1e-6
+    assert f.mean() + g.mean() <= exact(x, y) + 1e-5
+
+
+def test_add_edges_appends_new_edges_into_padding_and_widens_when_full():
+    rng = np.random.default_rng(4)
+    n = 40
+    x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    rows = rng.integers(n, size=200)
+    cols = rng.integers(n, size=200)
+    idx, cost = C._graph(x, y, rows, cols, n)
+    idx, cost = np.asarray(idx), np.asarray(cost)
+    # Row 0 gets more new edges than its padding holds; some new edges are already present.
+    new_r = np.concatenate([np.zeros(n, int), rows[:20], rng.integers(n, size=30)])
+    new_c = np.concatenate([np.arange(n), cols[:20], rng.integers(n, size=30)])
+    out_idx, out_cost = C.add_edges(idx, cost, x, y, new_r, new_c)
+    assert out_idx.shape[1] % 16 == 0 and out_idx.shape[1] >= n
+    fin = np.isfinite(out_cost)
+    # Each row's edges come first, then padding.
+    assert (np.sort(~fin, axis=1, kind="stable") == ~fin).all()
+    got = {(i, int(j)) for i in range(n) for j in out_idx[i][fin[i]]}
+    want = set(zip(np.concatenate([rows, new_r]).tolist(), np.concatenate([cols, new_c]).tolist()))
+    assert got == want and fin.sum() == len(want)
+    i, k = np.nonzero(fin)
+    np.testing.assert_allclose(
+        out_cost[i, k], np.linalg.norm(x[i] - y[out_idx[i, k]], axis=1), rtol=1e-6
+    )

@@ -28,11 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses.emd.kernels import blockwise
 from dpcgjax.losses.emd.options import EMDOptions
-from dpcgjax.losses.emd.sparse import _padded_view, candidate_sets, coarse_guide
+from dpcgjax.losses.emd.sparse import _padded_view, _rank_within, candidate_sets, coarse_guide
 
 
 class Bracket(NamedTuple):
@@ -64,6 +65,39 @@ def best_columns(x, y, price, tiles=(256, 8192)):
 
     init = lambda t: (jnp.full((t,), jnp.inf, x.dtype), jnp.zeros((t,), jnp.int32))
     return blockwise(x, y, (), (price, jnp.arange(n, dtype=jnp.int32)), step, init, tiles)
+
+
+def dual_pair(x, y, price):
+    """The feasible dual of the prices over all N^2 pairs, x, y [N, 3], price [N] ->
+    (f [N], arg [N] int32, g [N], row [N] int32): f_i = min_j (C_ij + p_j) with its argmin,
+    and g_j = min_i (C_ij - f_i) with its argmin. f_i + g_j <= C_ij, so mean f + mean g <= EMD;
+    g >= -p, so this bound is at least mean f - mean p (a second pass that tightens the
+    columns' side)."""
+    f, arg = best_columns(x, y, price)
+    g, row = best_columns(y, x, -f)
+    return f, arg, g, row
+
+
+def add_edges(idx, cost, x, y, rows, cols):
+    """The graph idx, cost [N, K] (each row's edges first, then padding: inf cost) with the
+    edges (rows, cols) [E] appended to their rows; edges already present are skipped. K grows
+    (by multiples of 16) only where a row runs out of padding. x, y: [N, 3].
+    -> (idx [N, K'] int32, cost [N, K'] float32)."""
+    n, k = idx.shape
+    key = np.unique(rows.astype(np.int64) * n + cols)
+    r, c = key // n, key % n
+    present = ((idx[r] == c[:, None]) & np.isfinite(cost[r])).any(axis=1)
+    r, c = r[~present], c[~present]
+    slot = np.isfinite(cost).sum(axis=1)[r] + _rank_within(r, n)
+    width = max(k, 16 * -(-(int(slot.max(initial=-1)) + 1) // 16))
+    if width > k:
+        idx = np.pad(idx, ((0, 0), (0, width - k)))
+        cost = np.pad(cost, ((0, 0), (0, width - k)), constant_values=np.inf)
+    else:
+        idx, cost = idx.copy(), cost.copy()
+    idx[r, slot] = c
+    cost[r, slot] = np.linalg.norm(x[r] - y[c], axis=1)
+    return idx, cost
 
 
 @functools.partial(jax.jit, static_argnames=("max_iter", "width"))
@@ -185,8 +219,13 @@ def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
-    """The certified bracket of one pair of centred clouds x, y: [N, 3] (see the module)."""
+def certified_pair(
+    x: np.ndarray, y: np.ndarray, opts: EMDOptions, trace: list | None = None
+) -> Bracket:
+    """The certified bracket of one pair of centred clouds x, y: [N, 3] (see the module).
+
+    With a list as `trace`, one dict per round is appended to it (eps, bounds, edges added,
+    rows left to the exact repair): the benchmarks read it."""
     n = x.shape[0]
     x64, y64 = np.asarray(x, np.float64), np.asarray(y, np.float64)
     xj, yj = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
@@ -210,6 +249,8 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
     eps, floor = opts.auction_eps_start * span, opts.auction_eps_end * span
     person = jnp.full(n, -1, jnp.int32)
     idx, cost = _graph(x64, y64, rows, cols, n)
+    host_idx, host_cost = np.asarray(idx), np.asarray(cost)
+    tree_y = cKDTree(y64)
     lower, upper, best_perm = -np.inf, np.inf, None
     for rnd in range(opts.rounds):
         done = rnd + 1
@@ -239,38 +280,63 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
                     opts.auction_iters // 2,
                     min(n, 64),
                 )
+                row_slack, best, _ = (
+                    np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
+                )
                 break
             eps = max(0.25 * eps, floor)
             person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
-        perm = complete_permutation(
-            x64, y64, np.asarray(person), (np.asarray(idx), np.asarray(cost))
-        )
+        perm = complete_permutation(x64, y64, np.asarray(person), (host_idx, host_cost))
         up = float(np.linalg.norm(x64 - y64[perm], axis=1).mean())
         if up < upper:
             upper, best_perm = up, perm
-        f, arg = best_columns(xj, yj, price)
-        f, arg = np.asarray(f, np.float64), np.asarray(arg)
-        low = float(f.mean() - np.asarray(price, np.float64).mean())
+        f, arg, g, tight = (np.asarray(a) for a in dual_pair(xj, yj, price))
+        low = float(f.astype(np.float64).mean() + g.astype(np.float64).mean())
         if low > lower:
-            lower, best_price = low, np.asarray(price)
+            lower, best_price = low, -g
+        f = f.astype(np.float64)
+        if trace is not None:
+            trace.append(
+                dict(
+                    eps=eps,
+                    lower=low,
+                    upper=up,
+                    graph=float(best.mean() - np.asarray(price, np.float64).mean()),
+                    one_sided=float(f.mean() - np.asarray(price, np.float64).mean()),
+                    left=int(np.sum(np.asarray(person) < 0)),
+                    violated=int(np.sum(f < best - eps)),
+                    width=host_idx.shape[1],
+                )
+            )
         if upper - lower <= opts.gap * upper:
             break
-        # Rows whose best column over all pairs is no candidate: add it (column generation),
-        # and let them bid again.
+        # Rows whose best column over all pairs is no candidate: add it and the columns nearest
+        # it (column generation; the reduced cost C_ij + p_j varies slowly from one column to
+        # its neighbours, and one edge per row per pass made many passes), and let them bid.
         new = f < best - eps
         if new.any():
-            rows = np.concatenate([rows, np.flatnonzero(new)])
-            cols = np.concatenate([cols, arg[new]])
-            idx, cost = _graph(x64, y64, rows, cols, n)
+            near = tree_y.query(y64[arg[new]], min(n, opts.k_grow + 1))[1]
+            near = np.column_stack([arg[new], near.reshape(len(near), -1)])
+            add_r, add_c = np.repeat(np.flatnonzero(new), near.shape[1]), near.ravel()
+            if opts.tight_columns:
+                # Each column's tight row under (f, g): an edge of the improved dual's support.
+                add_r, add_c = np.concatenate([add_r, tight]), np.concatenate([add_c, np.arange(n)])
+            host_idx, host_cost = add_edges(host_idx, host_cost, x64, y64, add_r, add_c)
+            idx, cost = jnp.asarray(host_idx), jnp.asarray(host_cost)
             person = jnp.where(jnp.asarray(new), -1, person)
             # Their bids displace rows along long chains: at a small eps each step of such a
             # chain is a round, so the eps rises again (warm) and falls by 4 per phase.
             eps = min(16 * eps, opts.auction_eps_start * span)
         elif eps > floor:
             eps = max(0.25 * eps, floor)
-            person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
         else:
             break
+        if opts.reprice:
+            # The columns' side of the dual as the new prices: feasible with f and a higher
+            # bound; rows no longer eps-slack under them bid again.
+            price = jnp.asarray(-g, jnp.float32)
+            row_slack = np.asarray(slack(idx, cost, price, person)[0])
+        person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
     return Bracket(min(lower, upper), upper, best_perm, best_price, done)
 
 

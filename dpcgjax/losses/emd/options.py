@@ -52,6 +52,12 @@ class EMDOptions:
       auction_width: certified: most rows bidding in one auction round.
       auction_tail: certified: a phase ends once at most this fraction of the rows is
         unassigned; the last phase's leftover rows are matched exactly (scipy LSA).
+      k_grow: certified: a row whose best column over all pairs is no candidate gets it and
+        its k_grow nearest columns as edges.
+      tight_columns: certified: with column generation, also add each column's tight row
+        under the double c-transform (f, g) as an edge.
+      reprice: certified: after each full pass, the auction goes on from the prices -g of the
+        double c-transform instead of its own.
       rounds: certified: most rounds of column generation (full N^2 passes).
       gap: certified: the relative bracket (upper - lower) / upper at which to stop.
       progress: a tqdm bar over the pairs of the sparse and exact methods (None: when N is
@@ -86,6 +92,9 @@ class EMDOptions:
     auction_iters: int = 5000
     auction_width: int = 512
     auction_tail: float = 0.004
+    k_grow: int = 8
+    tight_columns: bool = False
+    reprice: bool = False
     rounds: int = 8
     gap: float = 0.005
 
@@ -124,9 +133,10 @@ class EMDOptions:
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if self.exact_max < 0 or self.k_moved < 0:
+        if self.exact_max < 0 or self.k_moved < 0 or self.k_grow < 0:
             raise ValueError(
-                f"exact_max and k_moved must be >= 0, got {self.exact_max}, {self.k_moved}"
+                f"exact_max, k_moved and k_grow must be >= 0, got {self.exact_max}, "
+                f"{self.k_moved}, {self.k_grow}"
             )
 
 
