@@ -127,19 +127,18 @@ def test_16384_points_certificate_on_completion_pairs(kind):
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
 
 
-def test_dual_pair_is_the_double_c_transform_over_all_pairs():
+def test_best_columns_on_both_sides_is_the_double_c_transform_over_all_pairs():
     rng = np.random.default_rng(3)
     x, y = rng.normal(size=(300, 3)), rng.normal(size=(300, 3)) + 0.3
     price = 0.1 * rng.normal(size=300)
-    f, arg, g = (
-        np.asarray(a, np.float64)
-        for a in C.dual_pair(np.float32(x), np.float32(y), np.float32(price))
-    )
+    f, arg = C.best_columns(np.float32(x), np.float32(y), np.float32(price))
+    g, row = C.best_columns(np.float32(y), np.float32(x), -f)
+    f, g, arg, row = np.float64(f), np.float64(g), np.asarray(arg), np.asarray(row)
     cost = cdist(x, y)
     np.testing.assert_allclose(f, (cost + price).min(1), atol=1e-5)
-    j = arg.astype(int)
-    np.testing.assert_allclose(cost[np.arange(300), j] + price[j], f, atol=1e-5)
+    np.testing.assert_allclose(cost[np.arange(300), arg] + price[arg], f, atol=1e-5)
     np.testing.assert_allclose(g, (cost - f[:, None]).min(0), atol=1e-5)
+    np.testing.assert_allclose(cost[row, np.arange(300)] - f[row], g, atol=1e-5)
     assert (f[:, None] + g[None, :] <= cost + 1e-5).all()
     # The second pass never loses: g >= -p, so the bound is at least the one-sided one.
     assert (g >= -price - 1e-5).all() and f.mean() + g.mean() >= f.mean() - price.mean() - 1e-6
@@ -169,3 +168,25 @@ def test_add_edges_appends_new_edges_into_padding_and_widens_when_full():
     np.testing.assert_allclose(
         out_cost[i, k], np.linalg.norm(x[i] - y[out_idx[i, k]], axis=1), rtol=1e-6
     )
+
+
+def test_chain_repair_moves_mass_along_a_displacement_chain():
+    # Points on a line; row i holds column i - 1, so row 0 is unassigned and the free column
+    # is the last one, n - 1 away. The optimum (LSA) shifts every row by one column back.
+    n = 60
+    rng = np.random.default_rng(5)
+    x = np.zeros((n, 3))
+    x[:, 0] = np.arange(n)
+    y = x + 0.01 * rng.normal(size=(n, 3))
+    person = np.arange(-1, n - 1)
+    nb = np.clip(np.arange(n)[:, None] + np.array([-1, 0, 1]), 0, n - 1)
+    idx, cost = C._graph(x, y, np.repeat(np.arange(n), 3), nb.ravel(), n)
+    idx, cost = np.asarray(idx), np.asarray(cost)
+    chains = C.chain_rows(idx, cost, np.zeros(n), person)
+    assert np.array_equal(chains, np.arange(n))
+    perm = C.complete_permutation(x, y, person, (idx, cost), chains=chains)
+    value = np.linalg.norm(x - y[perm], axis=1).mean()
+    np.testing.assert_allclose(value, exact(x, y), rtol=1e-12)
+    # The neighbourhood of the unassigned row alone cannot reach the free column cheaply.
+    near = C.complete_permutation(x, y, person, (idx, cost))
+    assert np.linalg.norm(x - y[near], axis=1).mean() > value + 0.5

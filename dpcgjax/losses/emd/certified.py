@@ -10,10 +10,13 @@ For one pair, with prices p (the dual v = -p of the columns):
    epsilon every row is within epsilon of its best candidate (epsilon-complementary slackness).
 3. Column generation: one tiled pass over all N^2 pairs gives, per row, f_i = min_j (C_ij + p_j)
    and its argmin. (f, -p) is a feasible dual, so mean f - mean p <= EMD (certified, whatever
-   the candidates). A row whose best column over all pairs is not among its candidates gets it
-   as a new edge, and the last phase runs again.
-4. The assignment, completed exactly on the host if a row is left unassigned, is a
-   permutation: its mean cost (float64) is a certified upper bound.
+   the candidates); near the target a second pass gives g_j = min_i (C_ij - f_i) >= -p_j, and
+   the bound mean f + mean g of the feasible (f, g). A row whose best column over all pairs is
+   not among its candidates gets it and the columns nearest it as new edges, and the last
+   phase runs again.
+4. The assignment, completed exactly on the host for the rows left unassigned (with the rows
+   on the cheapest alternating paths from them to the free columns), is a permutation: its
+   mean cost (float64) is a certified upper bound.
 
 The loop stops when the bracket (upper - lower) / upper is at most `gap` or after `rounds`.
 """
@@ -28,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
@@ -65,17 +70,6 @@ def best_columns(x, y, price, tiles=(256, 8192)):
 
     init = lambda t: (jnp.full((t,), jnp.inf, x.dtype), jnp.zeros((t,), jnp.int32))
     return blockwise(x, y, (), (price, jnp.arange(n, dtype=jnp.int32)), step, init, tiles)
-
-
-def dual_pair(x, y, price):
-    """The feasible dual of the prices over all N^2 pairs, x, y [N, 3], price [N] ->
-    (f [N], arg [N] int32, g [N], row [N] int32): f_i = min_j (C_ij + p_j) with its argmin,
-    and g_j = min_i (C_ij - f_i) with its argmin. f_i + g_j <= C_ij, so mean f + mean g <= EMD;
-    g >= -p, so this bound is at least mean f - mean p (a second pass that tightens the
-    columns' side)."""
-    f, arg = best_columns(x, y, price)
-    g, row = best_columns(y, x, -f)
-    return f, arg, g, row
 
 
 def add_edges(idx, cost, x, y, rows, cols):
@@ -178,19 +172,23 @@ def complete_permutation(
     hops: int = 2,
     fan: int = 6,
     limit: int = 3000,
+    chains: np.ndarray | None = None,
 ) -> np.ndarray:
     """The auction's partial assignment person [N] (-1: unassigned) completed to a
     permutation, exactly on a neighbourhood of the unassigned rows (scipy LSA).
 
     With the candidate graph (idx [N, K], cost [N, K]), the rows re-solved are the unassigned
-    ones and, `hops` times over, the owners of their `fan` cheapest candidate columns (while
-    at most `limit` rows); they are matched exactly to the columns they held and the free
-    ones. Without the graph only the unassigned rows are.
+    ones, the rows `chains` [R] (e.g. `chain_rows`) and, `hops` times over, the owners of
+    their `fan` cheapest candidate columns (while at most `limit` rows); they are matched
+    exactly to the columns they held and the free ones. Without the graph only the
+    unassigned rows (and `chains`) are.
     """
     perm = person.copy()
     rows = np.flatnonzero(perm < 0)
     if not rows.size:
         return perm
+    if chains is not None:
+        rows = np.union1d(rows, chains)
     owner = np.full(len(perm), -1)
     owner[perm[perm >= 0]] = np.flatnonzero(perm >= 0)
     for _ in range(hops if graph is not None else 0):
@@ -204,6 +202,49 @@ def complete_permutation(
     _, c = linear_sum_assignment(cdist(x[rows], y[cols]))
     perm[rows] = cols[c]
     return perm
+
+
+def chain_rows(idx, cost, price, person, limit: int = 3000) -> np.ndarray:
+    """Rows on the cheapest alternating paths from the unassigned rows to the free columns.
+
+    The residual graph has an arc from row i to each candidate column k, weighted by its
+    reduced cost C_ik + p_k - min_k' (C_ik' + p_k') >= 0, and an arc from each held column
+    to its row (weight 0); one Dijkstra from all unassigned rows at once reaches the free
+    columns. A free column far from every unassigned row is reached through a chain of
+    displacements, which a neighbourhood of the unassigned rows misses.
+
+    Args:
+      idx, cost: [N, K] the candidate graph (inf cost on padding); price: [N];
+      person: [N] int the column of each row, -1 if unassigned.
+      limit: most rows returned (the paths of the nearest free columns first).
+    Returns:
+      rows [R] int64, sorted, the unassigned rows among them.
+    """
+    n = len(person)
+    start = np.flatnonzero(person < 0)
+    owner = np.full(n, -1)
+    owner[person[person >= 0]] = np.flatnonzero(person >= 0)
+    fin = np.isfinite(cost)
+    z = np.where(fin, cost + price[idx], np.inf)
+    red = (z - z.min(axis=1, keepdims=True))[fin]
+    held = np.flatnonzero(owner >= 0)
+    src = np.concatenate([np.nonzero(fin)[0], n + held])
+    dst = np.concatenate([n + idx[fin], owner[held]])
+    # A small floor keeps zero-weight arcs as arcs in the sparse matrix.
+    weight = np.concatenate([red, np.zeros(len(held))]) + 1e-12
+    graph = csr_matrix((weight, (src, dst)), shape=(2 * n, 2 * n))
+    dist, pred, _ = dijkstra(graph, indices=start, min_only=True, return_predecessors=True)
+    free = n + np.flatnonzero(owner < 0)
+    free = free[np.isfinite(dist[free])]
+    keep = set(start.tolist())
+    for node in free[np.argsort(dist[free], kind="stable")]:
+        while node >= 0 and not (node < n and node in keep):
+            if node < n:
+                keep.add(int(node))
+            node = pred[node]
+        if len(keep) >= limit:
+            break
+    return np.asarray(sorted(keep), np.int64)
 
 
 def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
@@ -277,7 +318,7 @@ def certified_pair(
                     jnp.float32(eps),
                     jnp.float32(span),
                     0,
-                    opts.auction_iters // 2,
+                    opts.auction_final_iters,
                     min(n, 64),
                 )
                 row_slack, best, _ = (
@@ -286,14 +327,28 @@ def certified_pair(
                 break
             eps = max(0.25 * eps, floor)
             person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
-        perm = complete_permutation(x64, y64, np.asarray(person), (host_idx, host_cost))
+        person_h = np.asarray(person)
+        chains = None
+        if opts.chain_repair and (person_h < 0).any():
+            chains = chain_rows(host_idx, host_cost, np.asarray(price, np.float64), person_h)
+        perm = complete_permutation(x64, y64, person_h, (host_idx, host_cost), chains=chains)
         up = float(np.linalg.norm(x64 - y64[perm], axis=1).mean())
         if up < upper:
             upper, best_perm = up, perm
-        f, arg, g, tight = (np.asarray(a) for a in dual_pair(xj, yj, price))
-        low = float(f.astype(np.float64).mean() + g.astype(np.float64).mean())
+        f, arg = (np.asarray(a) for a in best_columns(xj, yj, price))
+        low = float(f.astype(np.float64).mean() - np.asarray(price, np.float64).mean())
+        one_sided, g = low, None
+        if (
+            opts.tight_columns
+            or rnd == opts.rounds - 1
+            or upper - low <= opts.second_pass * opts.gap * upper
+        ):
+            # The columns' side, g_j = min_i (C_ij - f_i) >= -p_j: (f, g) is feasible and
+            # its bound is higher. A second full pass, so only once the bound is near.
+            g, tight = (np.asarray(a) for a in best_columns(yj, xj, -f))
+            low = float(f.astype(np.float64).mean() + g.astype(np.float64).mean())
         if low > lower:
-            lower, best_price = low, -g
+            lower, best_price = low, (np.asarray(price) if g is None else -g)
         f = f.astype(np.float64)
         if trace is not None:
             trace.append(
@@ -302,7 +357,7 @@ def certified_pair(
                     lower=low,
                     upper=up,
                     graph=float(best.mean() - np.asarray(price, np.float64).mean()),
-                    one_sided=float(f.mean() - np.asarray(price, np.float64).mean()),
+                    one_sided=one_sided,
                     left=int(np.sum(np.asarray(person) < 0)),
                     violated=int(np.sum(f < best - eps)),
                     width=host_idx.shape[1],
@@ -331,7 +386,7 @@ def certified_pair(
             eps = max(0.25 * eps, floor)
         else:
             break
-        if opts.reprice:
+        if opts.reprice and g is not None:
             # The columns' side of the dual as the new prices: feasible with f and a higher
             # bound; rows no longer eps-slack under them bid again.
             price = jnp.asarray(-g, jnp.float32)

@@ -50,6 +50,8 @@ class EMDOptions:
         once it is at most gap / 2 times the assignment's mean cost.
       auction_iters: certified: most bidding rounds per phase.
       auction_width: certified: most rows bidding in one auction round.
+      auction_final_iters: certified: most rounds of the last phase's narrow bidding (64
+        rows a round) before the rows still unassigned go to the exact repair.
       auction_tail: certified: a phase ends once at most this fraction of the rows is
         unassigned; the last phase's leftover rows are matched exactly (scipy LSA).
       k_grow: certified: a row whose best column over all pairs is no candidate gets it and
@@ -58,6 +60,10 @@ class EMDOptions:
         under the double c-transform (f, g) as an edge.
       reprice: certified: after each full pass, the auction goes on from the prices -g of the
         double c-transform instead of its own.
+      chain_repair: certified: the exact repair of the rows left unassigned also re-solves
+        the rows on the cheapest alternating paths from them to the free columns.
+      second_pass: certified: the columns' side of the dual (a second full pass) is computed
+        once the one-sided bracket is at most second_pass * gap (and in the last round).
       rounds: certified: most rounds of column generation (full N^2 passes).
       gap: certified: the relative bracket (upper - lower) / upper at which to stop.
       progress: a tqdm bar over the pairs of the sparse and exact methods (None: when N is
@@ -91,10 +97,13 @@ class EMDOptions:
     auction_eps_end: float = 1e-6
     auction_iters: int = 5000
     auction_width: int = 512
+    auction_final_iters: int = 2500
     auction_tail: float = 0.004
     k_grow: int = 8
     tight_columns: bool = False
     reprice: bool = False
+    chain_repair: bool = True
+    second_pass: float = 8.0
     rounds: int = 8
     gap: float = 0.005
 
