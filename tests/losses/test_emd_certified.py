@@ -82,14 +82,12 @@ def test_complete_permutation_fills_unassigned_rows_exactly():
 
 @pytest.mark.parametrize("kind,n", [(k, 1024) for k in KINDS] + [("blob", 2048)])
 def test_certified_brackets_lsa_on_completion_pairs(kind, n):
-    # The certificate holds on every kind; the 1 % target is not met on every kind yet (the
-    # partial and same-surface pairs read 1-3 % at 2048 points, docs/emd.md), so the default
-    # suite asserts 5 % and the heavy tests the 1 % target.
+    # The certificate holds on every kind, and the bracket meets the 1 % target of issue 12.
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
     out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
     check_certificate(x - c, y - c, out, exact(x, y))
-    assert (out.upper - out.lower) / out.upper <= 0.05, (kind, out.lower, out.upper)
+    assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
 
 
 def test_certified_method_brackets_exact_within_1pct():
