@@ -43,8 +43,9 @@ from dpcgjax.losses.emd.sparse import _padded_view, _rank_within, candidate_sets
 
 class Bracket(NamedTuple):
     """A certified bracket of one pair: lower <= EMD <= upper, the permutation whose mean
-    cost is upper (perm[i] is the y matched to x_i), the column prices p whose dual gives
-    lower (mean_i min_j (C_ij + p_j) - mean_j p_j), and the rounds of column generation."""
+    cost is upper (perm[i] is the y matched to x_i), column prices p whose dual
+    mean_i min_j (C_ij + p_j) - mean_j p_j is at least lower (p = -g of the double
+    c-transform, or the auction's own prices), and the rounds of column generation."""
 
     lower: float
     upper: float
