@@ -82,14 +82,12 @@ def test_complete_permutation_fills_unassigned_rows_exactly():
 
 @pytest.mark.parametrize("kind,n", [(k, 1024) for k in KINDS] + [("blob", 2048)])
 def test_certified_brackets_lsa_on_completion_pairs(kind, n):
-    # The certificate holds on every kind; the 1 % target is not met on every kind yet (the
-    # partial and same-surface pairs read 1-3 % at 2048 points, docs/emd.md), so the default
-    # suite asserts 5 % and the heavy tests the 1 % target.
+    # The certificate holds on every kind, and the bracket meets the 1 % target of issue 12.
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
     out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
     check_certificate(x - c, y - c, out, exact(x, y))
-    assert (out.upper - out.lower) / out.upper <= 0.05, (kind, out.lower, out.upper)
+    assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
 
 
 def test_certified_method_brackets_exact_within_1pct():
@@ -125,3 +123,68 @@ def test_16384_points_certificate_on_completion_pairs(kind):
     out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
     check_certificate(x - c, y - c, out)
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
+
+
+def test_best_columns_on_both_sides_is_the_double_c_transform_over_all_pairs():
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=(300, 3)), rng.normal(size=(300, 3)) + 0.3
+    price = 0.1 * rng.normal(size=300)
+    f, arg = C.best_columns(np.float32(x), np.float32(y), np.float32(price))
+    g, row = C.best_columns(np.float32(y), np.float32(x), -f)
+    f, g, arg, row = np.float64(f), np.float64(g), np.asarray(arg), np.asarray(row)
+    cost = cdist(x, y)
+    np.testing.assert_allclose(f, (cost + price).min(1), atol=1e-5)
+    np.testing.assert_allclose(cost[np.arange(300), arg] + price[arg], f, atol=1e-5)
+    np.testing.assert_allclose(g, (cost - f[:, None]).min(0), atol=1e-5)
+    np.testing.assert_allclose(cost[row, np.arange(300)] - f[row], g, atol=1e-5)
+    assert (f[:, None] + g[None, :] <= cost + 1e-5).all()
+    # The second pass never loses: g >= -p, so the bound is at least the one-sided one.
+    assert (g >= -price - 1e-5).all() and f.mean() + g.mean() >= f.mean() - price.mean() - 1e-6
+    assert f.mean() + g.mean() <= exact(x, y) + 1e-5
+
+
+def test_add_edges_appends_new_edges_into_padding_and_widens_when_full():
+    rng = np.random.default_rng(4)
+    n = 40
+    x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    rows = rng.integers(n, size=200)
+    cols = rng.integers(n, size=200)
+    idx, cost = C._graph(x, y, rows, cols, n)
+    idx, cost = np.asarray(idx), np.asarray(cost)
+    # Row 0 gets more new edges than its padding holds; some new edges are already present.
+    new_r = np.concatenate([np.zeros(n, int), rows[:20], rng.integers(n, size=30)])
+    new_c = np.concatenate([np.arange(n), cols[:20], rng.integers(n, size=30)])
+    out_idx, out_cost = C.add_edges(idx, cost, x, y, new_r, new_c)
+    assert out_idx.shape[1] % 16 == 0 and out_idx.shape[1] >= n
+    fin = np.isfinite(out_cost)
+    # Each row's edges come first, then padding.
+    assert (np.sort(~fin, axis=1, kind="stable") == ~fin).all()
+    got = {(i, int(j)) for i in range(n) for j in out_idx[i][fin[i]]}
+    want = set(zip(np.concatenate([rows, new_r]).tolist(), np.concatenate([cols, new_c]).tolist()))
+    assert got == want and fin.sum() == len(want)
+    i, k = np.nonzero(fin)
+    np.testing.assert_allclose(
+        out_cost[i, k], np.linalg.norm(x[i] - y[out_idx[i, k]], axis=1), rtol=1e-6
+    )
+
+
+def test_chain_repair_moves_mass_along_a_displacement_chain():
+    # Points on a line; row i holds column i - 1, so row 0 is unassigned and the free column
+    # is the last one, n - 1 away. The optimum (LSA) shifts every row by one column back.
+    n = 60
+    rng = np.random.default_rng(5)
+    x = np.zeros((n, 3))
+    x[:, 0] = np.arange(n)
+    y = x + 0.01 * rng.normal(size=(n, 3))
+    person = np.arange(-1, n - 1)
+    nb = np.clip(np.arange(n)[:, None] + np.array([-1, 0, 1]), 0, n - 1)
+    idx, cost = C._graph(x, y, np.repeat(np.arange(n), 3), nb.ravel(), n)
+    idx, cost = np.asarray(idx), np.asarray(cost)
+    chains = C.chain_rows(idx, cost, np.zeros(n), person)
+    assert np.array_equal(chains, np.arange(n))
+    perm = C.complete_permutation(x, y, person, (idx, cost), chains=chains)
+    value = np.linalg.norm(x - y[perm], axis=1).mean()
+    np.testing.assert_allclose(value, exact(x, y), rtol=1e-12)
+    # The neighbourhood of the unassigned row alone cannot reach the free column cheaply.
+    near = C.complete_permutation(x, y, person, (idx, cost))
+    assert np.linalg.norm(x - y[near], axis=1).mean() > value + 0.5

@@ -10,10 +10,13 @@ For one pair, with prices p (the dual v = -p of the columns):
    epsilon every row is within epsilon of its best candidate (epsilon-complementary slackness).
 3. Column generation: one tiled pass over all N^2 pairs gives, per row, f_i = min_j (C_ij + p_j)
    and its argmin. (f, -p) is a feasible dual, so mean f - mean p <= EMD (certified, whatever
-   the candidates). A row whose best column over all pairs is not among its candidates gets it
-   as a new edge, and the last phase runs again.
-4. The assignment, completed exactly on the host if a row is left unassigned, is a
-   permutation: its mean cost (float64) is a certified upper bound.
+   the candidates); near the target a second pass gives g_j = min_i (C_ij - f_i) >= -p_j, and
+   the bound mean f + mean g of the feasible (f, g). A row whose best column over all pairs is
+   not among its candidates gets it and the columns nearest it as new edges, and the last
+   phase runs again.
+4. The assignment, completed exactly on the host for the rows left unassigned (with the rows
+   on the cheapest alternating paths from them to the free columns), is a permutation: its
+   mean cost (float64) is a certified upper bound.
 
 The loop stops when the bracket (upper - lower) / upper is at most `gap` or after `rounds`.
 """
@@ -28,17 +31,21 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses.emd.kernels import blockwise
 from dpcgjax.losses.emd.options import EMDOptions
-from dpcgjax.losses.emd.sparse import _padded_view, candidate_sets, coarse_guide
+from dpcgjax.losses.emd.sparse import _padded_view, _rank_within, candidate_sets, coarse_guide
 
 
 class Bracket(NamedTuple):
     """A certified bracket of one pair: lower <= EMD <= upper, the permutation whose mean
-    cost is upper (perm[i] is the y matched to x_i), the column prices p whose dual gives
-    lower (mean_i min_j (C_ij + p_j) - mean_j p_j), and the rounds of column generation."""
+    cost is upper (perm[i] is the y matched to x_i), column prices p whose dual
+    mean_i min_j (C_ij + p_j) - mean_j p_j is at least lower (p = -g of the double
+    c-transform, or the auction's own prices), and the rounds of column generation."""
 
     lower: float
     upper: float
@@ -64,6 +71,28 @@ def best_columns(x, y, price, tiles=(256, 8192)):
 
     init = lambda t: (jnp.full((t,), jnp.inf, x.dtype), jnp.zeros((t,), jnp.int32))
     return blockwise(x, y, (), (price, jnp.arange(n, dtype=jnp.int32)), step, init, tiles)
+
+
+def add_edges(idx, cost, x, y, rows, cols):
+    """The graph idx, cost [N, K] (each row's edges first, then padding: inf cost) with the
+    edges (rows, cols) [E] appended to their rows; edges already present are skipped. K grows
+    (by multiples of 16) only where a row runs out of padding. x, y: [N, 3].
+    -> (idx [N, K'] int32, cost [N, K'] float32)."""
+    n, k = idx.shape
+    key = np.unique(rows.astype(np.int64) * n + cols)
+    r, c = key // n, key % n
+    present = ((idx[r] == c[:, None]) & np.isfinite(cost[r])).any(axis=1)
+    r, c = r[~present], c[~present]
+    slot = np.isfinite(cost).sum(axis=1)[r] + _rank_within(r, n)
+    width = max(k, 16 * -(-(int(slot.max(initial=-1)) + 1) // 16))
+    if width > k:
+        idx = np.pad(idx, ((0, 0), (0, width - k)))
+        cost = np.pad(cost, ((0, 0), (0, width - k)), constant_values=np.inf)
+    else:
+        idx, cost = idx.copy(), cost.copy()
+    idx[r, slot] = c
+    cost[r, slot] = np.linalg.norm(x[r] - y[c], axis=1)
+    return idx, cost
 
 
 @functools.partial(jax.jit, static_argnames=("max_iter", "width"))
@@ -144,19 +173,23 @@ def complete_permutation(
     hops: int = 2,
     fan: int = 6,
     limit: int = 3000,
+    chains: np.ndarray | None = None,
 ) -> np.ndarray:
     """The auction's partial assignment person [N] (-1: unassigned) completed to a
     permutation, exactly on a neighbourhood of the unassigned rows (scipy LSA).
 
     With the candidate graph (idx [N, K], cost [N, K]), the rows re-solved are the unassigned
-    ones and, `hops` times over, the owners of their `fan` cheapest candidate columns (while
-    at most `limit` rows); they are matched exactly to the columns they held and the free
-    ones. Without the graph only the unassigned rows are.
+    ones, the rows `chains` [R] (e.g. `chain_rows`) and, `hops` times over, the owners of
+    their `fan` cheapest candidate columns (while at most `limit` rows); they are matched
+    exactly to the columns they held and the free ones. Without the graph only the
+    unassigned rows (and `chains`) are.
     """
     perm = person.copy()
     rows = np.flatnonzero(perm < 0)
     if not rows.size:
         return perm
+    if chains is not None:
+        rows = np.union1d(rows, chains)
     owner = np.full(len(perm), -1)
     owner[perm[perm >= 0]] = np.flatnonzero(perm >= 0)
     for _ in range(hops if graph is not None else 0):
@@ -172,6 +205,49 @@ def complete_permutation(
     return perm
 
 
+def chain_rows(idx, cost, price, person, limit: int = 3000) -> np.ndarray:
+    """Rows on the cheapest alternating paths from the unassigned rows to the free columns.
+
+    The residual graph has an arc from row i to each candidate column k, weighted by its
+    reduced cost C_ik + p_k - min_k' (C_ik' + p_k') >= 0, and an arc from each held column
+    to its row (weight 0); one Dijkstra from all unassigned rows at once reaches the free
+    columns. A free column far from every unassigned row is reached through a chain of
+    displacements, which a neighbourhood of the unassigned rows misses.
+
+    Args:
+      idx, cost: [N, K] the candidate graph (inf cost on padding); price: [N];
+      person: [N] int the column of each row, -1 if unassigned.
+      limit: most rows returned (the paths of the nearest free columns first).
+    Returns:
+      rows [R] int64, sorted, the unassigned rows among them.
+    """
+    n = len(person)
+    start = np.flatnonzero(person < 0)
+    owner = np.full(n, -1)
+    owner[person[person >= 0]] = np.flatnonzero(person >= 0)
+    fin = np.isfinite(cost)
+    z = np.where(fin, cost + price[idx], np.inf)
+    red = (z - z.min(axis=1, keepdims=True))[fin]
+    held = np.flatnonzero(owner >= 0)
+    src = np.concatenate([np.nonzero(fin)[0], n + held])
+    dst = np.concatenate([n + idx[fin], owner[held]])
+    # A small floor keeps zero-weight arcs as arcs in the sparse matrix.
+    weight = np.concatenate([red, np.zeros(len(held))]) + 1e-12
+    graph = csr_matrix((weight, (src, dst)), shape=(2 * n, 2 * n))
+    dist, pred, _ = dijkstra(graph, indices=start, min_only=True, return_predecessors=True)
+    free = n + np.flatnonzero(owner < 0)
+    free = free[np.isfinite(dist[free])]
+    keep = set(start.tolist())
+    for node in free[np.argsort(dist[free], kind="stable")]:
+        while node >= 0 and not (node < n and node in keep):
+            if node < n:
+                keep.add(int(node))
+            node = pred[node]
+        if len(keep) >= limit:
+            break
+    return np.asarray(sorted(keep), np.int64)
+
+
 def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     """Permutations [N] matching the k-th point of x to the k-th of y in the order of each
     principal axis of both clouds (3 of them)."""
@@ -185,8 +261,13 @@ def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
-    """The certified bracket of one pair of centred clouds x, y: [N, 3] (see the module)."""
+def certified_pair(
+    x: np.ndarray, y: np.ndarray, opts: EMDOptions, trace: list | None = None
+) -> Bracket:
+    """The certified bracket of one pair of centred clouds x, y: [N, 3] (see the module).
+
+    With a list as `trace`, one dict per round is appended to it (eps, bounds, edges added,
+    rows left to the exact repair): the benchmarks read it."""
     n = x.shape[0]
     x64, y64 = np.asarray(x, np.float64), np.asarray(y, np.float64)
     xj, yj = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
@@ -210,6 +291,8 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
     eps, floor = opts.auction_eps_start * span, opts.auction_eps_end * span
     person = jnp.full(n, -1, jnp.int32)
     idx, cost = _graph(x64, y64, rows, cols, n)
+    host_idx, host_cost = np.asarray(idx), np.asarray(cost)
+    tree_y = cKDTree(y64)
     lower, upper, best_perm = -np.inf, np.inf, None
     for rnd in range(opts.rounds):
         done = rnd + 1
@@ -236,41 +319,80 @@ def certified_pair(x: np.ndarray, y: np.ndarray, opts: EMDOptions) -> Bracket:
                     jnp.float32(eps),
                     jnp.float32(span),
                     0,
-                    opts.auction_iters // 2,
+                    opts.auction_final_iters,
                     min(n, 64),
+                )
+                row_slack, best, _ = (
+                    np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
                 )
                 break
             eps = max(0.25 * eps, floor)
             person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
-        perm = complete_permutation(
-            x64, y64, np.asarray(person), (np.asarray(idx), np.asarray(cost))
-        )
+        person_h = np.asarray(person)
+        chains = None
+        if opts.chain_repair and (person_h < 0).any():
+            chains = chain_rows(host_idx, host_cost, np.asarray(price, np.float64), person_h)
+        perm = complete_permutation(x64, y64, person_h, (host_idx, host_cost), chains=chains)
         up = float(np.linalg.norm(x64 - y64[perm], axis=1).mean())
         if up < upper:
             upper, best_perm = up, perm
-        f, arg = best_columns(xj, yj, price)
-        f, arg = np.asarray(f, np.float64), np.asarray(arg)
-        low = float(f.mean() - np.asarray(price, np.float64).mean())
+        f, arg = (np.asarray(a) for a in best_columns(xj, yj, price))
+        low = float(f.astype(np.float64).mean() - np.asarray(price, np.float64).mean())
+        one_sided, g = low, None
+        if (
+            opts.tight_columns
+            or rnd == opts.rounds - 1
+            or upper - low <= opts.second_pass * opts.gap * upper
+        ):
+            # The columns' side, g_j = min_i (C_ij - f_i) >= -p_j: (f, g) is feasible and
+            # its bound is higher. A second full pass, so only once the bound is near.
+            g, tight = (np.asarray(a) for a in best_columns(yj, xj, -f))
+            low = float(f.astype(np.float64).mean() + g.astype(np.float64).mean())
         if low > lower:
-            lower, best_price = low, np.asarray(price)
+            lower, best_price = low, (np.asarray(price) if g is None else -g)
+        f = f.astype(np.float64)
+        if trace is not None:
+            trace.append(
+                dict(
+                    eps=eps,
+                    lower=low,
+                    upper=up,
+                    graph=float(best.mean() - np.asarray(price, np.float64).mean()),
+                    one_sided=one_sided,
+                    left=int(np.sum(np.asarray(person) < 0)),
+                    violated=int(np.sum(f < best - eps)),
+                    width=host_idx.shape[1],
+                )
+            )
         if upper - lower <= opts.gap * upper:
             break
-        # Rows whose best column over all pairs is no candidate: add it (column generation),
-        # and let them bid again.
+        # Rows whose best column over all pairs is no candidate: add it and the columns nearest
+        # it (column generation; the reduced cost C_ij + p_j varies slowly from one column to
+        # its neighbours, and one edge per row per pass made many passes), and let them bid.
         new = f < best - eps
         if new.any():
-            rows = np.concatenate([rows, np.flatnonzero(new)])
-            cols = np.concatenate([cols, arg[new]])
-            idx, cost = _graph(x64, y64, rows, cols, n)
+            near = tree_y.query(y64[arg[new]], min(n, opts.k_grow + 1))[1]
+            near = np.column_stack([arg[new], near.reshape(len(near), -1)])
+            add_r, add_c = np.repeat(np.flatnonzero(new), near.shape[1]), near.ravel()
+            if opts.tight_columns:
+                # Each column's tight row under (f, g): an edge of the improved dual's support.
+                add_r, add_c = np.concatenate([add_r, tight]), np.concatenate([add_c, np.arange(n)])
+            host_idx, host_cost = add_edges(host_idx, host_cost, x64, y64, add_r, add_c)
+            idx, cost = jnp.asarray(host_idx), jnp.asarray(host_cost)
             person = jnp.where(jnp.asarray(new), -1, person)
             # Their bids displace rows along long chains: at a small eps each step of such a
             # chain is a round, so the eps rises again (warm) and falls by 4 per phase.
             eps = min(16 * eps, opts.auction_eps_start * span)
         elif eps > floor:
             eps = max(0.25 * eps, floor)
-            person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
         else:
             break
+        if opts.reprice and g is not None:
+            # The columns' side of the dual as the new prices: feasible with f and a higher
+            # bound; rows no longer eps-slack under them bid again.
+            price = jnp.asarray(-g, jnp.float32)
+            row_slack = np.asarray(slack(idx, cost, price, person)[0])
+        person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
     return Bracket(min(lower, upper), upper, best_perm, best_price, done)
 
 
