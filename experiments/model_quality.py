@@ -96,10 +96,18 @@ def main(argv=None) -> None:
     )
     p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
     p.add_argument("--out", default="results/model_quality")
+    p.add_argument(
+        "--figure-only", action="store_true", help="draw the real-scans figure, score nothing"
+    )
     args = p.parse_args(argv)
     from dpcgjax.api import load
 
     names = [n for n in args.weights.split(",") if n]
+    if args.figure_only:
+        model = "dpcg" if "dpcg" in args.models.split(",") else args.models.split(",")[0]
+        real_scans_figure({n: load(n, model=model) for n in names}, pathlib.Path(args.figure))
+        print(f"wrote {args.figure}")
+        return
     partials, masked80, completes, labels = test_inputs(args.per_category)
     results = {"inputs": {}, "n_shapes": len(completes), "eval_points": args.eval_points}
     # one Completer per (weights, model): each load reads and unpacks the weights file

@@ -26,3 +26,13 @@ def test_score_matches_independent_references():
     assert out["cd_l1_x1e3"]["mean"] == pytest.approx(np.mean(cd), rel=1e-4)
     assert out["fscore"]["mean"] == pytest.approx(np.mean(fs), abs=1e-6)
     assert out["emd_x10"]["mean"] == pytest.approx(np.mean(em), rel=1e-4)
+
+
+def test_figure_only_draws_the_real_scans_and_scores_nothing(tmp_path):
+    from experiments import model_quality
+
+    fig, out = tmp_path / "scans.png", tmp_path / "mq"
+    model_quality.main(
+        ["--weights", "cpu", "--figure", str(fig), "--figure-only", "--out", str(out)]
+    )
+    assert fig.stat().st_size > 10_000 and not out.exists()
