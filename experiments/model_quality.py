@@ -99,6 +99,14 @@ def main(argv=None) -> None:
     p.add_argument(
         "--figure-only", action="store_true", help="draw the real-scans figure, score nothing"
     )
+    p.add_argument(
+        "--inputs", default="depth,masked80", help="depth views and / or 80 %% masked inputs"
+    )
+    p.add_argument(
+        "--no-floor",
+        action="store_true",
+        help="skip the input-as-it-is row (its exact EMD against the truth is the slow part)",
+    )
     args = p.parse_args(argv)
     from dpcgjax.api import load
 
@@ -113,11 +121,14 @@ def main(argv=None) -> None:
     # one Completer per (weights, model): each load reads and unpacks the weights file
     models = [m for m in args.models.split(",") if m]
     completers = {(n, m): load(n, model=m) for n in names for m in models}
-    for tag, inputs in (("depth", partials), ("masked80", masked80)):
-        floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
-        results["inputs"][tag] = {
-            "input as it is": score(floor, completes, labels, args.eval_points)
-        }
+    chosen = [t for t in ("depth", "masked80") if t in args.inputs.split(",")]
+    for tag, inputs in ((t, {"depth": partials, "masked80": masked80}[t]) for t in chosen):
+        results["inputs"][tag] = {}
+        if not args.no_floor:
+            floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
+            results["inputs"][tag]["input as it is"] = score(
+                floor, completes, labels, args.eval_points
+            )
         for (name, model), completer in completers.items():
             row = score(completer.complete(list(inputs)), completes, labels, args.eval_points)
             results["inputs"][tag][f"{name} {model}"] = row
