@@ -48,8 +48,8 @@ def start_point(name: str, cfg: C.EDConfig) -> dict:
     return {"samples": samples, **validation_score(params, start_cfg.model, cfg)}
 
 
-def wall_hours(rows: list[dict]) -> dict[int, float]:
-    """Wall hours of training at each step, from the metrics' timestamps; a gap of over ten
+def wall_seconds(rows: list[dict]) -> dict[int, float]:
+    """Wall seconds of training at each step, from the metrics' timestamps; a gap of over ten
     minutes between rows is a pause between sittings and is left out."""
     t, last, wall = {}, None, 0.0
     for r in rows:
@@ -65,7 +65,7 @@ def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
     """One row per validation step: samples seen in all (the start's, then this run's) and wall
     hours of this run."""
     rows = loop.read_metrics(run / "metrics.jsonl")
-    t = wall_hours(rows)
+    t = wall_seconds(rows)
     last = max(t.values(), default=0.0)
     return [
         {

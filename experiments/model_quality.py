@@ -111,18 +111,20 @@ def main(argv=None) -> None:
     from dpcgjax.api import load
 
     names = [n for n in args.weights.split(",") if n]
+    models = [m for m in args.models.split(",") if m]
+    figure_model = "dpcg" if "dpcg" in models else models[0]  # the real scans' completions
     if args.figure_only:
-        model = "dpcg" if "dpcg" in args.models.split(",") else args.models.split(",")[0]
-        real_scans_figure({n: load(n, model=model) for n in names}, pathlib.Path(args.figure))
+        completers = {n: load(n, model=figure_model) for n in names}
+        real_scans_figure(completers, pathlib.Path(args.figure))
         print(f"wrote {args.figure}")
         return
     partials, masked80, completes, labels = test_inputs(args.per_category)
     results = {"inputs": {}, "n_shapes": len(completes), "eval_points": args.eval_points}
     # one Completer per (weights, model): each load reads and unpacks the weights file
-    models = [m for m in args.models.split(",") if m]
     completers = {(n, m): load(n, model=m) for n in names for m in models}
-    chosen = [t for t in ("depth", "masked80") if t in args.inputs.split(",")]
-    for tag, inputs in ((t, {"depth": partials, "masked80": masked80}[t]) for t in chosen):
+    by_tag = {"depth": partials, "masked80": masked80}
+    for tag in (t for t in by_tag if t in args.inputs.split(",")):
+        inputs = by_tag[tag]
         results["inputs"][tag] = {}
         if not args.no_floor:
             floor = [resample(x, 16384, np.random.default_rng(0)) for x in inputs]
@@ -157,8 +159,8 @@ def main(argv=None) -> None:
     (out / "table.md").write_text("\n".join(lines))
     print(f"wrote {out}/table.md")
     if args.figure:
-        model = "dpcg" if "dpcg" in models else models[0]
-        real_scans_figure({n: completers[n, model] for n in names}, pathlib.Path(args.figure))
+        chosen = {n: completers[n, figure_model] for n in names}
+        real_scans_figure(chosen, pathlib.Path(args.figure))
         print(f"wrote {args.figure}")
 
 

@@ -118,12 +118,12 @@ def train_variant(cfg: C.EDConfig, workdir: pathlib.Path, minutes: float) -> dic
 def spent_seconds(workdir: pathlib.Path) -> float:
     """Training seconds already in a variant's metrics (0 for a new one)."""
     from dpcgjax.train import loop
-    from experiments.learning_curve import wall_hours
+    from experiments.learning_curve import wall_seconds
 
     path = workdir / "metrics.jsonl"
     if not path.exists():
         return 0.0
-    return max(wall_hours(loop.read_metrics(path, drop_torn=True)).values(), default=0.0)
+    return max(wall_seconds(loop.read_metrics(path, drop_torn=True)).values(), default=0.0)
 
 
 def run(args) -> dict:
