@@ -94,6 +94,9 @@ class EDConfig:
     keep: int = 3
     n_val: int | None = None  # None: the whole validation split
     n_gt: int | None = None  # GT points per sample for the dense CD (None: all 16384)
+    # Training only: fold a fresh random train_grid of the g^2 grid offsets each step (None:
+    # all); validation and the shipped model always fold all g^2.
+    train_grid: int | None = None
     eval_points: int | None = 2048  # validation EMD on subsets of this size (None: full)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     init_from: str | None = None  # start a new run from these weights (a name or a path)
@@ -102,6 +105,15 @@ class EDConfig:
     def __post_init__(self):
         if self.lr_kind not in LR_KINDS:
             raise ValueError(f"lr_kind must be one of {LR_KINDS}, got {self.lr_kind!r}")
+        if self.train_grid is not None:
+            gg = self.model.grid_size**2
+            if not 1 <= self.train_grid <= gg:
+                raise ValueError(f"train_grid must be in [1, {gg}], got {self.train_grid}")
+            if self.model.decoder not in ("ndpc", "pcn"):
+                raise ValueError(
+                    "train_grid needs a folding-grid decoder (ndpc, pcn), "
+                    f"not {self.model.decoder!r}"
+                )
 
 
 @dataclass(frozen=True)

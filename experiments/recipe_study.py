@@ -3,7 +3,7 @@ validation set (issue 11: learning rate and warm-up, batch size, the alpha sched
 augmentation).
 
     python -m experiments.recipe_study [--config cpu-long] [--minutes 20] [--scratch]
-        [--variants base,lr-x3,...] [--n-val 64]
+        [--init-from NAME_OR_PATH] [--variants base,lr-x3,...] [--n-val 64]
 
 Each variant is the preset with a few fields changed (`VARIANTS`). It starts from the preset's
 `init_from` weights (a fresh optimiser), or from scratch with `--scratch`, and trains with a
@@ -53,6 +53,10 @@ VARIANTS: dict[str, tuple[str, Callable[[C.EDConfig], C.EDConfig]]] = {
     "gt-half": (
         "half the ground-truth points in the dense CD",
         lambda c: dataclasses.replace(c, n_gt=8192),
+    ),
+    "grid-4": (
+        "fold a random 4 of the 16 grid offsets per training step",
+        lambda c: dataclasses.replace(c, train_grid=4),
     ),
     "paper-widths": (
         "the paper's widths (from scratch only: no weights of that shape ship)",
@@ -128,15 +132,19 @@ def spent_seconds(workdir: pathlib.Path) -> float:
 
 def run(args) -> dict:
     from dpcgjax.train.ed import load_ed
-    from experiments.learning_curve import validation_score
+    from experiments.learning_curve import start_point, validation_score
 
     base, _ = C.preset(args.config)
     if args.data:
         base = dataclasses.replace(base, data=dataclasses.replace(base.data, root=args.data))
+    if args.init_from:
+        base = dataclasses.replace(base, init_from=args.init_from)
     variants = parse_variants(args.variants, args.scratch)
     ref = score_config(base, args.n_val, args.eval_points)
     runs = pathlib.Path(args.runs) / ("recipe-scratch" if args.scratch else "recipe")
     results = {}
+    # The weights every variant starts from, scored the same way: the row to beat.
+    first = None if args.scratch else start_point(base.init_from, ref)
     for name in variants:
         cfg = study_config(base, name, args.scratch)
         row = train_variant(cfg, runs / name, args.minutes)
@@ -144,31 +152,24 @@ def run(args) -> dict:
         results[name] = {**row, **validation_score(params, trained.model, ref)}
         print(f"[recipe] {name}: {results[name]}")
     start = "from scratch" if args.scratch else f"from `{base.init_from}` (fresh optimiser)"
-    table = output.markdown_table(
+    rows = [
         [
-            "variant",
-            "change",
-            "steps",
-            "samples",
-            "train loss (end)",
-            "EMD x10",
-            "CD-L1 x1e3",
-            "load",
-        ],
-        [
-            [
-                name,
-                VARIANTS[name][0],
-                r["steps"],
-                r["samples"],
-                r["train_loss_end"],
-                r["emd_x10"],
-                r["cd_l1_x1e3"],
-                "{:.1f} -> {:.1f}".format(*r["load_avg"]),
-            ]
-            for name, r in results.items()
-        ],
-    )
+            name,
+            VARIANTS[name][0],
+            r["steps"],
+            r["samples"],
+            r["train_loss_end"],
+            r["emd_x10"],
+            r["cd_l1_x1e3"],
+            "{:.1f} -> {:.1f}".format(*r["load_avg"]),
+        ]
+        for name, r in results.items()
+    ]
+    if first is not None:
+        change = f"`{base.init_from}` as it is"
+        rows.insert(0, ["(start)", change, 0, 0, "", first["emd_x10"], first["cd_l1_x1e3"], ""])
+    headers = ["variant", "change", "steps", "samples", "train loss (end)", "EMD x10"]
+    table = output.markdown_table([*headers, "CD-L1 x1e3", "load"], rows)
     notes = [
         f"Preset `{base.name}` ({base.data.root or 'the embedded set'}), {start}; each variant "
         f"trained for {args.minutes:g} minutes of its training loop (compile included), with a "
@@ -181,6 +182,8 @@ def run(args) -> dict:
     ]
     out = output.out_dir("recipe_study" + ("-scratch" if args.scratch else ""), args.out)
     data = {"config": base.name, "scratch": args.scratch, "minutes": args.minutes, **results}
+    if first is not None:
+        data["start"] = {"init_from": base.init_from, **first}
     output.write_results(out, "Recipe study at equal wall time", {"Variants": table}, data, notes)
     print((out / "table.md").read_text())
     return results
@@ -205,6 +208,12 @@ def build_args(argv=None):
     p.add_argument("--data", default=None, help="dataset root (default: the preset's)")
     p.add_argument("--minutes", type=float, default=20.0, help="wall budget of each variant")
     p.add_argument("--scratch", action="store_true", help="start every variant from scratch")
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="NAME_OR_PATH",
+        help="the weights every variant starts from (default: the preset's init_from)",
+    )
     default = ",".join(n for n in VARIANTS if n not in SCRATCH_ONLY)
     p.add_argument("--variants", default=default, help="comma-separated subset of VARIANTS")
     p.add_argument("--n-val", type=int, default=64, help="validation shapes")

@@ -10,7 +10,14 @@ from dpcgjax.losses.emd import emd
 
 
 def ed_loss(
-    params, apply_fn, batch: dict, alpha, key: jax.Array, n_coarse: int, knn_backend: str = "auto"
+    params,
+    apply_fn,
+    batch: dict,
+    alpha,
+    key: jax.Array,
+    n_coarse: int,
+    knn_backend: str = "auto",
+    grid_idx: jax.Array | None = None,
 ):
     """Eq. (1): L = EMD(P_coarse, P'_gt) + alpha CD(P_dense, P_gt), averaged over the batch.
 
@@ -23,10 +30,14 @@ def ed_loss(
         first M of a shuffled cloud; a fresh subset avoids fitting one fixed subset).
       n_coarse: M.
       knn_backend: the chamfer's nearest-neighbour search (`chamfer(backend=...)`).
+      grid_idx: [k] grid offsets to fold (`Decoder`), a training shortcut; None: all.
     Returns:
       (scalar loss, dict(loss, emd_coarse, cd_dense, alpha)).
     """
-    out = apply_fn({"params": params}, batch["partial"])
+    if grid_idx is None:
+        out = apply_fn({"params": params}, batch["partial"])
+    else:
+        out = apply_fn({"params": params}, batch["partial"], grid_idx=grid_idx)
     gt = batch["complete"]
     idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
     l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()

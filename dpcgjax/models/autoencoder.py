@@ -34,14 +34,24 @@ class AutoEncoder(nn.Module):
         """points [B, N, 3], mask [B, N] bool or None -> GFV [B, D]."""
         return self.encoder(points, mask)
 
-    def decode(self, gfv: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """GFV [B, D] -> (coarse [B, M, 3], dense [B, n_dense, 3])."""
-        return self.decoder(gfv)
+    def decode(
+        self, gfv: jnp.ndarray, grid_idx: jnp.ndarray | None = None
+    ) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """GFV [B, D] -> (coarse [B, M, 3], dense [B, n_dense, 3]); grid_idx (N-DPC and PCN
+        only) folds a subset of the grid offsets, as `Decoder` says."""
+        if grid_idx is None:
+            return self.decoder(gfv)
+        return self.decoder(gfv, grid_idx)
 
-    def __call__(self, points: jnp.ndarray, mask: jnp.ndarray | None = None) -> dict:
+    def __call__(
+        self,
+        points: jnp.ndarray,
+        mask: jnp.ndarray | None = None,
+        grid_idx: jnp.ndarray | None = None,
+    ) -> dict:
         """points [B, N, 3] -> dict(gfv [B, D], coarse [B, M, 3], dense [B, n_dense, 3])."""
         gfv = self.encode(points, mask)
-        coarse, dense = self.decode(gfv)
+        coarse, dense = self.decode(gfv, grid_idx)
         return {"gfv": gfv, "coarse": coarse, "dense": dense}
 
 

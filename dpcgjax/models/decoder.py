@@ -107,13 +107,17 @@ class Decoder(nn.Module):
     local_features: bool = True
 
     @nn.compact
-    def __call__(self, gfv: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def __call__(
+        self, gfv: jnp.ndarray, grid_idx: jnp.ndarray | None = None
+    ) -> tuple[jnp.ndarray, jnp.ndarray]:
         """Decodes GFVs.
 
         Args:
           gfv: [B, cfg.gfv_dim].
+          grid_idx: [k] int, fold only these of the g^2 grid offsets (a training shortcut:
+            the fold is continuous in the grid coordinates); None folds all of them.
         Returns:
-          (coarse [B, M, 3], dense [B, M * g^2, 3]).
+          (coarse [B, M, 3], dense [B, M * k, 3]), k = g^2 unless grid_idx is given.
         """
         cfg = self.cfg
         gfv = check_vectors(gfv, cfg.gfv_dim, "Decoder", "gfv")
@@ -121,15 +125,18 @@ class Decoder(nn.Module):
             raise ValueError(
                 f"Decoder: local_k must be in [1, n_coarse={cfg.n_coarse}], got {cfg.local_k}"
             )
-        b, m, gg = gfv.shape[0], cfg.n_coarse, cfg.grid_size**2
+        grid = grid_2d(cfg.grid_size, cfg.grid_size, cfg.grid_scale)
+        if grid_idx is not None:
+            grid = grid[grid_idx]
+        b, m, gg = gfv.shape[0], cfg.n_coarse, grid.shape[0]
         coarse = CoarseHead(cfg, name="coarse")(gfv)
-        # Folding input terms, shaped to broadcast to [B, M, g^2, .]: the order is the
+        # Folding input terms, shaped to broadcast to [B, M, k, .]: the order is the
         # concatenation's, concat(grid, L, C, G).
-        terms = [grid_2d(cfg.grid_size, cfg.grid_size, cfg.grid_scale)[None, None]]
+        terms = [grid[None, None]]
         if self.local_features:
             terms.append(LocalFeatures(cfg, name="local")(coarse)[:, :, None])
         terms += [coarse[:, :, None], gfv[:, None, None]]
         offsets = FoldMLP(tuple(cfg.fold_mlp), name="fold")(*terms)
         dense = (coarse[:, :, None] + offsets).reshape(b, m * gg, 3)
-        chex.assert_shape([coarse, dense], [(b, m, 3), (b, cfg.n_dense, 3)])
+        chex.assert_shape([coarse, dense], [(b, m, 3), (b, m * gg, 3)])
         return coarse, dense

@@ -70,12 +70,27 @@ def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
         alpha = alpha_fn(state.step)
         grad_fn = jax.grad(ed_loss, has_aux=True)
         grads, metrics = grad_fn(
-            state.params, state.apply_fn, batch, alpha, key, cfg.model.n_coarse, knn_backend
+            state.params,
+            state.apply_fn,
+            batch,
+            alpha,
+            key,
+            cfg.model.n_coarse,
+            knn_backend,
+            train_grid_idx(cfg, key),
         )
         metrics["grad_norm"] = optax.tree.norm(grads)
         return state.apply_gradients(grads=grads), metrics
 
     return train_step
+
+
+def train_grid_idx(cfg: C.EDConfig, key: jax.Array) -> jax.Array | None:
+    """The step's random `cfg.train_grid` of the g^2 folding offsets (None: fold them all)."""
+    if cfg.train_grid is None:
+        return None
+    gg = cfg.model.grid_size**2
+    return jnp.sort(jax.random.choice(jax.random.fold_in(key, 1), gg, (cfg.train_grid,), False))
 
 
 def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Iterator[dict]:
@@ -287,6 +302,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="override where the cosine decay ends (or the staircase period); a new run's setting",
     )
     p.add_argument(
+        "--train-grid",
+        type=int,
+        default=None,
+        metavar="K",
+        help="training only: fold a random K of the g^2 grid offsets per step (the shipped "
+        "model folds all); a new run's setting",
+    )
+    p.add_argument(
         "--init-from",
         default=None,
         metavar="NAME_OR_PATH",
@@ -325,6 +348,8 @@ def config_from_args(args: argparse.Namespace) -> C.EDConfig:
         cfg = dataclasses.replace(cfg, num_steps=args.steps)
     if args.lr_decay_steps:
         cfg = dataclasses.replace(cfg, lr_decay_steps=args.lr_decay_steps)
+    if args.train_grid:
+        cfg = dataclasses.replace(cfg, train_grid=args.train_grid)
     if args.init_from:
         cfg = dataclasses.replace(cfg, init_from=args.init_from)
     return cfg

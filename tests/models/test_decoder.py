@@ -163,3 +163,20 @@ def test_local_k_larger_than_coarse_raises():
     cfg = dataclasses.replace(TINY, local_k=TINY.n_coarse + 1)
     with pytest.raises(ValueError, match="local_k must be in"):
         Decoder(cfg).init(jax.random.key(0), jnp.zeros((1, cfg.gfv_dim)))
+
+
+def test_grid_subset_folds_exactly_those_offsets_of_the_full_output():
+    params, gfv = _init(TINY)
+    dec = Decoder(TINY)
+    coarse, dense = dec.apply({"params": params}, gfv)
+    gg = TINY.grid_size**2
+    idx = jnp.array([0, gg - 1] if gg > 1 else [0])
+    sub_coarse, sub = dec.apply({"params": params}, gfv, idx)
+    full = np.asarray(dense).reshape(gfv.shape[0], TINY.n_coarse, gg, 3)
+    np.testing.assert_array_equal(np.asarray(sub_coarse), np.asarray(coarse))
+    np.testing.assert_allclose(
+        np.asarray(sub).reshape(gfv.shape[0], TINY.n_coarse, len(idx), 3),
+        full[:, :, np.asarray(idx)],
+        rtol=1e-5,
+        atol=1e-6,
+    )

@@ -153,3 +153,22 @@ def test_max_minutes_must_be_positive():
     assert ed.parse_args(["--max-minutes", "1.5"]).max_minutes == 1.5
     with pytest.raises(SystemExit):
         ed.parse_args(["--max-minutes", "0"])
+
+
+def test_train_grid_folds_a_fresh_subset_each_step_and_trains(tiny_ed_cfg):
+    cfg = dataclasses.replace(tiny_ed_cfg, train_grid=1)
+    gg = cfg.model.grid_size**2
+    picks = {tuple(np.asarray(ed.train_grid_idx(cfg, jax.random.key(s)))) for s in range(20)}
+    assert all(len(p) == 1 and 0 <= p[0] < gg for p in picks) and len(picks) > 1
+    assert ed.train_grid_idx(tiny_ed_cfg, jax.random.key(0)) is None
+    args = ed.parse_args(["--config", "cpu-long", "--train-grid", "4"])
+    assert ed.config_from_args(args).train_grid == 4
+    packed = load_packed(ed.resolve_data(cfg), "train")
+    batch = next(ed.batches_from(packed, cfg, 0))
+    state = ed.create_train_state(cfg, jax.random.key(0))
+    _, full = ed.make_train_step(tiny_ed_cfg)(state, batch)
+    state = ed.create_train_state(cfg, jax.random.key(0))
+    _, sub = ed.make_train_step(cfg)(state, batch)
+    # the same coarse EMD; the dense CD sees 1 / g^2 of the points
+    assert float(sub["emd_coarse"]) == pytest.approx(float(full["emd_coarse"]), rel=1e-5)
+    assert np.isfinite(float(sub["cd_dense"])) and float(sub["cd_dense"]) != float(full["cd_dense"])

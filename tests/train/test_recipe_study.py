@@ -50,3 +50,13 @@ def test_study_trains_each_variant_once_and_scores_it(tmp_path, tiny_root):
     log = (runs / "base" / "metrics.jsonl").read_text()
     again = rs.run(rs.build_args(argv))
     assert again == first and (runs / "base" / "metrics.jsonl").read_text() == log
+
+
+def test_grid_variant_trains_on_a_subset_of_the_folding_grid():
+    base = C.preset("cpu-long")[0]
+    assert rs.study_config(base, "grid-4", scratch=False).train_grid == 4
+    with pytest.raises(ValueError, match="train_grid must be in"):
+        dataclasses.replace(base, train_grid=17)
+    model = dataclasses.replace(base.model, decoder="fc")
+    with pytest.raises(ValueError, match="folding-grid decoder"):
+        dataclasses.replace(base, model=model, train_grid=4)
