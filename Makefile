@@ -29,6 +29,7 @@ lint:
 bench:
 	$(PY) -m benchmarks.bench_losses
 	$(PY) -m benchmarks.bench_train
+	$(PY) -m benchmarks.bench_vs_commit
 
 data:
 	$(PY) -m dpcgjax.data build

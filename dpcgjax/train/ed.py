@@ -301,6 +301,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="N",
         help="override where the cosine decay ends (or the staircase period); a new run's setting",
     )
+    p.add_argument("--lr", type=float, default=None, help="override the peak learning rate")
+    p.add_argument("--batch-size", type=int, default=None, help="override the batch size")
     p.add_argument(
         "--train-grid",
         type=int,
@@ -332,6 +334,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.max_minutes is not None and args.max_minutes <= 0:
         p.error(f"--max-minutes must be > 0, got {args.max_minutes:g}")
+    for flag in ("lr", "batch_size", "train_grid"):
+        if (v := getattr(args, flag)) is not None and v <= 0:
+            p.error(f"--{flag.replace('_', '-')} must be > 0, got {v:g}")
     return args
 
 
@@ -348,6 +353,10 @@ def config_from_args(args: argparse.Namespace) -> C.EDConfig:
         cfg = dataclasses.replace(cfg, num_steps=args.steps)
     if args.lr_decay_steps:
         cfg = dataclasses.replace(cfg, lr_decay_steps=args.lr_decay_steps)
+    if args.lr:
+        cfg = dataclasses.replace(cfg, lr=args.lr)
+    if args.batch_size:
+        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
     if args.train_grid:
         cfg = dataclasses.replace(cfg, train_grid=args.train_grid)
     if args.init_from:

@@ -161,8 +161,12 @@ def test_train_grid_folds_a_fresh_subset_each_step_and_trains(tiny_ed_cfg):
     picks = {tuple(np.asarray(ed.train_grid_idx(cfg, jax.random.key(s)))) for s in range(20)}
     assert all(len(p) == 1 and 0 <= p[0] < gg for p in picks) and len(picks) > 1
     assert ed.train_grid_idx(tiny_ed_cfg, jax.random.key(0)) is None
-    args = ed.parse_args(["--config", "cpu-long", "--train-grid", "4"])
-    assert ed.config_from_args(args).train_grid == 4
+    args = ed.parse_args(["--config", "cpu-long", "--train-grid", "4", "--lr", "5e-5"])
+    assert (ed.config_from_args(args).train_grid, ed.config_from_args(args).lr) == (4, 5e-5)
+    args = ed.parse_args(["--config", "cpu-long", "--batch-size", "8"])
+    assert ed.config_from_args(args).batch_size == 8
+    with pytest.raises(SystemExit):
+        ed.parse_args(["--lr", "0"])
     packed = load_packed(ed.resolve_data(cfg), "train")
     batch = next(ed.batches_from(packed, cfg, 0))
     state = ed.create_train_state(cfg, jax.random.key(0))

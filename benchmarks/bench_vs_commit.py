@@ -1,0 +1,179 @@
+"""Benchmark: today's encoder-decoder train step against the step at an older commit (issue 11's
+baseline is bd947a6), side by side in one run.
+
+The older tree is a `git worktree` of that commit. Every case runs in its own interpreter (its
+own JAX state) on the same saved batches, from the same shipped `cpu` weights, and the cases
+alternate round by round, so that a drift in the machine's speed falls on all of them:
+
+* `bd947a6`: the `cpu` preset's step at the commit;
+* `HEAD`: the `cpu` preset's step today;
+* `HEAD, train_grid=4`: today's step with the training-only shortcut that folds a random 4 of
+  the 16 grid offsets per step (`EDConfig.train_grid`; the shipped model folds all 16).
+
+    python -m benchmarks.bench_vs_commit [--commit bd947a6] [--rounds 2] [--steps 6]
+
+Needs the embedded set (`make data`). Writes results/bench_vs_commit.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+from tqdm.auto import tqdm
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+BASELINE = "bd947a6"
+
+# Runs inside either tree: only APIs that both have (preset, create_train_state,
+# make_train_step, load_weights). argv: spec JSON (weights None: a random init), batches .npz.
+# Prints one JSON line.
+CHILD = r"""
+import dataclasses, json, sys, time
+import jax, jax.numpy as jnp, numpy as np
+from dpcgjax import api, config as C
+from dpcgjax.train import ed
+
+spec = json.loads(sys.argv[1])
+cfg = dataclasses.replace(C.preset(spec["preset"])[0], **spec["overrides"])
+state = ed.create_train_state(cfg, jax.random.key(0))
+if spec["weights"]:
+    params = api.load_weights(api.resolve_checkpoint(spec["weights"]))[0]
+    state = state.replace(params=jax.tree.map(jnp.asarray, params))
+step = ed.make_train_step(cfg)
+with np.load(sys.argv[2]) as z:
+    batches = [{"partial": z["partial"][i], "complete": z["complete"][i]}
+               for i in range(len(z["partial"]))]
+times = []
+for b in batches:
+    t = time.perf_counter()
+    state, metrics = step(state, b)
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - t)
+print(json.dumps({"times": times[1:], "first": times[0], "loss": float(metrics["loss"])}))
+"""
+
+
+def worktree(commit: str) -> pathlib.Path:
+    """A detached worktree of `commit` (made once, reused)."""
+    path = pathlib.Path(tempfile.gettempdir()) / f"dpcgjax-{commit}"
+    if not (path / "dpcgjax").is_dir():
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), commit],
+            check=True,
+            capture_output=True,
+        )
+    return path
+
+
+def save_batches(path: pathlib.Path, steps: int) -> dict:
+    """`steps` + 1 training batches of the `cpu` preset (the first one compiles)."""
+    from dpcgjax import config as C
+    from dpcgjax.data.pcn import load_packed
+    from dpcgjax.train import ed
+
+    cfg = C.preset("cpu")[0]
+    try:
+        packed = load_packed(ed.resolve_data(cfg), "train")
+    except FileNotFoundError as e:
+        raise SystemExit(f"bench_vs_commit: the embedded set is missing ({e}); run `make data`")
+    it = ed.batches_from(packed, cfg, 100)
+    batches = [next(it) for _ in range(steps + 1)]
+    np.savez(path, **{k: np.stack([b[k] for b in batches]) for k in ("partial", "complete")})
+    return {"batch_size": cfg.batch_size, "n_input": cfg.data.n_input}
+
+
+def run_case(tree: pathlib.Path, spec: dict, batches: pathlib.Path) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, json.dumps(spec), str(batches)],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    if out.returncode != 0:
+        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"{spec['label']} failed: {tail[0]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def cases(commit: str) -> list[tuple[pathlib.Path, dict]]:
+    old = {"label": commit, "preset": "cpu", "overrides": {}, "weights": "cpu"}
+    head = {"label": "HEAD", "preset": "cpu", "overrides": {}, "weights": "cpu"}
+    grid = {**head, "label": "HEAD, train_grid=4", "overrides": {"train_grid": 4}}
+    return [(worktree(commit), old), (REPO, head), (REPO, grid)]
+
+
+def run(commit: str, rounds: int, steps: int) -> dict:
+    todo = cases(commit)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "batches.npz"
+        shape = save_batches(path, steps)
+        times: dict[str, list[float]] = {spec["label"]: [] for _, spec in todo}
+        loads: dict[str, list[float]] = {spec["label"]: [] for _, spec in todo}
+        with tqdm(total=rounds * len(todo), desc="bench_vs_commit") as bar:
+            for _ in range(rounds):
+                for tree, spec in todo:
+                    loads[spec["label"]].append(round(os.getloadavg()[0], 2))
+                    times[spec["label"]] += run_case(tree, spec, path)["times"]
+                    bar.update()
+    ref = statistics.median(times[commit])
+    rows = []
+    for _, spec in todo:
+        med = statistics.median(times[spec["label"]])
+        rows.append(
+            {
+                "case": spec["label"],
+                "step_s": round(med, 3),
+                "samples_per_s": round(shape["batch_size"] / med, 3),
+                "speedup": round(ref / med, 3),
+                "load_avg": loads[spec["label"]],
+            }
+        )
+    return {"commit": commit, "rounds": rounds, "steps": steps, **shape, "rows": rows}
+
+
+def format_report(res: dict) -> str:
+    lines = [
+        f"# The `cpu` train step against {res['commit']}",
+        "",
+        f"Batch {res['batch_size']}, {res['n_input']} input points, the shipped `cpu` weights, "
+        f"the same {res['steps']} timed batches per round ({res['rounds']} rounds, the cases "
+        "alternating, each in its own interpreter); the median step.",
+        "",
+        "| case | step (s) | samples/s | speed-up | load average at each start |",
+        "|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        load = ", ".join(f"{x:.1f}" for x in r["load_avg"])
+        lines.append(
+            f"| {r['case']} | {r['step_s']:.2f} | {r['samples_per_s']:.2f} | "
+            f"{r['speedup']:.2f}x | {load} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--commit", default=BASELINE)
+    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--steps", type=int, default=6, help="timed steps per case and round")
+    p.add_argument("--out", default=str(REPO / "results"))
+    args = p.parse_args(argv)
+    res = run(args.commit, args.rounds, args.steps)
+    out = pathlib.Path(args.out)
+    (out / "bench_vs_commit.json").write_text(json.dumps(res, indent=2) + "\n")
+    (out / "bench_vs_commit.md").write_text(format_report(res))
+    print(format_report(res))
+
+
+if __name__ == "__main__":
+    main()
