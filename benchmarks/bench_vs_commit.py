@@ -12,7 +12,7 @@ alternate round by round, so that a drift in the machine's speed falls on all of
 
     python -m benchmarks.bench_vs_commit [--commit bd947a6] [--rounds 2] [--steps 6]
 
-Needs the embedded set (`make data`). Writes results/bench_vs_commit.{json,md}.
+Uses the embedded set (built first if absent, as training does). Writes results/bench_vs_commit.{json,md}.
 """
 
 from __future__ import annotations
@@ -80,10 +80,7 @@ def save_batches(path: pathlib.Path, steps: int) -> dict:
     from dpcgjax.train import ed
 
     cfg = C.preset("cpu")[0]
-    try:
-        packed = load_packed(ed.resolve_data(cfg), "train")
-    except FileNotFoundError as e:
-        raise SystemExit(f"bench_vs_commit: the embedded set is missing ({e}); run `make data`")
+    packed = load_packed(ed.resolve_data(cfg), "train")
     it = ed.batches_from(packed, cfg, 100)
     batches = [next(it) for _ in range(steps + 1)]
     np.savez(path, **{k: np.stack([b[k] for b in batches]) for k in ("partial", "complete")})
