@@ -12,7 +12,8 @@ alternate round by round, so that a drift in the machine's speed falls on all of
 
     python -m benchmarks.bench_vs_commit [--commit bd947a6] [--rounds 2] [--steps 6]
 
-Uses the embedded set (built first if absent, as training does). Writes results/bench_vs_commit.{json,md}.
+Uses the embedded set (built first if absent, as training does). Writes
+results/bench_vs_commit.{json,md}.
 """
 
 from __future__ import annotations
