@@ -396,10 +396,6 @@ def certified_pair(
     return Bracket(min(lower, upper), upper, best_perm, best_price, done)
 
 
-def _host(arrays):
-    return tuple(np.asarray(a, np.float64) for a in arrays)
-
-
 def _graph(x, y, rows, cols, n):
     """Unique edges (rows, cols) as a padded row view (idx [N, K] int32, cost [N, K] float32,
     inf on padding), K rounded up to a multiple of 16 so that few widths compile."""
