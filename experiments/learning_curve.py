@@ -181,6 +181,7 @@ def main(argv=None) -> None:
         prev, prev_begin, prev_cfg = then, begin, then_cfg
         prev_best = [r for r in points if r["which"] == "best"]
     out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     plot(series, cfg.n_val, out / "learning_curve.png")
     (out / "learning_curve.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
