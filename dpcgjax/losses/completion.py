@@ -34,10 +34,7 @@ def ed_loss(
     Returns:
       (scalar loss, dict(loss, emd_coarse, cd_dense, alpha)).
     """
-    if grid_idx is None:
-        out = apply_fn({"params": params}, batch["partial"])
-    else:
-        out = apply_fn({"params": params}, batch["partial"], grid_idx=grid_idx)
+    out = apply_fn({"params": params}, batch["partial"], grid_idx=grid_idx)
     gt = batch["complete"]
     idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
     l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()

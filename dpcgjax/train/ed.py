@@ -332,12 +332,21 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="multi-host: call jax.distributed.initialize() first",
     )
     args = p.parse_args(argv)
-    if args.max_minutes is not None and args.max_minutes <= 0:
-        p.error(f"--max-minutes must be > 0, got {args.max_minutes:g}")
-    for flag in ("lr", "batch_size", "train_grid"):
+    for flag in ("max_minutes", "lr", "batch_size", "train_grid"):
         if (v := getattr(args, flag)) is not None and v <= 0:
             p.error(f"--{flag.replace('_', '-')} must be > 0, got {v:g}")
     return args
+
+
+# Command-line flags that override one EDConfig field each: flag dest -> field.
+FIELD_FLAGS = {
+    "steps": "num_steps",
+    "lr_decay_steps": "lr_decay_steps",
+    "lr": "lr",
+    "batch_size": "batch_size",
+    "train_grid": "train_grid",
+    "init_from": "init_from",
+}
 
 
 def config_from_args(args: argparse.Namespace) -> C.EDConfig:
@@ -349,19 +358,8 @@ def config_from_args(args: argparse.Namespace) -> C.EDConfig:
         from dpcgjax.models.baselines import with_decoder
 
         cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
-    if args.steps:
-        cfg = dataclasses.replace(cfg, num_steps=args.steps)
-    if args.lr_decay_steps:
-        cfg = dataclasses.replace(cfg, lr_decay_steps=args.lr_decay_steps)
-    if args.lr:
-        cfg = dataclasses.replace(cfg, lr=args.lr)
-    if args.batch_size:
-        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
-    if args.train_grid:
-        cfg = dataclasses.replace(cfg, train_grid=args.train_grid)
-    if args.init_from:
-        cfg = dataclasses.replace(cfg, init_from=args.init_from)
-    return cfg
+    changes = {field: v for flag, field in FIELD_FLAGS.items() if (v := getattr(args, flag))}
+    return dataclasses.replace(cfg, **changes)
 
 
 def main(argv=None) -> None:
