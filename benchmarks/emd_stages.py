@@ -25,7 +25,7 @@ from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
 
 STAGES = ("coarse_guide", "candidate_sets", "auction", "complete_permutation", "best_columns")
-STAGES += ("_graph", "add_edges", "slack")
+STAGES += ("_graph", "add_edges", "slack", "chain_rows", "shortest_path_completion")
 
 
 def timed(name, fn, log):

@@ -168,18 +168,22 @@ def test_add_edges_appends_new_edges_into_padding_and_widens_when_full():
     )
 
 
-def test_chain_repair_moves_mass_along_a_displacement_chain():
-    # Points on a line; row i holds column i - 1, so row 0 is unassigned and the free column
-    # is the last one, n - 1 away. The optimum (LSA) shifts every row by one column back.
-    n = 60
+def displacement_chain(n: int = 60):
+    """Points on a line; row i holds column i - 1, so row 0 is unassigned and the free column
+    is the last one, n - 1 away. The optimum (LSA) shifts every row by one column back.
+    -> x, y [n, 3], the graph idx, cost [n, K] of each row's 3 nearest columns, person [n]."""
     rng = np.random.default_rng(5)
     x = np.zeros((n, 3))
     x[:, 0] = np.arange(n)
     y = x + 0.01 * rng.normal(size=(n, 3))
-    person = np.arange(-1, n - 1)
     nb = np.clip(np.arange(n)[:, None] + np.array([-1, 0, 1]), 0, n - 1)
     idx, cost = C._graph(x, y, np.repeat(np.arange(n), 3), nb.ravel(), n)
-    idx, cost = np.asarray(idx), np.asarray(cost)
+    return x, y, np.asarray(idx), np.asarray(cost, np.float64), np.arange(-1, n - 1)
+
+
+def test_chain_repair_moves_mass_along_a_displacement_chain():
+    n = 60
+    x, y, idx, cost, person = displacement_chain(n)
     chains = C.chain_rows(idx, cost, np.zeros(n), person)
     assert np.array_equal(chains, np.arange(n))
     perm = C.complete_permutation(x, y, person, (idx, cost), chains=chains)
@@ -188,3 +192,49 @@ def test_chain_repair_moves_mass_along_a_displacement_chain():
     # The neighbourhood of the unassigned row alone cannot reach the free column cheaply.
     near = C.complete_permutation(x, y, person, (idx, cost))
     assert np.linalg.norm(x - y[near], axis=1).mean() > value + 0.5
+
+
+@pytest.mark.parametrize("start", ["empty", "partial"])
+def test_shortest_path_completion_is_the_hungarian_optimum_with_a_tight_dual(start):
+    # On the complete graph from nothing (the Hungarian method) or from half of some other
+    # matching, the completion is LSA's optimum and its prices certify it over all pairs.
+    rng = np.random.default_rng(3)
+    n = 150
+    x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) + [0.5, 0.0, 0.0]
+    cost = cdist(x, y)
+    person = np.full(n, -1)
+    if start == "partial":
+        keep = rng.random(n) < 0.5
+        person[keep] = rng.permutation(n)[keep]  # arbitrary: rows not at their best restart
+    full = np.tile(np.arange(n), (n, 1))
+    perm, price = C.shortest_path_completion(full, cost, np.zeros(n), person)
+    assert np.array_equal(np.sort(perm), np.arange(n))
+    value = cost[np.arange(n), perm].mean()
+    np.testing.assert_allclose(value, exact(x, y), rtol=1e-12)
+    np.testing.assert_allclose(dual_lower_bound(x, y, price), value, rtol=1e-9)
+
+
+def test_shortest_path_completion_moves_mass_along_a_displacement_chain():
+    n = 60
+    x, y, idx, cost, person = displacement_chain(n)
+    # Prices p_j = j make that state complementary-slack (each row's column is its best
+    # within the noise); the method needs a state like the auction's.
+    price = np.arange(n, dtype=np.float64)
+    perm, _ = C.shortest_path_completion(idx, cost, price, person, tol=0.05)
+    np.testing.assert_allclose(np.linalg.norm(x - y[perm], axis=1).mean(), exact(x, y), rtol=1e-12)
+
+
+def test_shortest_path_completion_says_when_the_graph_has_no_perfect_matching():
+    idx = np.array([[0, 1], [0, 1], [0, 1]])
+    cost = np.ones((3, 2))
+    with pytest.raises(ValueError, match="no perfect matching"):
+        C.shortest_path_completion(idx, cost, np.zeros(3), np.full(3, -1))
+
+
+@pytest.mark.parametrize("kind", ["good", "partial"])
+def test_path_repair_brackets_lsa(kind):
+    x, y = completion_pair(kind, 1024)
+    c = np.concatenate([x, y]).mean(0)
+    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01, path_repair=True))
+    check_certificate(x - c, y - c, out, exact(x, y))
+    assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)

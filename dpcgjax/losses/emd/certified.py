@@ -248,6 +248,85 @@ def chain_rows(idx, cost, price, person, limit: int = 3000) -> np.ndarray:
     return np.asarray(sorted(keep), np.int64)
 
 
+def _trace_path(pred: np.ndarray, end: int) -> list[int]:
+    """The nodes of Dijkstra's tree path that ends at `end`, from its source."""
+    path = [end]
+    while pred[path[-1]] >= 0:
+        path.append(int(pred[path[-1]]))
+    return path[::-1]
+
+
+def shortest_path_completion(
+    idx: np.ndarray, cost: np.ndarray, price: np.ndarray, person: np.ndarray, tol: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Completes a partial assignment on the candidate graph by successive shortest paths.
+
+    The Hungarian method's augmentations: one Dijkstra on reduced costs from all unassigned
+    rows at once, then augmentation along vertex-disjoint shortest paths to free columns,
+    then the column prices lowered by the distances (capped at the longest path taken), so
+    that every reduced cost stays >= 0 and the new matched edges are tight. Started from an
+    eps-complementary-slack auction state, reduced costs down to -eps are read as 0, so the
+    result is optimal on the graph up to that slack; a row further than `tol` from its best
+    candidate starts unassigned (the method needs its matched edges tight).
+
+    Args:
+      idx, cost: [N, K] the candidate graph (inf cost on padding); it must hold a perfect
+        matching (the rank matchings guarantee one).
+      price: [N] column prices (rows minimise C_ik + p_k).
+      person: [N] int, the column of each row, -1 if unassigned.
+      tol: the largest slack C_i,person(i) + p_person(i) - min_k (C_ik + p_k) kept.
+    Returns:
+      (perm [N] int64, a permutation; price [N] float64, the prices it is tight under).
+    """
+    n = len(person)
+    perm, p = np.asarray(person, np.int64).copy(), np.asarray(price, np.float64).copy()
+    fin = np.isfinite(cost)
+    arc_row, arc_col, arc_cost = np.nonzero(fin)[0], idx[fin].astype(np.int64), cost[fin]
+    first = True
+    while (perm < 0).any() or first:
+        z = arc_cost + p[arc_col]
+        best = np.full(n, np.inf)
+        np.minimum.at(best, arc_row, z)
+        # A matched row's potential is its own edge's value: that edge is tight (weight 0).
+        own = np.full(n, np.inf)
+        mine = perm[arc_row] == arc_col
+        np.minimum.at(own, arc_row[mine], z[mine])
+        if first:
+            perm[own - best > tol] = -1  # also a column that is not among the row's edges
+            mine &= perm[arc_row] >= 0
+            first = False
+            if not (perm < 0).any():
+                break
+        held = np.flatnonzero(perm >= 0)
+        owner = np.full(n, -1)
+        owner[perm[held]] = held
+        u = np.where(perm >= 0, own, best)
+        free = ~mine
+        src = np.concatenate([arc_row[free], n + perm[held]])
+        dst = np.concatenate([n + arc_col[free], held])
+        # Reduced costs >= -eps (auction slack) read as 0; a small floor keeps them as arcs.
+        weight = np.concatenate([np.maximum(z[free] - u[arc_row[free]], 0.0), np.zeros(len(held))])
+        graph = csr_matrix((weight + 1e-12, (src, dst)), shape=(2 * n, 2 * n))
+        start = np.flatnonzero(perm < 0)
+        dist, pred, _ = dijkstra(graph, indices=start, min_only=True, return_predecessors=True)
+        ends = n + np.flatnonzero(owner < 0)
+        ends = ends[np.isfinite(dist[ends])]
+        if not ends.size:
+            raise ValueError("the candidate graph holds no perfect matching")
+        used = np.zeros(2 * n, bool)
+        reach = 0.0
+        for end in ends[np.argsort(dist[ends], kind="stable")]:
+            path = _trace_path(pred, int(end))
+            if used[path].any():
+                continue
+            used[path] = True
+            reach = dist[end]
+            for r, c in zip(path[0::2], path[1::2]):
+                perm[r] = c - n
+        p -= np.minimum(dist[n:], reach)
+    return perm, p
+
+
 def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     """Permutations [N] matching the k-th point of x to the k-th of y in the order of each
     principal axis of both clouds (3 of them)."""
@@ -329,10 +408,21 @@ def certified_pair(
             eps = max(0.25 * eps, floor)
             person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
         person_h = np.asarray(person)
-        chains = None
-        if opts.chain_repair and (person_h < 0).any():
-            chains = chain_rows(host_idx, host_cost, np.asarray(price, np.float64), person_h)
-        perm = complete_permutation(x64, y64, person_h, (host_idx, host_cost), chains=chains)
+        if opts.path_repair:
+            # The graph's eps-optimal completion; its prices are tight with it, so the full
+            # pass below bounds from the graph's own optimum.
+            perm, tight_price = shortest_path_completion(
+                host_idx, host_cost, np.asarray(price, np.float64), person_h, tol=eps
+            )
+            price, person = jnp.asarray(tight_price, jnp.float32), jnp.asarray(perm, jnp.int32)
+            row_slack, best, _ = (
+                np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
+            )
+        else:
+            chains = None
+            if opts.chain_repair and (person_h < 0).any():
+                chains = chain_rows(host_idx, host_cost, np.asarray(price, np.float64), person_h)
+            perm = complete_permutation(x64, y64, person_h, (host_idx, host_cost), chains=chains)
         up = float(np.linalg.norm(x64 - y64[perm], axis=1).mean())
         if up < upper:
             upper, best_perm = up, perm

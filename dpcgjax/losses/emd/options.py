@@ -62,6 +62,9 @@ class EMDOptions:
         double c-transform instead of its own.
       chain_repair: certified: the exact repair of the rows left unassigned also re-solves
         the rows on the cheapest alternating paths from them to the free columns.
+      path_repair: certified: complete the assignment by successive shortest paths on the
+        candidate graph (the Hungarian method's augmentations, `shortest_path_completion`)
+        instead of the exact repair of a neighbourhood, and go on from the prices it leaves.
       second_pass: certified: the columns' side of the dual (a second full pass) is computed
         once the one-sided bracket is at most second_pass * gap (and in the last round).
       rounds: certified: most rounds of column generation (full N^2 passes).
@@ -103,6 +106,7 @@ class EMDOptions:
     tight_columns: bool = False
     reprice: bool = False
     chain_repair: bool = True
+    path_repair: bool = False
     second_pass: float = 8.0
     rounds: int = 8
     gap: float = 0.005
