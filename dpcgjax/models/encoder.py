@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from dpcgjax.config import ModelConfig
-from dpcgjax.models.layers import MLP, check_points, masked_max_pool
+from dpcgjax.models.layers import MLP, ConcatDense, check_points, masked_max_pool
 
 
 class SelfAttention(nn.Module):
@@ -32,21 +32,37 @@ class SelfAttention(nn.Module):
     """
 
     @nn.compact
-    def __call__(self, feats: jnp.ndarray, mask: jnp.ndarray | None = None) -> jnp.ndarray:
-        """feats [B, N, C], mask [B, N] bool or None -> [B, N, C]."""
-        c = feats.shape[-1]
+    def __call__(
+        self, feats: jnp.ndarray, mask: jnp.ndarray | None = None, shared: jnp.ndarray | None = None
+    ) -> jnp.ndarray:
+        """feats [B, N, C], mask [B, N] bool or None -> [B, N, C].
+
+        With `shared` [B, S], the block attends over F = concat(feats, tile(shared)) without
+        building it first: its rows of W_v give a value term that is the same for every point,
+        and a softmax row sums to 1, so A (F W_v) = (A feats) W_v,feats + shared W_v,shared,
+        which multiplies A by C channels, not C + S. The output is then [B, N, C + S].
+        """
+        terms = (feats,) if shared is None else (feats, shared[:, None, :])
+        c = sum(t.shape[-1] for t in terms)
         c_qk = max(c // 8, 1)
-        q = nn.Dense(c_qk, name="query")(feats)
-        k = nn.Dense(c_qk, name="key")(feats)
-        v = nn.Dense(c, name="value")(feats)
+        q = ConcatDense(c_qk, name="query")(*terms)
+        k = ConcatDense(c_qk, name="key")(*terms)
         logits = jnp.einsum("bnc,bmc->bnm", q, k) / jnp.sqrt(float(c_qk))
         if mask is not None:
             # Padded keys get a finite minimum: exp() of it underflows to exactly 0, and a cloud
             # with no real point gets a uniform row instead of NaN.
             logits = jnp.where(mask[:, None, :], logits, jnp.finfo(logits.dtype).min)
         attn = nn.softmax(logits, axis=-1)
+        attended = (jnp.einsum("bnm,bmc->bnc", attn, feats),) + terms[1:]
         gamma = self.param("gamma", nn.initializers.zeros_init(), ())
-        return gamma * jnp.einsum("bnm,bmc->bnc", attn, v) + feats
+        full = (
+            feats
+            if shared is None
+            else jnp.concatenate(
+                [feats, jnp.broadcast_to(terms[1], feats.shape[:2] + shared.shape[-1:])], axis=-1
+            )
+        )
+        return gamma * ConcatDense(c, name="value")(*attended) + full
 
 
 class Encoder(nn.Module):
@@ -76,11 +92,12 @@ class Encoder(nn.Module):
         b, n, _ = points.shape
         f = MLP(self.cfg.enc_mlp1, activate_last=True, name="mlp1")(points)
         g = masked_max_pool(f, mask)
-        feats = jnp.concatenate(
-            [f, jnp.broadcast_to(g[:, None, :], f.shape[:2] + g.shape[-1:])], axis=-1
-        )
         if self.cfg.attention:
-            feats = SelfAttention(name="attention")(feats, mask)
+            feats = SelfAttention(name="attention")(f, mask, shared=g)
+        else:
+            feats = jnp.concatenate(
+                [f, jnp.broadcast_to(g[:, None, :], f.shape[:2] + g.shape[-1:])], axis=-1
+            )
         h = MLP(self.cfg.enc_mlp2, name="mlp2")(feats)
         gfv = masked_max_pool(h, mask)
         chex.assert_shape(gfv, (b, self.cfg.gfv_dim))

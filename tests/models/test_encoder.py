@@ -99,3 +99,50 @@ def test_bad_input_raises(points, mask, match):
     params = Encoder(TINY).init(jax.random.key(0), jnp.zeros((1, 8, 3)))["params"]
     with pytest.raises(ValueError, match=match):
         Encoder(TINY).apply({"params": params}, points, mask)
+
+
+def _attention_reference(att, feats, mask=None):
+    """The block as its formula reads, in float64 numpy: v = F W_v + b_v, A = softmax over the
+    valid keys of q k^T / sqrt(C/8), F' = gamma A v + F."""
+    f = np.asarray(feats, np.float64)
+    dense = {
+        k: (np.asarray(att[k]["kernel"], np.float64), np.asarray(att[k]["bias"]))
+        for k in att
+        if k != "gamma"
+    }
+    q, k, v = (f @ dense[n][0] + dense[n][1] for n in ("query", "key", "value"))
+    logits = np.einsum("bnc,bmc->bnm", q, k) / np.sqrt(q.shape[-1])
+    if mask is not None:
+        logits = np.where(np.asarray(mask)[:, None, :], logits, -np.inf)
+    a = np.exp(logits - logits.max(-1, keepdims=True))
+    a /= a.sum(-1, keepdims=True)
+    return float(att["gamma"]) * np.einsum("bnm,bmc->bnc", a, v) + f
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_attention_over_a_shared_half_matches_the_formula_on_the_concatenation(masked):
+    # The encoder passes f and g apart (A multiplies f's channels only); the block must equal
+    # the SAGAN formula on F = concat(f, tile(g)), with the same parameters.
+    from dpcgjax.models.encoder import SelfAttention
+
+    rng = np.random.default_rng(0)
+    f = jnp.asarray(rng.normal(size=(2, 20, 16)), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(2, 16)), jnp.float32)
+    full = jnp.concatenate([f, jnp.broadcast_to(g[:, None], f.shape)], axis=-1)
+    mask = jnp.asarray(np.arange(20) < np.array([[20], [13]])) if masked else None
+    params = flax.core.unfreeze(SelfAttention().init(jax.random.key(1), full)["params"])
+    params["gamma"] = jnp.float32(0.7)
+    ref = _attention_reference(params, full, mask)
+    for out in (
+        SelfAttention().apply({"params": params}, f, mask, shared=g),
+        SelfAttention().apply({"params": params}, full, mask),
+    ):
+        rows = slice(None) if mask is None else np.asarray(mask)
+        np.testing.assert_allclose(np.asarray(out)[rows], ref[rows], rtol=1e-5, atol=1e-5)
+    # Both forms create the same parameters from the same key (the shipped weights load).
+    split = SelfAttention().init(jax.random.key(1), f, None, shared=g)["params"]
+    for a, b in zip(
+        jax.tree.leaves(split),
+        jax.tree.leaves(SelfAttention().init(jax.random.key(1), full)["params"]),
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
