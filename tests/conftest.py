@@ -14,6 +14,16 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
 
+@pytest.fixture
+def xla_optimized():
+    """Full XLA optimisation inside one test: for a test that runs one compiled program
+    hundreds of times, the run time saved outweighs the longer compile (the session trades
+    the other way). Programs compiled here stay in jax's cache, optimised."""
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", True)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> pathlib.Path:
     path = SHARED / "data"

@@ -71,7 +71,7 @@ def _eq1(state, batch, n_coarse):
     )
 
 
-def test_overfits_four_clouds():
+def test_overfits_four_clouds(xla_optimized):
     """Training drives eq. 1 down at least 5x on 4 clouds.
 
     Measured with the accurate EMD: the training readout (entropic, eps ~3 % of the diameter)

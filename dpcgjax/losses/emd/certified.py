@@ -256,6 +256,20 @@ def _trace_path(pred: np.ndarray, end: int) -> list[int]:
     return path[::-1]
 
 
+def _residual_graph(idx, reduced, arcs, owner) -> csr_matrix:
+    """The assignment's residual graph on 2N nodes (rows, then N + columns): row i -> column
+    idx[i, k] where arcs[i, k], weighted by reduced[i, k] (values down to -eps, the auction's
+    slack, read as 0), and column j -> its owner row (weight 0). Rows come in order, so the
+    CSR arrays are written directly. A small floor keeps zero weights as arcs."""
+    n = len(owner)
+    held = owner >= 0
+    counts = np.concatenate([arcs.sum(axis=1), held.astype(np.int64)])
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    indices = np.concatenate([n + idx[arcs], owner[held]])
+    data = np.concatenate([np.maximum(reduced[arcs], 0.0), np.zeros(int(held.sum()))]) + 1e-12
+    return csr_matrix((data, indices, indptr), shape=(2 * n, 2 * n))
+
+
 def shortest_path_completion(
     idx: np.ndarray, cost: np.ndarray, price: np.ndarray, person: np.ndarray, tol: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -281,38 +295,40 @@ def shortest_path_completion(
     n = len(person)
     perm, p = np.asarray(person, np.int64).copy(), np.asarray(price, np.float64).copy()
     fin = np.isfinite(cost)
-    arc_row, arc_col, arc_cost = np.nonzero(fin)[0], idx[fin].astype(np.int64), cost[fin]
-    first = True
+    first, limit = True, None
     while (perm < 0).any() or first:
-        z = arc_cost + p[arc_col]
-        best = np.full(n, np.inf)
-        np.minimum.at(best, arc_row, z)
+        z = np.where(fin, cost + p[idx], np.inf)
+        best = z.min(axis=1)
         # A matched row's potential is its own edge's value: that edge is tight (weight 0).
-        own = np.full(n, np.inf)
-        mine = perm[arc_row] == arc_col
-        np.minimum.at(own, arc_row[mine], z[mine])
+        mine = fin & (idx == perm[:, None])
+        own = np.where(mine, z, np.inf).min(axis=1)
         if first:
             perm[own - best > tol] = -1  # also a column that is not among the row's edges
-            mine &= perm[arc_row] >= 0
+            mine &= (perm >= 0)[:, None]
             first = False
             if not (perm < 0).any():
                 break
-        held = np.flatnonzero(perm >= 0)
         owner = np.full(n, -1)
-        owner[perm[held]] = held
+        owner[perm[perm >= 0]] = np.flatnonzero(perm >= 0)
         u = np.where(perm >= 0, own, best)
-        free = ~mine
-        src = np.concatenate([arc_row[free], n + perm[held]])
-        dst = np.concatenate([n + arc_col[free], held])
-        # Reduced costs >= -eps (auction slack) read as 0; a small floor keeps them as arcs.
-        weight = np.concatenate([np.maximum(z[free] - u[arc_row[free]], 0.0), np.zeros(len(held))])
-        graph = csr_matrix((weight + 1e-12, (src, dst)), shape=(2 * n, 2 * n))
+        graph = _residual_graph(idx, z - u[:, None], fin & ~mine, owner)
         start = np.flatnonzero(perm < 0)
-        dist, pred, _ = dijkstra(graph, indices=start, min_only=True, return_predecessors=True)
-        ends = n + np.flatnonzero(owner < 0)
-        ends = ends[np.isfinite(dist[ends])]
-        if not ends.size:
-            raise ValueError("the candidate graph holds no perfect matching")
+        if limit is None:  # a first search radius: a few typical steps from the free rows
+            step = np.maximum(z[start] - u[start, None], 0.0)
+            limit = 4.0 * float(np.mean(step[np.isfinite(step)])) + 1e-9
+        # Dijkstra stops at `limit`: only the region near the free rows is searched, and the
+        # radius grows until a free column is reached.
+        while True:
+            dist, pred, _ = dijkstra(
+                graph, indices=start, min_only=True, return_predecessors=True, limit=limit
+            )
+            ends = n + np.flatnonzero(owner < 0)
+            ends = ends[np.isfinite(dist[ends])]
+            if ends.size:
+                break
+            if np.isinf(limit):
+                raise ValueError("the candidate graph holds no perfect matching")
+            limit = 4.0 * limit if limit < 1e6 else np.inf
         used = np.zeros(2 * n, bool)
         reach = 0.0
         for end in ends[np.argsort(dist[ends], kind="stable")]:
