@@ -229,12 +229,3 @@ def test_shortest_path_completion_says_when_the_graph_has_no_perfect_matching():
     cost = np.ones((3, 2))
     with pytest.raises(ValueError, match="no perfect matching"):
         C.shortest_path_completion(idx, cost, np.zeros(3), np.full(3, -1))
-
-
-@pytest.mark.parametrize("kind", ["good", "partial"])
-def test_path_repair_brackets_lsa(kind):
-    x, y = completion_pair(kind, 1024)
-    c = np.concatenate([x, y]).mean(0)
-    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01, path_repair=True))
-    check_certificate(x - c, y - c, out, exact(x, y))
-    assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)

@@ -14,9 +14,12 @@ For one pair, with prices p (the dual v = -p of the columns):
    the bound mean f + mean g of the feasible (f, g). A row whose best column over all pairs is
    not among its candidates gets it and the columns nearest it as new edges, and the last
    phase runs again.
-4. The assignment, completed exactly on the host for the rows left unassigned (with the rows
-   on the cheapest alternating paths from them to the free columns), is a permutation: its
-   mean cost (float64) is a certified upper bound.
+4. The assignment is completed on the host into a permutation, whose mean cost (float64) is
+   a certified upper bound: by successive shortest paths on the candidate graph (the
+   Hungarian method's augmentations from the auction's state, `path_repair`, the default),
+   which leaves prices tight with it for the next full pass; or, with that off, exactly on a
+   neighbourhood of the rows left unassigned and the rows on the cheapest alternating paths
+   from them to the free columns.
 
 The loop stops when the bracket (upper - lower) / upper is at most `gap` or after `rounds`.
 """

@@ -106,7 +106,7 @@ class EMDOptions:
     tight_columns: bool = False
     reprice: bool = False
     chain_repair: bool = True
-    path_repair: bool = False
+    path_repair: bool = True
     second_pass: float = 8.0
     rounds: int = 8
     gap: float = 0.005
