@@ -117,7 +117,8 @@ def _mlp_flops(rows: int, widths) -> int:
 def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
     """Matmul FLOPs of one AutoEncoder forward as dpcgjax computes it (ndpc decoder).
 
-    Encoder: mlp1, self-attention (q, k, v projections, q k^T and A v), mlp2. Decoder: the
+    Encoder: mlp1, self-attention (q, k projections of f per point and of g per cloud, q k^T,
+    A f, then (A f) W_v,f per point and g W_v,g per cloud), mlp2. Decoder: the
     coarse FC head, the kNN distance einsum, the local MLP on M * k neighbours, the folding
     MLP with its first layer factorised (W_L L and W_C C per coarse point, W_G G per cloud,
     W_grid grid once), then the rest per dense point. Elementwise work is not counted.
@@ -126,8 +127,9 @@ def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
     c = 2 * cfg.enc_mlp1[-1]
     enc = _mlp_flops(n, (3, *cfg.enc_mlp1)) + _mlp_flops(n, (c, *cfg.enc_mlp2))
     if cfg.attention:
-        c_qk = max(c // 8, 1)
-        enc += 2 * n * c * (2 * c_qk + c) + 2 * n * n * (c_qk + c)
+        c_qk, half = max(c // 8, 1), cfg.enc_mlp1[-1]  # F = concat(f, tile(g)): half each
+        enc += 2 * n * half * (2 * c_qk + c) + 2 * half * (2 * c_qk + c)
+        enc += 2 * n * n * (c_qk + half)
     h0 = cfg.fold_mlp[0]
     dec = _mlp_flops(1, (cfg.gfv_dim, *cfg.coarse_mlp, 3 * m))
     dec += 2 * m * m * 3 + _mlp_flops(m * k, (3, *cfg.local_mlp))
