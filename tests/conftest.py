@@ -19,9 +19,10 @@ def xla_optimized():
     """Full XLA optimisation inside one test: for a test that runs one compiled program
     hundreds of times, the run time saved outweighs the longer compile (the session trades
     the other way). Programs compiled here stay in jax's cache, optimised."""
+    before = jax.config.read("jax_disable_most_optimizations")
     jax.config.update("jax_disable_most_optimizations", False)
     yield
-    jax.config.update("jax_disable_most_optimizations", True)
+    jax.config.update("jax_disable_most_optimizations", before)
 
 
 @pytest.fixture(scope="session")

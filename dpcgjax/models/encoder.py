@@ -21,6 +21,12 @@ from dpcgjax.config import ModelConfig
 from dpcgjax.models.layers import MLP, ConcatDense, check_points, masked_max_pool
 
 
+def concat_shared(feats: jnp.ndarray, shared: jnp.ndarray) -> jnp.ndarray:
+    """concat(feats, tile(shared)): feats [B, N, C], shared [B, S] -> [B, N, C + S]."""
+    tiled = jnp.broadcast_to(shared[:, None, :], feats.shape[:2] + shared.shape[-1:])
+    return jnp.concatenate([feats, tiled], axis=-1)
+
+
 class SelfAttention(nn.Module):
     """SAGAN-style self-attention over the points of each cloud.
 
@@ -55,13 +61,7 @@ class SelfAttention(nn.Module):
         attn = nn.softmax(logits, axis=-1)
         attended = (jnp.einsum("bnm,bmc->bnc", attn, feats),) + terms[1:]
         gamma = self.param("gamma", nn.initializers.zeros_init(), ())
-        full = (
-            feats
-            if shared is None
-            else jnp.concatenate(
-                [feats, jnp.broadcast_to(terms[1], feats.shape[:2] + shared.shape[-1:])], axis=-1
-            )
-        )
+        full = feats if shared is None else concat_shared(feats, shared)
         return gamma * ConcatDense(c, name="value")(*attended) + full
 
 
@@ -95,9 +95,7 @@ class Encoder(nn.Module):
         if self.cfg.attention:
             feats = SelfAttention(name="attention")(f, mask, shared=g)
         else:
-            feats = jnp.concatenate(
-                [f, jnp.broadcast_to(g[:, None, :], f.shape[:2] + g.shape[-1:])], axis=-1
-            )
+            feats = concat_shared(f, g)
         h = MLP(self.cfg.enc_mlp2, name="mlp2")(feats)
         gfv = masked_max_pool(h, mask)
         chex.assert_shape(gfv, (b, self.cfg.gfv_dim))

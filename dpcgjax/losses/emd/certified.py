@@ -168,6 +168,13 @@ def slack(idx, cost, price, person):
     return reduced - best, best, own
 
 
+def _owners(person: np.ndarray) -> np.ndarray:
+    """The row holding each column of a partial assignment person [N] (-1: none) -> [N]."""
+    owner = np.full(len(person), -1)
+    owner[person[person >= 0]] = np.flatnonzero(person >= 0)
+    return owner
+
+
 def complete_permutation(
     x: np.ndarray,
     y: np.ndarray,
@@ -193,8 +200,7 @@ def complete_permutation(
         return perm
     if chains is not None:
         rows = np.union1d(rows, chains)
-    owner = np.full(len(perm), -1)
-    owner[perm[perm >= 0]] = np.flatnonzero(perm >= 0)
+    owner = _owners(perm)
     for _ in range(hops if graph is not None else 0):
         idx, cost = graph
         near = np.take_along_axis(idx[rows], np.argsort(cost[rows], axis=1)[:, :fan], axis=1)
@@ -226,8 +232,7 @@ def chain_rows(idx, cost, price, person, limit: int = 3000) -> np.ndarray:
     """
     n = len(person)
     start = np.flatnonzero(person < 0)
-    owner = np.full(n, -1)
-    owner[person[person >= 0]] = np.flatnonzero(person >= 0)
+    owner = _owners(person)
     fin = np.isfinite(cost)
     z = np.where(fin, cost + price[idx], np.inf)
     red = (z - z.min(axis=1, keepdims=True))[fin]
@@ -273,6 +278,14 @@ def _residual_graph(idx, reduced, arcs, owner) -> csr_matrix:
     return csr_matrix((data, indices, indptr), shape=(2 * n, 2 * n))
 
 
+def _row_values(idx, cost, fin, price, perm):
+    """Per edge z = C_ik + p_k ([N, K], inf on padding), and per row its best value, which of
+    its edges is its own column (mine [N, K]) and that edge's value (own [N]; inf if none)."""
+    z = np.where(fin, cost + price[idx], np.inf)
+    mine = fin & (idx == perm[:, None])
+    return z, z.min(axis=1), mine, np.where(mine, z, np.inf).min(axis=1)
+
+
 def shortest_path_completion(
     idx: np.ndarray, cost: np.ndarray, price: np.ndarray, person: np.ndarray, tol: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -298,21 +311,12 @@ def shortest_path_completion(
     n = len(person)
     perm, p = np.asarray(person, np.int64).copy(), np.asarray(price, np.float64).copy()
     fin = np.isfinite(cost)
-    first, limit = True, None
-    while (perm < 0).any() or first:
-        z = np.where(fin, cost + p[idx], np.inf)
-        best = z.min(axis=1)
-        # A matched row's potential is its own edge's value: that edge is tight (weight 0).
-        mine = fin & (idx == perm[:, None])
-        own = np.where(mine, z, np.inf).min(axis=1)
-        if first:
-            perm[own - best > tol] = -1  # also a column that is not among the row's edges
-            mine &= (perm >= 0)[:, None]
-            first = False
-            if not (perm < 0).any():
-                break
-        owner = np.full(n, -1)
-        owner[perm[perm >= 0]] = np.flatnonzero(perm >= 0)
+    _, best, _, own = _row_values(idx, cost, fin, p, perm)
+    perm[own - best > tol] = -1  # also a column that is not among the row's edges
+    limit = None
+    while (perm < 0).any():
+        z, best, mine, own = _row_values(idx, cost, fin, p, perm)
+        owner = _owners(perm)
         u = np.where(perm >= 0, own, best)
         graph = _residual_graph(idx, z - u[:, None], fin & ~mine, owner)
         start = np.flatnonzero(perm < 0)
