@@ -15,6 +15,7 @@ from typing import Any
 DECODERS = ("ndpc", "pcn", "folding", "fc", "topnet")
 FEATURE_LOSSES = ("l1", "l2", "none")
 LR_KINDS = ("staircase", "cosine")
+TRAIN_EMDS = ("entropic", "debiased")  # readouts of the training EMD (`EMDOptions.readout`)
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ class EDConfig:
     # Training only: fold a fresh random train_grid of the g^2 grid offsets each step (None:
     # all); validation and the shipped model always fold all g^2.
     train_grid: int | None = None
+    # The coarse EMD's training readout: "entropic" (OT_eps) or "debiased" (the Sinkhorn
+    # divergence, 0 at coarse = truth, three solves a step).
+    train_emd: str = "entropic"
     eval_points: int | None = 2048  # validation EMD on subsets of this size (None: full)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     init_from: str | None = None  # start a new run from these weights (a name or a path)
@@ -105,6 +109,8 @@ class EDConfig:
     def __post_init__(self):
         if self.lr_kind not in LR_KINDS:
             raise ValueError(f"lr_kind must be one of {LR_KINDS}, got {self.lr_kind!r}")
+        if self.train_emd not in TRAIN_EMDS:
+            raise ValueError(f"train_emd must be one of {TRAIN_EMDS}, got {self.train_emd!r}")
         if self.train_grid is not None:
             gg = self.model.grid_size**2
             if not 1 <= self.train_grid <= gg:

@@ -58,6 +58,10 @@ VARIANTS: dict[str, tuple[str, Callable[[C.EDConfig], C.EDConfig]]] = {
         "fold a random 4 of the 16 grid offsets per training step",
         lambda c: dataclasses.replace(c, train_grid=4),
     ),
+    "debiased": (
+        "the coarse EMD as the debiased Sinkhorn divergence",
+        lambda c: dataclasses.replace(c, train_emd="debiased"),
+    ),
     "paper-widths": (
         "the paper's widths (from scratch only: no weights of that shape ship)",
         lambda c: dataclasses.replace(c, model=C.preset("paper")[0].model),

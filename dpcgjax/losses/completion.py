@@ -18,6 +18,7 @@ def ed_loss(
     n_coarse: int,
     knn_backend: str = "auto",
     grid_idx: jax.Array | None = None,
+    emd_readout: str = "entropic",
 ):
     """Eq. (1): L = EMD(P_coarse, P'_gt) + alpha CD(P_dense, P_gt), averaged over the batch.
 
@@ -31,13 +32,14 @@ def ed_loss(
       n_coarse: M.
       knn_backend: the chamfer's nearest-neighbour search (`chamfer(backend=...)`).
       grid_idx: [k] grid offsets to fold (`Decoder`), a training shortcut; None: all.
+      emd_readout: the coarse EMD's Sinkhorn readout, "entropic" or "debiased".
     Returns:
       (scalar loss, dict(loss, emd_coarse, cd_dense, alpha)).
     """
     out = apply_fn({"params": params}, batch["partial"], grid_idx=grid_idx)
     gt = batch["complete"]
     idx = jax.random.choice(key, gt.shape[1], (n_coarse,), replace=False)
-    l_emd = emd(out["coarse"], gt[:, idx], mode="train").mean()
+    l_emd = emd(out["coarse"], gt[:, idx], mode="train", readout=emd_readout).mean()
     l_cd = chamfer(out["dense"], gt, variant="paper", backend=knn_backend).mean()
     loss = l_emd + alpha * l_cd
     return loss, {"loss": loss, "emd_coarse": l_emd, "cd_dense": l_cd, "alpha": alpha}

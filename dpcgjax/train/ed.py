@@ -78,6 +78,7 @@ def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
             cfg.model.n_coarse,
             knn_backend,
             train_grid_idx(cfg, key),
+            cfg.train_emd,
         )
         metrics["grad_norm"] = optax.tree.norm(grads)
         return state.apply_gradients(grads=grads), metrics

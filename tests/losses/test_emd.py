@@ -97,22 +97,30 @@ def test_train_mode_ranks_like_exact_over_shifts():
     np.testing.assert_array_equal(np.argsort(train), np.argsort(ref))
 
 
-def test_gradient_matches_finite_differences():
+# Converged, so the envelope gradient is exact; a fixed length scale, so epsilon is the same
+# at x +- h v (by default it follows the diameter, which moves with x): eps = 0.05 * 2.0.
+CONVERGED = dict(eps_start=1.0, eps_end=0.05, sweeps=20, final_sweeps=400, scale=2.0)
+
+
+def assert_train_gradient_matches_fd(seed: int, **opts) -> np.ndarray:
+    """jax.grad of emd(mode="train", **opts) against central differences along 3 random
+    directions, in float64, on a 24-point sphere pair -> the gradient."""
     x, y = (a[None] for a in surface_pair("sphere", 24, "far", seed=5))
-    # Converged, so the envelope gradient is exact; a fixed length scale, so epsilon is the
-    # same at x +- h v (by default it follows the diameter, which moves with x).
-    opts = dict(eps_start=1.0, eps_end=0.05, sweeps=20, final_sweeps=400, scale=2.0)
     with jax.enable_x64(True):
         xj, yj = jnp.asarray(x, jnp.float64), jnp.asarray(y, jnp.float64)
         f = lambda a: emd(a, yj, mode="train", **opts).sum()
         grad = np.asarray(jax.grad(f)(xj))
-        rng = np.random.default_rng(0)
+        rng = np.random.default_rng(seed)
         for _ in range(3):
             v = rng.normal(size=xj.shape)
             h = 1e-5
             fd = (float(f(xj + h * v)) - float(f(xj - h * v))) / (2 * h)
             np.testing.assert_allclose(np.sum(grad * v), fd, rtol=1e-4, atol=1e-8)
-    assert grad.dtype == np.float64
+    return grad
+
+
+def test_gradient_matches_finite_differences():
+    assert assert_train_gradient_matches_fd(0, **CONVERGED).dtype == np.float64
 
 
 def test_gradient_points_along_exact_matching():
@@ -126,14 +134,45 @@ def test_gradient_points_along_exact_matching():
     assert cos > 0.7, cos
 
 
+def entropic_ot(x: np.ndarray, y: np.ndarray, eps: float, iters: int = 3000) -> float:
+    """Independent reference: plain float64 log-domain Sinkhorn (uniform weights) to
+    convergence -> the entropic OT value mean f + mean g."""
+    from scipy.special import logsumexp
+
+    cost = cdist(x.astype(np.float64), y.astype(np.float64))
+    f, g = np.zeros(len(x)), np.zeros(len(y))
+    for _ in range(iters):
+        f = -eps * (logsumexp((g[None] - cost) / eps, axis=1) - np.log(len(y)))
+        g = -eps * (logsumexp((f[:, None] - cost) / eps, axis=0) - np.log(len(x)))
+    return float(f.mean() + g.mean())
+
+
+def test_debiased_readout_is_the_sinkhorn_divergence():
+    x, y = surface_pair("torus", 64, "far", seed=3)
+    eps = 0.05 * 2.0
+    ref = entropic_ot(x, y, eps) - 0.5 * (entropic_ot(x, x, eps) + entropic_ot(y, y, eps))
+    with jax.enable_x64(True):
+        got = emd(x[None], y[None], mode="train", readout="debiased", **CONVERGED)
+        same = emd(x[None], x[None], mode="train", readout="debiased", **CONVERGED)
+        biased = emd(x[None], x[None], mode="train", **CONVERGED)
+    np.testing.assert_allclose(float(got[0]), ref, rtol=1e-6)
+    assert abs(float(same[0])) < 1e-9 < float(biased[0])  # 0 at x = y, where OT_eps is not
+
+
+def test_debiased_gradient_matches_finite_differences():
+    # the self-terms converge more slowly than the pair: more final sweeps
+    assert_train_gradient_matches_fd(1, **dict(CONVERGED, final_sweeps=1500), readout="debiased")
+
+
 def test_tiled_and_dense_paths_agree():
     x, y = batch(300, kinds=("far",), shapes=("box", "sphere"))  # 300: not a multiple of the tiles
     opts = dict(method="sinkhorn", eps_end=0.01, sweeps=5, final_sweeps=20)
     tiled = dict(opts, tile_threshold=64, tile_rows=64, tile_cols=128)
-    for readout in ("lower", "entropic"):
+    for readout in ("lower", "entropic", "debiased"):
         dense_v = np.asarray(emd(x, y, readout=readout, **opts))
         tiled_v = np.asarray(emd(x, y, readout=readout, **tiled))
-        np.testing.assert_allclose(tiled_v, dense_v, rtol=1e-4)
+        # atol: the debiased value is a difference of three float32 solves
+        np.testing.assert_allclose(tiled_v, dense_v, rtol=1e-4, atol=5e-5)
     grad = lambda o: np.asarray(
         jax.grad(lambda a: emd(a, y, mode="train", **o).sum())(jnp.asarray(x))
     )

@@ -10,7 +10,7 @@ import numpy as np
 
 MODES = ("eval", "train")
 METHODS = ("auto", "sinkhorn", "sparse", "certified", "exact")
-READOUTS = ("lower", "entropic")
+READOUTS = ("lower", "entropic", "debiased")
 
 
 # ----------------------------------------------------------------------------- options
@@ -32,8 +32,10 @@ class EMDOptions:
       scale: the length the relative epsilons multiply; None: each pair's diameter. Either
         way it is a constant for the gradient (a loss that could lower its entropic bias by
         shrinking the cloud's extent would pull its extreme points inward).
-      readout: value of the sinkhorn method: "lower" (the certified c-transform bound) or
-        "entropic" (the differentiable entropic dual: the training loss).
+      readout: value of the sinkhorn method: "lower" (the certified c-transform bound),
+        "entropic" (the differentiable entropic dual: the training loss) or "debiased" (the
+        Sinkhorn divergence S(x, y) - S(x, x) / 2 - S(y, y) / 2, differentiable; it is 0 at
+        x = y, where the entropic value is not, at three Sinkhorn solves' cost).
       tile_rows, tile_cols: block shape of the tiled kernels (about 8 MB at 256 x 8192).
       tile_threshold: N above which the tiled kernels replace the dense N x N cost.
       exact_max: eval with method "auto": N up to which scipy's exact LSA is used.

@@ -102,21 +102,37 @@ def _centre(x, y):
     return x - c, y - c
 
 
+def _potentials(x, y, opts: EMDOptions, tiles, scale) -> Potentials:
+    """Stopped Sinkhorn potentials of one centred pair (`tiles` None: the dense cost)."""
+    pot = sinkhorn_potentials(
+        lax.stop_gradient(x),
+        lax.stop_gradient(y),
+        eps_schedule(opts),
+        omega=opts.omega,
+        tiles=tiles,
+        scale=scale,
+    )
+    return Potentials(*lax.stop_gradient(tuple(pot)))
+
+
+def _entropic_pair(x, y, opts: EMDOptions, tiles, scale):
+    """OT_eps(x, y), differentiable in both clouds (x and y may be one array: the gradients of
+    both slots add up)."""
+    f, g, eps = _potentials(x, y, opts, tiles, scale)
+    n = x.shape[0]
+    return entropic_value(x, y, f, g, eps, (n, n) if tiles is None else tiles)
+
+
 def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
     """Dense or tiled Sinkhorn on one pair -> (value, lower, upper) scalars."""
     n = x.shape[0]
     x, y = _centre(x, y)
     big = n > opts.tile_threshold
     tiles = (opts.tile_rows, opts.tile_cols) if big else (n, n)
-    f, g, eps = sinkhorn_potentials(
-        lax.stop_gradient(x),
-        lax.stop_gradient(y),
-        eps_schedule(opts),
-        omega=opts.omega,
-        tiles=tiles if big else None,
-        scale=opts.scale,
-    )
-    f, g, eps = lax.stop_gradient((f, g, eps))
+    solve_tiles = tiles if big else None
+    # one scale for the pair and, when debiased, its two self-terms
+    scale = lax.stop_gradient(diameter(x, y)) if opts.scale is None else opts.scale
+    f, g, eps = _potentials(x, y, opts, solve_tiles, scale)
     want_lower = with_bounds or opts.readout == "lower"
     lower = (
         c_transform_bound(lax.stop_gradient(x), lax.stop_gradient(y), g, tiles)
@@ -127,6 +143,9 @@ def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
         value = lower
     else:
         value = entropic_value(x, y, f, g, eps, tiles)
+    if opts.readout == "debiased":
+        self_terms = [_entropic_pair(c, c, opts, solve_tiles, scale) for c in (x, y)]
+        value = value - 0.5 * (self_terms[0] + self_terms[1])
     upper = (
         rounded_plan_bound(lax.stop_gradient(x), lax.stop_gradient(y), f, g, eps, tiles)
         if with_bounds

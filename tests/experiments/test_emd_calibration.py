@@ -1,0 +1,66 @@
+"""The EMD calibration's rows against scipy's exact assignment, its summary and its resume."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
+
+from experiments import emd_calibration as cal
+from tests.helpers import surface_pair
+
+
+def lsa_x10(a: np.ndarray, b: np.ndarray) -> float:
+    cost = cdist(a.astype(np.float64), b.astype(np.float64))
+    r, c = linear_sum_assignment(cost)
+    return 10.0 * cost[r, c].mean()
+
+
+def test_pair_row_brackets_the_exact_emd_and_scores_seeded_subsets():
+    x, y = surface_pair("torus", 600, "far", seed=4)
+    row = cal.pair_row(x, y, seed=3, subsets=(128, 256))
+    exact = lsa_x10(x, y)
+    assert row["full_lower"] <= exact * (1 + 1e-6)
+    assert exact <= row["full_upper"] * (1 + 1e-6)
+    assert (row["full_upper"] - row["full_lower"]) / row["full_upper"] < 0.01
+    rng = np.random.default_rng(3)
+    for m in (128, 256):
+        i, j = rng.choice(600, m, replace=False), rng.choice(600, m, replace=False)
+        assert row[f"sub{m}"] == pytest.approx(lsa_x10(x[i], y[j]), rel=1e-5)
+
+
+def test_summary_ratios_and_rank_correlation():
+    rows = [
+        {
+            "full_lower": 0.9 * v,
+            "full_upper": v,
+            "sub1024": 1.3 * v,
+            "sub2048": 1.1 * v + 0.01,
+            "seconds": 2.0,
+        }
+        for v in (0.4, 0.5, 0.7, 0.6)
+    ]
+    s = cal.summarise(rows)
+    assert s["n"] == 4 and s["full_upper"] == pytest.approx(0.55)
+    assert s["ratio1024"] == pytest.approx(1.3)
+    assert s["ratio2048"] == pytest.approx((1.1 * 0.55 + 0.01) / 0.55)
+    assert s["spearman1024"] == pytest.approx(1.0) and s["bracket_max"] == pytest.approx(0.1)
+    assert "| N-DPC | 4 |" in cal.table({"ned": s}, "w", "depth")
+
+
+def test_rows_resume_and_refuse_another_run(tmp_path):
+    path = tmp_path / "rows.jsonl"
+    path.write_text(json.dumps({"model": "ned", "item": 0}) + "\n" + '{"model": "ned", "it')
+    assert cal.read_rows(path) == [{"model": "ned", "item": 0}]  # a torn last line is dropped
+    path.write_text(json.dumps({"weights": "cpu", "inputs": "depth", "per_category": 8}) + "\n")
+    args = cal.build_args(["--out", str(tmp_path), "--weights", "cpu-long"])
+    with pytest.raises(SystemExit, match="use another --out"):
+        cal.run(args)
+
+
+def test_bad_arguments_are_one_line_errors():
+    with pytest.raises(SystemExit):
+        cal.build_args(["--models", "fc"])
+    with pytest.raises(SystemExit):
+        cal.build_args(["--per-category", "0"])
