@@ -10,7 +10,7 @@ the exact EMD of seeded subsets, then reports per model the ratio of the means.
         [--per-category 8] [--inputs depth] [--out results/emd_calibration]
 
 Each pair's row is appended to OUT/rows.jsonl as soon as it is done (one full-resolution pair
-takes about a minute on 2 cores), so an interrupted run resumes where it stopped.
+takes one to several minutes on 2 cores), so an interrupted run resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def summarise(rows: list[dict]) -> dict:
         "full_lower": float(lower.mean()),
         "full_upper": float(full.mean()),
         "bracket_max": float(np.max((full - lower) / full)),
-        "seconds_median": float(np.median([r["seconds"] for r in rows])),
+        "cpu_seconds_median": float(np.median([r["cpu_seconds"] for r in rows])),
     }
     for m in subset_sizes(rows[0]):
         sub = np.array([r[f"sub{m}"] for r in rows])
@@ -88,7 +88,7 @@ def table(summary: dict[str, dict], weights: str, inputs: str) -> str:
         "the subset's rank correlation with the full value across shapes.",
         "",
         "| model | shapes | full (lower / upper) | worst bracket | 1024 subset | ratio (range) | "
-        "Spearman | 2048 subset | ratio (range) | Spearman | s / pair (median) |",
+        "Spearman | 2048 subset | ratio (range) | Spearman | CPU s / pair (median) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     names = {"ned": "N-DPC", "dpcg": "DPCG-Net"}
@@ -107,7 +107,7 @@ def table(summary: dict[str, dict], weights: str, inputs: str) -> str:
                 f"{s[f'ratio{m}']:.3f} ({lo:.2f}-{hi:.2f})",
                 "" if rho is None else f"{rho:.3f}",
             ]
-        cells.append(f"{s['seconds_median']:.0f}")
+        cells.append(f"{s['cpu_seconds_median']:.0f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

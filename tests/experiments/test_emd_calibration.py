@@ -37,7 +37,7 @@ def test_summary_ratios_and_rank_correlation():
             "full_upper": v,
             "sub1024": 1.3 * v,
             "sub2048": 1.1 * v + 0.01,
-            "seconds": 2.0,
+            "cpu_seconds": 2.0,
         }
         for v in (0.4, 0.5, 0.7, 0.6)
     ]

@@ -21,9 +21,9 @@ SCRIPT = textwrap.dedent(
     mesh = sharding.data_mesh()
     state2 = sharding.replicate(ed.create_train_state(cfg, jax.random.key(0)), mesh)
     sbatch = sharding.shard_batch(batch, mesh)
-    hlo = step.lower(state2, sbatch).compile().as_text()
-    assert "all-reduce" in hlo
-    double, m2 = step(state2, sbatch)
+    compiled = step.lower(state2, sbatch).compile()  # run it too: one compile, not two
+    assert "all-reduce" in compiled.as_text()
+    double, m2 = compiled(state2, sbatch)
     assert len(double.params["encoder"]) > 0
     for a, b in zip(jax.tree.leaves(single.params), jax.tree.leaves(double.params)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-6)
@@ -35,8 +35,9 @@ SCRIPT = textwrap.dedent(
     g1, _ = gstep(gan.create_gan_state(gcfg, 128, jax.random.key(0)), gb)
     gs = sharding.replicate(gan.create_gan_state(gcfg, 128, jax.random.key(0)), mesh)
     gsb = sharding.shard_batch(gb, mesh, axis=1)
-    assert "all-reduce" in gstep.lower(gs, gsb).compile().as_text()
-    g2, _ = gstep(gs, gsb)
+    gcompiled = gstep.lower(gs, gsb).compile()
+    assert "all-reduce" in gcompiled.as_text()
+    g2, _ = gcompiled(gs, gsb)
     for a, b in zip(jax.tree.leaves(g1.g.params), jax.tree.leaves(g2.g.params)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-6)
     print("ok")

@@ -104,13 +104,13 @@ class EMDOptions:
     auction_width: int = 512
     auction_final_iters: int = 2500
     auction_tail: float = 0.004
-    k_grow: int = 8
+    k_grow: int = 32
     tight_columns: bool = False
     reprice: bool = False
     chain_repair: bool = True
     path_repair: bool = True
     second_pass: float = 8.0
-    rounds: int = 8
+    rounds: int = 16
     gap: float = 0.005
 
     def __post_init__(self):
