@@ -143,6 +143,17 @@ def test_best_columns_on_both_sides_is_the_double_c_transform_over_all_pairs():
     assert f.mean() + g.mean() <= exact(x, y) + 1e-5
 
 
+@pytest.mark.parametrize("tiles, group", [((64, 1024), 128), ((128, 16384), 512), ((50, 700), 96)])
+def test_best_columns_argmin_over_groups_and_padded_tiles(tiles, group):
+    rng = np.random.default_rng(5)
+    x, y = rng.normal(size=(1000, 3)), rng.normal(size=(1500, 3))  # not multiples of the tiles
+    price = 0.3 * rng.normal(size=1500)
+    f, arg = C.best_columns(np.float32(x), np.float32(y), np.float32(price), tiles, group)
+    z = cdist(x, y) + price
+    np.testing.assert_allclose(np.float64(f), z.min(1), atol=1e-5)
+    np.testing.assert_allclose(z[np.arange(1000), np.asarray(arg)], z.min(1), atol=1e-5)
+
+
 def test_add_edges_appends_new_edges_into_padding_and_widens_when_full():
     rng = np.random.default_rng(4)
     n = 40

@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
+from dpcgjax.losses.checks import blocks
 from dpcgjax.losses.emd.kernels import blockwise
 from dpcgjax.losses.emd.options import EMDOptions
 from dpcgjax.losses.emd.sparse import _padded_view, _rank_within, candidate_sets, coarse_guide
@@ -57,23 +58,45 @@ class Bracket(NamedTuple):
     rounds: int
 
 
-@jax.jit
-def best_columns(x, y, price, tiles=(256, 8192)):
-    """Over all columns: f_i = min_j (C_ij + price_j) and its argmin, x [N, 3], y [N, 3],
-    price [N] -> (f [N], arg [N] int32). One tiled pass; (f, -price) is a feasible dual."""
-    n = y.shape[0]
+@functools.partial(jax.jit, static_argnames=("tiles", "group"))
+def best_columns(x, y, price, tiles=(128, 16384), group=512):
+    """Over all columns: f_i = min_j (C_ij + price_j) and its argmin, x [N, 3], y [M, 3],
+    price [M] -> (f [N], arg [N] int32). One tiled pass; (f, -price) is a feasible dual.
+
+    The pass takes minimums only, per `group` consecutive columns (XLA's CPU argmin over a
+    wide block costs as much again as the distances); the argmin is then searched within
+    each row's best group alone.
+    """
+    m = y.shape[0]
+    group = min(group, m)
+    tiles = (tiles[0], group * max(1, min(tiles[1], m) // group))  # tiles of whole groups
 
     def step(carry, cost, a_blk, b_blk, r, c, valid):
-        best, arg = carry
+        best, start = carry
         p, j = c
         z = jnp.where(valid[None, :], cost + p[None, :], jnp.inf)
-        k = jnp.argmin(z, axis=1)
-        m = jnp.take_along_axis(z, k[:, None], axis=1)[:, 0]
-        better = m < best
-        return jnp.where(better, m, best), jnp.where(better, j[k], arg)
+        per_group = z.reshape(z.shape[0], -1, group).min(axis=2)
+        k = jnp.argmin(per_group, axis=1)
+        low = jnp.take_along_axis(per_group, k[:, None], axis=1)[:, 0]
+        better = low < best
+        return jnp.where(better, low, best), jnp.where(better, j[0] + k * group, start)
 
     init = lambda t: (jnp.full((t,), jnp.inf, x.dtype), jnp.zeros((t,), jnp.int32))
-    return blockwise(x, y, (), (price, jnp.arange(n, dtype=jnp.int32)), step, init, tiles)
+    cols = (price, jnp.arange(m, dtype=jnp.int32))
+    f, start = blockwise(x, y, (), cols, step, init, tiles)
+    # the argmin within each row's group (columns start .. start + group - 1, padding at inf)
+    y_pad = jnp.concatenate([y, jnp.zeros((group, 3), y.dtype)])
+    p_pad = jnp.concatenate([price, jnp.full((group,), jnp.inf, price.dtype)])
+
+    def within(args):
+        a, s = args
+        j = s[:, None] + jnp.arange(group)[None, :]
+        d = jnp.sqrt(jnp.sum((a[:, None, :] - y_pad[j]) ** 2, axis=-1))
+        return s + jnp.argmin(d + p_pad[j], axis=1).astype(jnp.int32)
+
+    rows = 256
+    arg = lax.map(within, (blocks(x, rows, 0.0), blocks(start, rows, 0)))
+    return f, arg.reshape(-1)[: x.shape[0]]
 
 
 def add_edges(idx, cost, x, y, rows, cols):
