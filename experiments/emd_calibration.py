@@ -7,7 +7,7 @@ method="certified", return_bounds=True)`: a feasible dual below, a real matching
 the exact EMD of seeded subsets, then reports per model the ratio of the means.
 
     python -m experiments.emd_calibration [--weights cpu-long] [--models ned,dpcg]
-        [--per-category 8] [--inputs depth] [--out results/emd_calibration]
+        [--per-category 8] [--inputs depth] [--out results/emd_calibration] [--report-only]
 
 Each pair's row is appended to OUT/rows.jsonl as soon as it is done (one full-resolution pair
 takes one to several minutes on 2 cores), so an interrupted run resumes where it stopped.
@@ -125,26 +125,17 @@ def read_rows(path: pathlib.Path) -> list[dict]:
     return rows
 
 
-def run(args) -> dict:
+def score_missing(args, done: set, path: pathlib.Path, run_key: dict) -> list[dict]:
+    """Completes and scores the (model, item) pairs not in `done`, appending each row to
+    `path` as soon as it is done -> the new rows."""
     from tqdm.auto import tqdm
 
     from dpcgjax.api import load
     from experiments.model_quality import test_inputs
 
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "rows.jsonl"
-    rows = read_rows(path)
-    run_key = {"weights": args.weights, "inputs": args.inputs, "per_category": args.per_category}
-    for r in rows[:1]:
-        if {k: r.get(k) for k in run_key} != run_key:
-            raise SystemExit(
-                f"{path} holds rows of { ({k: r.get(k) for k in run_key}) }, not {run_key}: "
-                "use another --out"
-            )
-    done = {(r["model"], r["item"]) for r in rows}
     partials, masked80, completes, labels = test_inputs(args.per_category)
     inputs = {"depth": partials, "masked80": masked80}[args.inputs]
+    rows = []
     for model in args.models:
         todo = [i for i in range(len(completes)) if (model, i) not in done]
         if not todo:
@@ -157,6 +148,23 @@ def run(args) -> dict:
             with path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             rows.append(row)
+    return rows
+
+
+def run(args) -> dict:
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "rows.jsonl"
+    rows = read_rows(path)
+    run_key = {"weights": args.weights, "inputs": args.inputs, "per_category": args.per_category}
+    for r in rows[:1]:
+        if {k: r.get(k) for k in run_key} != run_key:
+            raise SystemExit(
+                f"{path} holds rows of { ({k: r.get(k) for k in run_key}) }, not {run_key}: "
+                "use another --out"
+            )
+    if not args.report_only:
+        rows += score_missing(args, {(r["model"], r["item"]) for r in rows}, path, run_key)
     summary = {
         m: summarise([r for r in rows if r["model"] == m])
         for m in args.models
@@ -178,6 +186,9 @@ def build_args(argv=None):
     p.add_argument("--inputs", default="depth", choices=("depth", "masked80"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/emd_calibration")
+    p.add_argument(
+        "--report-only", action="store_true", help="only rewrite the table from OUT/rows.jsonl"
+    )
     args = p.parse_args(argv)
     args.models = [m for m in args.models.split(",") if m]
     bad = [m for m in args.models if m not in ("ned", "dpcg")]

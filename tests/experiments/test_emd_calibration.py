@@ -64,3 +64,24 @@ def test_bad_arguments_are_one_line_errors():
         cal.build_args(["--models", "fc"])
     with pytest.raises(SystemExit):
         cal.build_args(["--per-category", "0"])
+
+
+def test_report_only_rewrites_the_table_from_the_rows(tmp_path):
+    key = {"weights": "cpu-long", "inputs": "depth", "per_category": 8}
+    rows = [
+        {
+            **key,
+            "model": "dpcg",
+            "item": i,
+            "full_lower": v,
+            "full_upper": v,
+            "sub1024": 2 * v,
+            "sub2048": 1.5 * v,
+            "cpu_seconds": 1.0,
+        }
+        for i, v in enumerate((0.3, 0.4, 0.5))
+    ]
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    summary = cal.run(cal.build_args(["--out", str(tmp_path), "--report-only"]))
+    assert list(summary) == ["dpcg"] and summary["dpcg"]["ratio1024"] == pytest.approx(2.0)
+    assert "| DPCG-Net | 3 |" in (tmp_path / "table.md").read_text()
