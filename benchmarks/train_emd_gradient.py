@@ -61,16 +61,19 @@ def coarse_clouds(weights: str, n: int, split: str, seed: int = 0):
 def measure(coarse: np.ndarray, truth: np.ndarray, readout: str) -> dict:
     from dpcgjax.losses import emd
 
-    fn = jax.jit(jax.value_and_grad(lambda a, b: emd(a, b, mode="train", readout=readout).sum()))
+    def loss(a, b):
+        per_pair = emd(a, b, mode="train", readout=readout)
+        return per_pair.sum(), per_pair
+
+    fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
     x, y = jnp.asarray(coarse), jnp.asarray(truth)
     jax.block_until_ready(fn(x, y))
     times = []
     for _ in range(3):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(x, y))
+        (_, values), grads = jax.block_until_ready(fn(x, y))
         times.append(time.perf_counter() - t0)
-    values = np.asarray(emd(x, y, mode="train", readout=readout))
-    grads = np.asarray(fn(x, y)[1])
+    values, grads = np.asarray(values), np.asarray(grads)
     ratios, cosines = [], []
     for b in range(len(coarse)):
         value, ref = exact_matching(coarse[b], truth[b])

@@ -30,13 +30,14 @@ SUBSETS = (1024, 2048)
 def pair_row(pred: np.ndarray, gt: np.ndarray, seed: int, subsets=SUBSETS) -> dict:
     """Full-resolution certified EMD x10 with its bracket, and exact EMD x10 on one seeded
     random subset per size in `subsets`, of one completion pred [N, 3] against gt [N, 3]."""
+    from dpcgjax.evaluation import _subsample
     from dpcgjax.losses import emd
 
     rng = np.random.default_rng(seed)
     row = {}
     for m in subsets:
-        i, j = rng.choice(len(pred), m, replace=False), rng.choice(len(gt), m, replace=False)
-        row[f"sub{m}"] = 10.0 * float(emd(pred[None, i], gt[None, j])[0])
+        pair = _subsample(pred, m, rng)[None], _subsample(gt, m, rng)[None]
+        row[f"sub{m}"] = 10.0 * float(emd(*pair)[0])
     c0 = time.process_time()
     t0 = time.perf_counter()
     out = emd(pred[None], gt[None], method="certified", return_bounds=True, progress=False)
@@ -157,12 +158,9 @@ def run(args) -> dict:
     path = out / "rows.jsonl"
     rows = read_rows(path)
     run_key = {"weights": args.weights, "inputs": args.inputs, "per_category": args.per_category}
-    for r in rows[:1]:
-        if {k: r.get(k) for k in run_key} != run_key:
-            raise SystemExit(
-                f"{path} holds rows of { ({k: r.get(k) for k in run_key}) }, not {run_key}: "
-                "use another --out"
-            )
+    found = {k: rows[0].get(k) for k in run_key} if rows else run_key
+    if found != run_key:
+        raise SystemExit(f"{path} holds rows of {found}, not {run_key}: use another --out")
     if not args.report_only:
         rows += score_missing(args, {(r["model"], r["item"]) for r in rows}, path, run_key)
     summary = {

@@ -1,4 +1,4 @@
-"""Shared test inputs: shape-like point clouds of known geometry.
+"""Shared test inputs (shape-like point clouds of known geometry) and the exact EMD reference.
 
 `benchmarks.bench_losses` times EMD on the same pairs that `tests/losses` checks it on.
 """
@@ -6,6 +6,8 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
 
 SHAPES = ("sphere", "torus", "box")
 
@@ -51,3 +53,10 @@ def surface_pair(
     else:
         y = 0.9 * y + shift * np.array([1.0, 0.5, 0.0]) + 0.02 * rng.normal(size=y.shape)
     return x.astype(np.float32), y.astype(np.float32)
+
+
+def lsa_emd(x: np.ndarray, y: np.ndarray) -> float:
+    """Independent reference for eq. 7: scipy's LSA on the float64 distances of one pair."""
+    cost = cdist(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    r, c = linear_sum_assignment(cost)
+    return float(cost[r, c].mean())

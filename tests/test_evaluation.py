@@ -3,14 +3,13 @@
 import jax
 import numpy as np
 import pytest
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
-from scipy.spatial.distance import cdist
 
 from dpcgjax.completion import map_batches
 from dpcgjax.data.partials import mask_partial, viewpoint_crop
 from dpcgjax.data.synthetic import CATEGORIES
 from dpcgjax.evaluation import EvalConfig, emd_points, emd_protocol, evaluate, masked_inputs
+from tests.helpers import lsa_emd
 
 N_INPUT = 48
 
@@ -51,12 +50,6 @@ def chamfer_paper(a, b):
     return cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()
 
 
-def exact_emd(a, b):
-    cost = cdist(a.astype(np.float64), b.astype(np.float64))
-    rows, cols = linear_sum_assignment(cost)
-    return cost[rows, cols].mean()
-
-
 def test_evaluate_matches_exact_references_per_category():
     k = 64
     partials, completes, labels = items(7, k)
@@ -69,7 +62,7 @@ def test_evaluate_matches_exact_references_per_category():
         EvalConfig(n_input=N_INPUT, eval_points=None, batch_size=3),
     )
     dense = [template(k) + p.max(0) for p in partials]
-    emd = np.array([10 * exact_emd(d, g) for d, g in zip(dense, completes)])
+    emd = np.array([10 * lsa_emd(d, g) for d, g in zip(dense, completes)])
     cd = np.array([1e3 * chamfer_paper(d, g) for d, g in zip(dense, completes)])
     for c in np.unique(labels):
         name = CATEGORIES[c]

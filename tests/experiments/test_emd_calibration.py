@@ -4,30 +4,22 @@ import json
 
 import numpy as np
 import pytest
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
 from experiments import emd_calibration as cal
-from tests.helpers import surface_pair
-
-
-def lsa_x10(a: np.ndarray, b: np.ndarray) -> float:
-    cost = cdist(a.astype(np.float64), b.astype(np.float64))
-    r, c = linear_sum_assignment(cost)
-    return 10.0 * cost[r, c].mean()
+from tests.helpers import lsa_emd, surface_pair
 
 
 def test_pair_row_brackets_the_exact_emd_and_scores_seeded_subsets():
     x, y = surface_pair("torus", 600, "far", seed=4)
     row = cal.pair_row(x, y, seed=3, subsets=(128, 256))
-    exact = lsa_x10(x, y)
+    exact = 10.0 * lsa_emd(x, y)
     assert row["full_lower"] <= exact * (1 + 1e-6)
     assert exact <= row["full_upper"] * (1 + 1e-6)
     assert (row["full_upper"] - row["full_lower"]) / row["full_upper"] < 0.01
     rng = np.random.default_rng(3)
     for m in (128, 256):
         i, j = rng.choice(600, m, replace=False), rng.choice(600, m, replace=False)
-        assert row[f"sub{m}"] == pytest.approx(lsa_x10(x[i], y[j]), rel=1e-5)
+        assert row[f"sub{m}"] == pytest.approx(10.0 * lsa_emd(x[i], y[j]), rel=1e-5)
 
 
 def test_summary_ratios_and_rank_correlation():

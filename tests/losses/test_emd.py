@@ -10,19 +10,14 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses import emd
-from tests.helpers import SHAPES, surface_pair
+from tests.helpers import SHAPES, lsa_emd, surface_pair
 
 E = importlib.import_module("dpcgjax.losses.emd")  # the module (the package exports the function)
 
 
 def exact(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Independent reference: scipy LSA on the float64 distance matrix, per pair -> [B]."""
-    out = []
-    for a, b in zip(x, y):
-        cost = cdist(np.asarray(a, np.float64), np.asarray(b, np.float64))
-        r, c = linear_sum_assignment(cost)
-        out.append(cost[r, c].mean())
-    return np.asarray(out)
+    """Independent reference: scipy LSA per pair (`lsa_emd`) -> [B]."""
+    return np.asarray([lsa_emd(a, b) for a, b in zip(x, y)])
 
 
 def batch(n: int, kinds=("near", "far"), shapes=SHAPES):

@@ -6,21 +6,14 @@ import pathlib
 
 import numpy as np
 import pytest
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses import emd
 from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
-from tests.helpers import surface_pair
+from tests.helpers import lsa_emd, surface_pair
 
 KINDS = ("good", "blob", "wrong", "partial", "surface")
-
-
-def exact(x, y):
-    cost = cdist(x.astype(np.float64), y.astype(np.float64))
-    r, c = linear_sum_assignment(cost)
-    return cost[r, c].mean()
 
 
 def completion_pair(kind: str, n: int, seed: int = 0):
@@ -70,7 +63,7 @@ def test_auction_assignment_is_a_permutation_and_the_bracket_holds():
     x, y = surface_pair("torus", 128, "far", seed=0)
     x, y = x - x.mean(0), y - x.mean(0)
     out = C.certified_pair(x, y, options_for("eval"))
-    check_certificate(x, y, out, exact(x, y))
+    check_certificate(x, y, out, lsa_emd(x, y))
 
 
 def test_complete_permutation_fills_unassigned_rows_exactly():
@@ -86,7 +79,7 @@ def test_certified_brackets_lsa_on_completion_pairs(kind, n):
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
     out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
-    check_certificate(x - c, y - c, out, exact(x, y))
+    check_certificate(x - c, y - c, out, lsa_emd(x, y))
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
 
 
@@ -95,7 +88,7 @@ def test_certified_method_brackets_exact_within_1pct():
     value, lower, upper = (
         float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
     )
-    ref = exact(x, y)
+    ref = lsa_emd(x, y)
     assert lower <= ref * (1 + 1e-6) <= upper * (1 + 1e-6) and value == upper
     assert (upper - lower) / upper <= 0.01, (lower, upper, ref)
 
@@ -105,7 +98,7 @@ def test_16384_points_against_lsa():
     # One bench pair at the paper's size against scipy's LSA (heavy: LSA of 16384 x 16384).
     x, y = surface_pair("sphere", 16384, "near", seed=0)
     cache = pathlib.Path("results/bench_losses_exact16384.json")
-    ref = json.loads(cache.read_text())["exact"][0] if cache.exists() else exact(x, y)
+    ref = json.loads(cache.read_text())["exact"][0] if cache.exists() else lsa_emd(x, y)
     value, lower, upper = (
         float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
     )
@@ -140,7 +133,7 @@ def test_best_columns_on_both_sides_is_the_double_c_transform_over_all_pairs():
     assert (f[:, None] + g[None, :] <= cost + 1e-5).all()
     # The second pass never loses: g >= -p, so the bound is at least the one-sided one.
     assert (g >= -price - 1e-5).all() and f.mean() + g.mean() >= f.mean() - price.mean() - 1e-6
-    assert f.mean() + g.mean() <= exact(x, y) + 1e-5
+    assert f.mean() + g.mean() <= lsa_emd(x, y) + 1e-5
 
 
 @pytest.mark.parametrize("tiles, group", [((64, 1024), 128), ((128, 16384), 512), ((50, 700), 96)])
@@ -199,7 +192,7 @@ def test_chain_repair_moves_mass_along_a_displacement_chain():
     assert np.array_equal(chains, np.arange(n))
     perm = C.complete_permutation(x, y, person, (idx, cost), chains=chains)
     value = np.linalg.norm(x - y[perm], axis=1).mean()
-    np.testing.assert_allclose(value, exact(x, y), rtol=1e-12)
+    np.testing.assert_allclose(value, lsa_emd(x, y), rtol=1e-12)
     # The neighbourhood of the unassigned row alone cannot reach the free column cheaply.
     near = C.complete_permutation(x, y, person, (idx, cost))
     assert np.linalg.norm(x - y[near], axis=1).mean() > value + 0.5
@@ -221,7 +214,7 @@ def test_shortest_path_completion_is_the_hungarian_optimum_with_a_tight_dual(sta
     perm, price = C.shortest_path_completion(full, cost, np.zeros(n), person)
     assert np.array_equal(np.sort(perm), np.arange(n))
     value = cost[np.arange(n), perm].mean()
-    np.testing.assert_allclose(value, exact(x, y), rtol=1e-12)
+    np.testing.assert_allclose(value, lsa_emd(x, y), rtol=1e-12)
     np.testing.assert_allclose(dual_lower_bound(x, y, price), value, rtol=1e-9)
 
 
@@ -232,7 +225,9 @@ def test_shortest_path_completion_moves_mass_along_a_displacement_chain():
     # within the noise); the method needs a state like the auction's.
     price = np.arange(n, dtype=np.float64)
     perm, _ = C.shortest_path_completion(idx, cost, price, person, tol=0.05)
-    np.testing.assert_allclose(np.linalg.norm(x - y[perm], axis=1).mean(), exact(x, y), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(x - y[perm], axis=1).mean(), lsa_emd(x, y), rtol=1e-12
+    )
 
 
 def test_shortest_path_completion_says_when_the_graph_has_no_perfect_matching():

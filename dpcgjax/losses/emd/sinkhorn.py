@@ -144,8 +144,7 @@ def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
     else:
         value = entropic_value(x, y, f, g, eps, tiles)
     if opts.readout == "debiased":
-        self_terms = [_entropic_pair(c, c, opts, solve_tiles, scale) for c in (x, y)]
-        value = value - 0.5 * (self_terms[0] + self_terms[1])
+        value = value - 0.5 * sum(_entropic_pair(c, c, opts, solve_tiles, scale) for c in (x, y))
     upper = (
         rounded_plan_bound(lax.stop_gradient(x), lax.stop_gradient(y), f, g, eps, tiles)
         if with_bounds
