@@ -19,8 +19,9 @@ setup:
 	.venv/bin/pip install -q --upgrade pip
 	.venv/bin/pip install -q -e '.[dev,bench]'
 
+# Two workers, one per core; a file's tests stay in one worker so its module fixtures build once.
 test:
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 lint:
 	.venv/bin/ruff check .
