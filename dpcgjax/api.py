@@ -8,6 +8,7 @@ view of a unit-sized object), and the completion is mapped back into the scan's 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pathlib
 from collections.abc import Sequence
@@ -189,6 +190,12 @@ def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:
             f"{sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})"
         )
     return path
+
+
+def weights_digest(name_or_path: str | pathlib.Path) -> str:
+    """The first 12 hex digits of the checkpoint file's SHA-1: results keyed by a weights name
+    (`"cpu-long"`) stay tied to the file that made them when the shipped file changes."""
+    return hashlib.sha1(resolve_checkpoint(name_or_path).read_bytes()).hexdigest()[:12]
 
 
 def load(name_or_path: str | pathlib.Path = DEFAULT_WEIGHTS, **kw) -> Completer:

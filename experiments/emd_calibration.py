@@ -153,11 +153,18 @@ def score_missing(args, done: set, path: pathlib.Path, run_key: dict) -> list[di
 
 
 def run(args) -> dict:
+    from dpcgjax.api import weights_digest
+
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "rows.jsonl"
     rows = read_rows(path)
-    run_key = {"weights": args.weights, "inputs": args.inputs, "per_category": args.per_category}
+    run_key = {
+        "weights": args.weights,
+        "weights_sha1": weights_digest(args.weights),
+        "inputs": args.inputs,
+        "per_category": args.per_category,
+    }
     found = {k: rows[0].get(k) for k in run_key} if rows else run_key
     if found != run_key:
         raise SystemExit(f"{path} holds rows of {found}, not {run_key}: use another --out")
@@ -168,9 +175,7 @@ def run(args) -> dict:
         for m in args.models
         if any(r["model"] == m for r in rows)
     }
-    (out / "results.json").write_text(
-        json.dumps({"weights": args.weights, "inputs": args.inputs, "models": summary}, indent=2)
-    )
+    (out / "results.json").write_text(json.dumps({**run_key, "models": summary}, indent=2))
     (out / "table.md").write_text(table(summary, args.weights, args.inputs))
     print((out / "table.md").read_text())
     return summary
@@ -198,7 +203,11 @@ def build_args(argv=None):
 
 
 def main(argv=None) -> None:
-    run(build_args(argv))
+    args = build_args(argv)
+    try:
+        run(args)
+    except FileNotFoundError as e:
+        raise SystemExit(f"emd_calibration: {e}") from None
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from dpcgjax.api import weights_digest
 from experiments import emd_calibration as cal
 from tests.helpers import lsa_emd, surface_pair
 
@@ -45,10 +46,21 @@ def test_rows_resume_and_refuse_another_run(tmp_path):
     path = tmp_path / "rows.jsonl"
     path.write_text(json.dumps({"model": "ned", "item": 0}) + "\n" + '{"model": "ned", "it')
     assert cal.read_rows(path) == [{"model": "ned", "item": 0}]  # a torn last line is dropped
-    path.write_text(json.dumps({"weights": "cpu", "inputs": "depth", "per_category": 8}) + "\n")
     args = cal.build_args(["--out", str(tmp_path), "--weights", "cpu-long"])
-    with pytest.raises(SystemExit, match="use another --out"):
-        cal.run(args)
+    key = {"inputs": "depth", "per_category": 8}
+    for other in (
+        {"weights": "cpu", "weights_sha1": weights_digest("cpu"), **key},
+        # same name, another file: the shipped weights were replaced since these rows
+        {"weights": "cpu-long", "weights_sha1": weights_digest("cpu"), **key},
+    ):
+        path.write_text(json.dumps(other) + "\n")
+        with pytest.raises(SystemExit, match="use another --out"):
+            cal.run(args)
+
+
+def test_unknown_weights_are_a_one_line_error(tmp_path):
+    with pytest.raises(SystemExit, match="no checkpoint at"):
+        cal.main(["--out", str(tmp_path), "--weights", "no-such-weights", "--report-only"])
 
 
 def test_bad_arguments_are_one_line_errors():
@@ -59,7 +71,12 @@ def test_bad_arguments_are_one_line_errors():
 
 
 def test_report_only_rewrites_the_table_from_the_rows(tmp_path):
-    key = {"weights": "cpu-long", "inputs": "depth", "per_category": 8}
+    key = {
+        "weights": "cpu-long",
+        "weights_sha1": weights_digest("cpu-long"),
+        "inputs": "depth",
+        "per_category": 8,
+    }
     rows = [
         {
             **key,
