@@ -276,14 +276,15 @@ def _certified_case(kind: str, n: int, root: str, queue) -> None:
     compiles), with wall and CPU time and the peak RSS."""
     import os
 
-    from benchmarks.emd_pairs import build_pair, load_pair
+    from benchmarks.emd_pairs import build_pair, load_pair, lsa_seconds
     from dpcgjax.losses import emd
 
     path = pathlib.Path(root)
     if (path / f"{kind}.npz").exists():
         x, y, ref = load_pair(path, kind, n)
+        ref_s = lsa_seconds(path, kind, n)
     else:
-        (x, y), ref = build_pair(kind), None
+        (x, y), ref, ref_s = build_pair(kind), None, None
         x, y = x[:n], y[:n]
     run = lambda: [
         float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
@@ -306,6 +307,7 @@ def _certified_case(kind: str, n: int, root: str, queue) -> None:
             gap=(upper - lower) / upper,
             lsa=ref,
             value_vs_lsa=None if ref is None else value / ref - 1.0,
+            lsa_s=ref_s,  # scipy's LSA on the same pair, timed when the cache was written
             time_s=seconds,
             cpu_s=cpu,
             first_call_s=first,

@@ -91,6 +91,12 @@ def load_pair(root: pathlib.Path, kind: str, n: int = N):
         return f["x"][:n], f["y"][:n], ref
 
 
+def lsa_seconds(root: pathlib.Path, kind: str, n: int = N) -> float | None:
+    """Wall seconds of the cached LSA solve of `kind` at n points (None if not cached)."""
+    with np.load(root / f"{kind}.npz") as f:
+        return f[f"lsa_s_{n}"].item() if f"lsa_s_{n}" in f else None
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="/tmp/emd_pairs")
