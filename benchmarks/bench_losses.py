@@ -272,8 +272,10 @@ def run_emd(quick: bool = False) -> list[dict]:
 
 
 def _certified_case(kind: str, n: int, root: str, queue) -> None:
-    """Child process: the certified solver on one completion pair (second call, the first
-    compiles), with wall and CPU time and the peak RSS."""
+    """Child process: the certified solver on one completion pair, with wall and CPU time
+    and the peak RSS. A one-round call first compiles the kernels (a second full solve
+    would double the cost of a row); graph widths that only later rounds reach compile
+    inside the timing."""
     import os
 
     from benchmarks.emd_pairs import build_pair, load_pair, lsa_seconds
@@ -286,12 +288,12 @@ def _certified_case(kind: str, n: int, root: str, queue) -> None:
     else:
         (x, y), ref, ref_s = build_pair(kind), None, None
         x, y = x[:n], y[:n]
-    run = lambda: [
-        float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True)
+    run = lambda **kw: [
+        float(v[0]) for v in emd(x[None], y[None], method="certified", return_bounds=True, **kw)
     ]
     t0 = time.perf_counter()
-    run()
-    first = time.perf_counter() - t0
+    run(rounds=1)
+    warmup = time.perf_counter() - t0
     c0, t0 = time.process_time(), time.perf_counter()
     value, lower, upper = run()
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -310,7 +312,7 @@ def _certified_case(kind: str, n: int, root: str, queue) -> None:
             lsa_s=ref_s,  # scipy's LSA on the same pair, timed when the cache was written
             time_s=seconds,
             cpu_s=cpu,
-            first_call_s=first,
+            warmup_s=warmup,  # the one-round call that compiled the kernels
             peak_rss_mb=_peak_rss_mb(),
             loadavg=os.getloadavg()[0],
         )
