@@ -278,13 +278,12 @@ def _certified_case(kind: str, n: int, root: str, queue) -> None:
     inside the timing."""
     import os
 
-    from benchmarks.emd_pairs import build_pair, load_pair, lsa_seconds
+    from benchmarks.emd_pairs import build_pair, load_pair
     from dpcgjax.losses import emd
 
     path = pathlib.Path(root)
     if (path / f"{kind}.npz").exists():
-        x, y, ref = load_pair(path, kind, n)
-        ref_s = lsa_seconds(path, kind, n)
+        x, y, ref, ref_s = load_pair(path, kind, n)
     else:
         (x, y), ref, ref_s = build_pair(kind), None, None
         x, y = x[:n], y[:n]

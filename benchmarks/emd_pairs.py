@@ -85,16 +85,11 @@ def lsa(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 
 def load_pair(root: pathlib.Path, kind: str, n: int = N):
-    """(x, y) of `kind` at n points from a saved npz, with its LSA value (None if not cached)."""
+    """(x, y) of `kind` at n points from a saved npz, with its LSA value and the wall seconds
+    that solve took (each None if not cached)."""
     with np.load(root / f"{kind}.npz") as f:
-        ref = f[f"lsa_{n}"].item() if f"lsa_{n}" in f else None
-        return f["x"][:n], f["y"][:n], ref
-
-
-def lsa_seconds(root: pathlib.Path, kind: str, n: int = N) -> float | None:
-    """Wall seconds of the cached LSA solve of `kind` at n points (None if not cached)."""
-    with np.load(root / f"{kind}.npz") as f:
-        return f[f"lsa_s_{n}"].item() if f"lsa_s_{n}" in f else None
+        ref, sec = (f[k].item() if k in f else None for k in (f"lsa_{n}", f"lsa_s_{n}"))
+        return f["x"][:n], f["y"][:n], ref, sec
 
 
 def main(argv=None) -> None:

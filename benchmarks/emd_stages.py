@@ -50,7 +50,7 @@ def main(argv=None) -> None:
     for name in STAGES:
         setattr(C, name, timed(name, getattr(C, name), log))
     for kind in kinds:
-        x, y, ref = load_pair(pathlib.Path("/tmp/emd_pairs"), kind, n)
+        x, y, ref, _ = load_pair(pathlib.Path("/tmp/emd_pairs"), kind, n)
         c = np.concatenate([x, y]).astype(np.float64).mean(0)
         log.clear()
         c0, t0 = time.process_time(), time.perf_counter()
