@@ -57,7 +57,10 @@ def cmd_complete(args) -> None:
     ]
     completer = load(args.weights, model=args.model)
     results, frames = completer.complete_with_frames(
-        clouds, normalization=args.normalization, progress=len(inputs) >= 4
+        clouds,
+        normalization=args.normalization,
+        progress=len(inputs) >= 4,
+        keep_input=args.keep_input,
     )
     for src, cloud, result, dst, frame in zip(inputs, clouds, results, outputs, frames):
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -123,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("--normalization", default="auto", choices=("auto", "bbox", "none"))
     c.add_argument("--mesh-points", type=int, default=16384, help="points sampled from mesh inputs")
+    c.add_argument(
+        "--keep-input",
+        action="store_true",
+        help="put the scan's own points into the output, each in place of its nearest "
+        "completion point",
+    )
     c.add_argument(
         "--render", default=None, help="also draw input and completion side by side into this PNG"
     )

@@ -21,6 +21,7 @@ from flax import traverse_util
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, map_batches
 from dpcgjax.data.pipeline import resample
+from dpcgjax.points import keep_observed
 
 MIN_POINTS = 32
 MIN_EXTENT = 0.05  # a cloud inside the training box but smaller than this is rescaled (`auto`)
@@ -145,27 +146,41 @@ class Completer:
         )
         return np.asarray(out["dense"])
 
-    def complete(self, clouds, *, normalization: str = "auto", seed: int = 0):
+    def complete(
+        self, clouds, *, normalization: str = "auto", seed: int = 0, keep_input: bool = False
+    ):
         """Completes one cloud [N, 3] or a list of clouds of different sizes.
 
         Accepts numpy or jax arrays (a [K, N, 3] array is K clouds). Returns [n_dense, 3]
-        float32 for one cloud, a list of them for a list.
+        float32 for one cloud, a list of them for a list. `keep_input=True` puts the scan's own
+        points into the output, each in place of its nearest completion point
+        (`points.keep_observed`; not the paper's network alone, so off by default).
         """
         single = getattr(clouds, "ndim", None) == 2
         if single or getattr(clouds, "ndim", None) == 3:
             clouds = np.asarray(clouds)
         result, _ = self.complete_with_frames(
-            [clouds] if single else list(clouds), normalization=normalization, seed=seed
+            [clouds] if single else list(clouds),
+            normalization=normalization,
+            seed=seed,
+            keep_input=keep_input,
         )
         return result[0] if single else result
 
     def complete_with_frames(
-        self, items: Sequence, *, normalization: str = "auto", seed: int = 0, progress: bool = False
+        self,
+        items: Sequence,
+        *,
+        normalization: str = "auto",
+        seed: int = 0,
+        progress: bool = False,
+        keep_input: bool = False,
     ) -> tuple[list[np.ndarray], list[Frame]]:
         """Like `complete` for a list, also returning the normalisation applied to each cloud."""
-        inputs, frames = [], []
+        inputs, frames, clouds = [], [], []
         for i, c in enumerate(items):
-            pts, frame = normalize(check_cloud(c, name=f"cloud {i}"), normalization)
+            clouds.append(check_cloud(c, name=f"cloud {i}"))
+            pts, frame = normalize(clouds[-1], normalization)
             # A fresh rng per cloud: a cloud completes the same alone or inside a list.
             inputs.append(resample(pts, self.n_input, np.random.default_rng(seed)))
             frames.append(frame)
@@ -175,7 +190,12 @@ class Completer:
             outs = map_batches(
                 self._predict, batch, self.batch_size, progress=progress, desc="complete"
             )
-        return [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)], frames
+        results = [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)]
+        if keep_input:
+            results = [
+                keep_observed(r, c, np.random.default_rng(seed)) for r, c in zip(results, clouds)
+            ]
+        return results, frames
 
 
 def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:

@@ -111,6 +111,11 @@ class EDConfig:
             raise ValueError(f"lr_kind must be one of {LR_KINDS}, got {self.lr_kind!r}")
         if self.train_emd not in TRAIN_EMDS:
             raise ValueError(f"train_emd must be one of {TRAIN_EMDS}, got {self.train_emd!r}")
+        if len(self.alpha_values) != len(self.alpha_boundaries) + 1:
+            raise ValueError(
+                f"alpha_values needs one value more than alpha_boundaries, got "
+                f"{len(self.alpha_values)} values for {len(self.alpha_boundaries)} boundaries"
+            )
         if self.train_grid is not None:
             gg = self.model.grid_size**2
             if not 1 <= self.train_grid <= gg:

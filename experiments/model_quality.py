@@ -94,6 +94,12 @@ def main(argv=None) -> None:
     p.add_argument(
         "--models", default="ned,dpcg", help="N-DPC (ned) and / or DPCG-Net (dpcg) of each weights"
     )
+    p.add_argument(
+        "--keep-input",
+        action="store_true",
+        help="score each model's output with the input's points kept in it (Completer's "
+        "keep_input) instead of the network's output alone",
+    )
     p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
     p.add_argument("--out", default="results/model_quality")
     p.add_argument(
@@ -132,9 +138,11 @@ def main(argv=None) -> None:
                 floor, completes, labels, args.eval_points
             )
         for (name, model), completer in completers.items():
-            row = score(completer.complete(list(inputs)), completes, labels, args.eval_points)
-            results["inputs"][tag][f"{name} {model}"] = row
-            print(tag, name, model, {k: round(v["mean"], 4) for k, v in row.items()})
+            outs = completer.complete(list(inputs), keep_input=args.keep_input)
+            row = score(outs, completes, labels, args.eval_points)
+            label = f"{name} {model}" + (" + input kept" if args.keep_input else "")
+            results["inputs"][tag][label] = row
+            print(tag, label, {k: round(v["mean"], 4) for k, v in row.items()})
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))

@@ -3,7 +3,7 @@ validation set (issue 11: learning rate and warm-up, batch size, the alpha sched
 augmentation).
 
     python -m experiments.recipe_study [--config cpu-long] [--minutes 20] [--scratch]
-        [--init-from NAME_OR_PATH] [--variants base,lr-x3,...] [--n-val 64]
+        [--init-from NAME_OR_PATH] [--lr LR] [--variants base,lr-x3,...] [--n-val 64]
 
 Each variant is the preset with a few fields changed (`VARIANTS`). It starts from the preset's
 `init_from` weights (a fresh optimiser), or from scratch with `--scratch`, and trains with a
@@ -45,6 +45,10 @@ VARIANTS: dict[str, tuple[str, Callable[[C.EDConfig], C.EDConfig]]] = {
         lambda c: dataclasses.replace(
             c, alpha_boundaries=(20, 40, 60), alpha_values=(0.01, 0.1, 0.5, 1.0)
         ),
+    ),
+    "alpha-x4": (
+        "eq. 1's alpha x4 (the dense CD term weighs as much as the coarse EMD)",
+        lambda c: dataclasses.replace(c, alpha_values=tuple(4 * a for a in c.alpha_values)),
     ),
     "no-augment": (
         "augmentation off",
@@ -143,6 +147,8 @@ def run(args) -> dict:
         base = dataclasses.replace(base, data=dataclasses.replace(base.data, root=args.data))
     if args.init_from:
         base = dataclasses.replace(base, init_from=args.init_from)
+    if args.lr:
+        base = dataclasses.replace(base, lr=args.lr)
     variants = parse_variants(args.variants, args.scratch)
     ref = score_config(base, args.n_val, args.eval_points)
     runs = pathlib.Path(args.runs) / ("recipe-scratch" if args.scratch else "recipe")
@@ -175,7 +181,8 @@ def run(args) -> dict:
     headers = ["variant", "change", "steps", "samples", "train loss (end)", "EMD x10"]
     table = output.markdown_table([*headers, "CD-L1 x1e3", "load"], rows)
     notes = [
-        f"Preset `{base.name}` ({base.data.root or 'the embedded set'}), {start}; each variant "
+        f"Preset `{base.name}` ({base.data.root or 'the embedded set'}), {start}, base learning "
+        f"rate {base.lr:g}; each variant "
         f"trained for {args.minutes:g} minutes of its training loop (compile included), with a "
         f"{WARMUP_STEPS}-step warm-up and then a constant learning rate; its last parameters "
         "scored.",
@@ -218,6 +225,9 @@ def build_args(argv=None):
         metavar="NAME_OR_PATH",
         help="the weights every variant starts from (default: the preset's init_from)",
     )
+    p.add_argument(
+        "--lr", type=float, default=None, help="the base learning rate (default: the preset's)"
+    )
     default = ",".join(n for n in VARIANTS if n not in SCRATCH_ONLY)
     p.add_argument("--variants", default=default, help="comma-separated subset of VARIANTS")
     p.add_argument("--n-val", type=int, default=64, help="validation shapes")
@@ -227,6 +237,8 @@ def build_args(argv=None):
     args = p.parse_args(argv)
     if args.minutes <= 0:
         p.error(f"--minutes must be > 0, got {args.minutes:g}")
+    if args.lr is not None and args.lr <= 0:
+        p.error(f"--lr must be > 0, got {args.lr:g}")
     return args
 
 

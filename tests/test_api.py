@@ -189,6 +189,18 @@ def test_completer_accepts_jax_arrays(tiny_weights):
     assert len(both) == 2 and both[0].shape == (ed_cfg.model.n_dense, 3)
 
 
+def test_keep_input_puts_the_scan_into_the_completion_in_its_own_frame(tiny_weights):
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    completer = Completer(ed_params, ed_cfg, g_params, gan_cfg, batch_size=2)
+    cloud = np.random.default_rng(0).uniform(2.0, 3.0, (40, 3)).astype(np.float32)
+    assert 2 * len(cloud) <= ed_cfg.model.n_dense  # under keep_observed's share: all kept
+    plain = completer.complete(cloud)
+    kept = completer.complete(cloud, keep_input=True)
+    assert kept.shape == plain.shape and kept.dtype == np.float32
+    assert {tuple(r) for r in kept[:40].tolist()} == {tuple(r) for r in cloud.tolist()}
+    assert {tuple(r) for r in kept[40:].tolist()} <= {tuple(r) for r in plain.tolist()}
+
+
 def test_tiny_scale_clouds_complete_in_their_own_frame(tiny_weights):
     """A cloud at a 1e-5 scale lies inside the training box, but is not a unit-sized object:
     it is rescaled, and the completion comes back at the cloud's own scale and place."""

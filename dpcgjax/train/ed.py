@@ -303,6 +303,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="override where the cosine decay ends (or the staircase period); a new run's setting",
     )
     p.add_argument("--lr", type=float, default=None, help="override the peak learning rate")
+    p.add_argument(
+        "--alpha",
+        type=float,
+        default=None,
+        help="a constant eq. 1 alpha (the dense CD's weight) instead of the preset's schedule; "
+        "a new run's setting",
+    )
     p.add_argument("--batch-size", type=int, default=None, help="override the batch size")
     p.add_argument(
         "--train-grid",
@@ -333,7 +340,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="multi-host: call jax.distributed.initialize() first",
     )
     args = p.parse_args(argv)
-    for flag in ("max_minutes", "lr", "batch_size", "train_grid"):
+    for flag in ("max_minutes", "lr", "alpha", "batch_size", "train_grid"):
         if (v := getattr(args, flag)) is not None and v <= 0:
             p.error(f"--{flag.replace('_', '-')} must be > 0, got {v:g}")
     return args
@@ -360,6 +367,8 @@ def config_from_args(args: argparse.Namespace) -> C.EDConfig:
 
         cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
     changes = {field: v for flag, field in FIELD_FLAGS.items() if (v := getattr(args, flag))}
+    if args.alpha:
+        changes.update(alpha_boundaries=(), alpha_values=(args.alpha,))
     return dataclasses.replace(cfg, **changes)
 
 

@@ -176,3 +176,15 @@ def test_train_grid_folds_a_fresh_subset_each_step_and_trains(tiny_ed_cfg):
     # the same coarse EMD; the dense CD sees 1 / g^2 of the points
     assert float(sub["emd_coarse"]) == pytest.approx(float(full["emd_coarse"]), rel=1e-5)
     assert np.isfinite(float(sub["cd_dense"])) and float(sub["cd_dense"]) != float(full["cd_dense"])
+
+
+def test_alpha_flag_sets_a_constant_weight_and_schedules_stay_consistent():
+    cfg = ed.config_from_args(ed.parse_args(["--config", "cpu", "--alpha", "4"]))
+    schedule = ed.alpha_schedule(cfg)
+    assert [float(schedule(s)) for s in (0, 150, 10**6)] == [4.0, 4.0, 4.0]
+    paper = ed.alpha_schedule(C.preset("cpu")[0])  # the preset's steps are untouched without it
+    assert [float(paper(s)) for s in (0, 150, 300, 450)] == pytest.approx([0.01, 0.1, 0.5, 1.0])
+    with pytest.raises(SystemExit):
+        ed.parse_args(["--alpha", "-1"])
+    with pytest.raises(ValueError, match="one value more"):
+        dataclasses.replace(cfg, alpha_boundaries=(10,), alpha_values=(1.0,))

@@ -19,6 +19,9 @@ def test_variants_change_what_they_say_and_run_until_the_time_limit():
     assert rs.study_config(base, "base", scratch=True).init_from is None
     alpha = rs.study_config(base, "alpha-paper", scratch=False)
     assert alpha.alpha_values[0] == 0.01 and len(alpha.alpha_boundaries) == 3
+    alpha4 = rs.study_config(base, "alpha-x4", scratch=False)
+    assert alpha4.alpha_values == tuple(4 * a for a in base.alpha_values)
+    assert alpha4.alpha_boundaries == base.alpha_boundaries
     with pytest.raises(ValueError, match="--scratch"):
         rs.study_config(dataclasses.replace(base, init_from=None), "base", scratch=False)
 
@@ -31,11 +34,13 @@ def test_bad_variants_are_refused_in_one_line():
     assert rs.parse_variants("paper-widths,base", scratch=True) == ["paper-widths", "base"]
     with pytest.raises(SystemExit):
         rs.build_args(["--minutes", "0"])
+    with pytest.raises(SystemExit):
+        rs.build_args(["--lr", "-1e-4"])
 
 
 def test_study_trains_each_variant_once_and_scores_it(tmp_path, tiny_root):
     argv = ["--config", "tiny", "--data", str(tiny_root), "--minutes", "0.0005", "--scratch"]
-    argv += ["--variants", "base,lr-x3", "--n-val", "4", "--eval-points", "64"]
+    argv += ["--variants", "base,lr-x3", "--n-val", "4", "--eval-points", "64", "--lr", "2e-4"]
     argv += ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]
     first = rs.run(rs.build_args(argv))
     assert list(first) == ["base", "lr-x3"]
@@ -43,7 +48,7 @@ def test_study_trains_each_variant_once_and_scores_it(tmp_path, tiny_root):
         assert row["steps"] >= 1 and np.isfinite(row["emd_x10"]) and row["cd_l1_x1e3"] > 0
     runs = tmp_path / "runs" / "recipe-scratch"
     lrs = {n: json.loads((runs / n / "config.json").read_text())["lr"] for n in first}
-    assert lrs["lr-x3"] == pytest.approx(3 * lrs["base"])
+    assert lrs["base"] == pytest.approx(2e-4) and lrs["lr-x3"] == pytest.approx(6e-4)
     table = (tmp_path / "out" / "recipe_study-scratch" / "table.md").read_text()
     assert "| lr-x3 | learning rate x3 |" in table
     # a second call scores the finished variants without training them again
