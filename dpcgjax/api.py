@@ -19,9 +19,8 @@ import numpy as np
 from flax import traverse_util
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch, map_batches
+from dpcgjax.completion import complete_batch, keep_observed, map_batches
 from dpcgjax.data.pipeline import resample
-from dpcgjax.points import keep_observed
 
 MIN_POINTS = 32
 MIN_EXTENT = 0.05  # a cloud inside the training box but smaller than this is rescaled (`auto`)
@@ -154,7 +153,7 @@ class Completer:
         Accepts numpy or jax arrays (a [K, N, 3] array is K clouds). Returns [n_dense, 3]
         float32 for one cloud, a list of them for a list. `keep_input=True` puts the scan's own
         points into the output, each in place of its nearest completion point
-        (`points.keep_observed`; not the paper's network alone, so off by default).
+        (`completion.keep_observed`; not the paper's network alone, so off by default).
         """
         single = getattr(clouds, "ndim", None) == 2
         if single or getattr(clouds, "ndim", None) == 3:

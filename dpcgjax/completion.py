@@ -12,11 +12,14 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial import cKDTree
 from tqdm.auto import tqdm
 
 from dpcgjax.config import GANConfig, ModelConfig
 from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.models.generator import Generator
+
+KNN = 16  # keep_observed: nearest completion points each scan point may replace
 
 
 def encode(
@@ -97,3 +100,57 @@ def map_batches(
         padded = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
         out.append(np.asarray(fn(inputs[padded]))[: len(idx)])
     return np.concatenate(out)
+
+
+def keep_observed(
+    dense: np.ndarray, observed: np.ndarray, rng: np.random.Generator, max_share: float = 0.5
+) -> np.ndarray:
+    """A completion with the scan's own points in it: each scan point takes the place of its
+    nearest completion point, so the size and the density stay those of ``dense``.
+
+    The network regenerates the visible part too, and less exactly than the scan measured it;
+    keeping the measured points is the usual input-preservation step of completion methods.
+    Replacing the nearest points (not random ones) keeps the observed region from holding
+    both clouds at double density. Not part of the paper's DPCG-Net, so it is opt-in
+    (``Completer.complete(keep_input=True)``).
+
+    Args:
+      dense: ``[n, 3]`` the completion.
+      observed: ``[K, 3]`` the partial scan, in the same frame. Duplicate rows count once.
+      rng: draws the scan points kept past the cap, and the order in which scan points claim
+        their nearest completion point (a claimed point goes to the next scan point's
+        second nearest, and so on; past ``KNN`` neighbours a random free one).
+      max_share: at most this share of the output is scan points (a random subset of the scan
+        past it), so a dense scan cannot crowd out the completed part.
+
+    Returns:
+      ``[n, 3]`` (dense's dtype): ``min(K', max_share n)`` scan points (K' distinct), then the
+      completion points not replaced, in their original order.
+    """
+    dense, observed = np.asarray(dense), np.unique(np.asarray(observed), axis=0)
+    if dense.ndim != 2 or dense.shape[1] != 3 or observed.ndim != 2 or observed.shape[1] != 3:
+        raise ValueError(
+            f"keep_observed expects [n, 3] and [K, 3] clouds, got {list(dense.shape)} and "
+            f"{list(observed.shape)}"
+        )
+    if not 0.0 <= max_share <= 1.0:
+        raise ValueError(f"keep_observed: max_share must lie in [0, 1], got {max_share!r}")
+    n = len(dense)
+    k = min(len(observed), int(max_share * n))
+    kept = observed[rng.permutation(len(observed))[:k]]
+    taken = np.zeros(n, bool)
+    if k:
+        _, near = cKDTree(dense).query(kept, k=min(KNN, n))
+        near = near.reshape(k, -1)
+        owner = np.full(k, -1)
+        for col in near.T:  # each round, a free scan point claims its next nearest
+            free = np.flatnonzero(owner < 0)
+            cand = col[free]
+            cand_free = ~taken[cand]
+            first = np.unique(cand[cand_free], return_index=True)[1]
+            winners = free[np.flatnonzero(cand_free)[first]]
+            owner[winners] = col[winners]
+            taken[col[winners]] = True
+        left = np.flatnonzero(owner < 0)
+        taken[rng.choice(np.flatnonzero(~taken), len(left), replace=False)] = True
+    return np.concatenate([kept.astype(dense.dtype), dense[~taken]])

@@ -1,9 +1,9 @@
-"""`dpcgjax.points.keep_observed`: the scan's own points merged into a completion."""
+"""`dpcgjax.completion.keep_observed`: the scan's own points merged into a completion."""
 
 import numpy as np
 import pytest
 
-from dpcgjax.points import keep_observed
+from dpcgjax.completion import keep_observed
 
 
 def _rows(a):
