@@ -130,15 +130,18 @@ def test_categories_come_from_the_pcn_table():
 
 # Digests of the base generators' first four models per category (params, vertices rounded to
 # 1e-6, faces), taken with the generators that built the embedded set and its committed results.
+# The rounded vertices get +0.0: a coordinate that is 0 up to rounding comes out +-1e-17
+# depending on the BLAS kernel (trimesh turns primitives with an SVD), and -0.0 and 0.0 hash
+# differently.
 BASE_DIGESTS = {
-    "airplane": "fef4147f597fd5ea",
+    "airplane": "8711b7db5d827985",
     "cabinet": "85d3416e3123788c",
     "car": "c47634977edb839d",
-    "chair": "1885729fdff6fb5b",
-    "lamp": "224979a4fd099a58",
-    "sofa": "17527c3bd2977bd0",
-    "table": "743f06e7e491b159",
-    "watercraft": "4ab98d0cba19c22b",
+    "chair": "cb97a463a01ebf6d",
+    "lamp": "c5891b2f43e3a3d8",
+    "sofa": "c723c5d12f8d99f4",
+    "table": "6992077746f3c0ae",
+    "watercraft": "30c0a0e458ab5966",
 }
 
 
@@ -153,7 +156,7 @@ def test_base_variety_is_unchanged(category):
         )
         mesh = syn.build_mesh(category, params)
         h.update(json.dumps(params, sort_keys=True).encode())
-        h.update(np.round(np.asarray(mesh.vertices), 6).tobytes())
+        h.update((np.round(np.asarray(mesh.vertices), 6) + 0.0).tobytes())
         h.update(np.asarray(mesh.faces, np.int64).tobytes())
     assert h.hexdigest()[:16] == BASE_DIGESTS[category]
 
