@@ -11,6 +11,7 @@ their completions from two viewpoints.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import pathlib
 
@@ -53,15 +54,27 @@ def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
     return out
 
 
-def real_scans_figure(completers: dict, path: pathlib.Path) -> None:
-    """Each demo scan beside each named Completer's output, from the front and turned 90 degrees."""
+def figure_columns(completers: dict, keep_input: bool = False) -> dict:
+    """name -> a function from a list of scans to their completions: each Completer, and beside
+    it the same model with the scan's points kept (`keep_input`) when asked."""
+    columns = {}
+    for name, completer in completers.items():
+        columns[name] = completer.complete
+        if keep_input:
+            columns[f"{name} + input kept"] = functools.partial(completer.complete, keep_input=True)
+    return columns
+
+
+def real_scans_figure(columns: dict, path: pathlib.Path) -> None:
+    """Each demo scan beside each column's completion (`figure_columns`), from the front and
+    turned 90 degrees."""
     from dpcgjax.io import read_points
     from dpcgjax.viz import plot_clouds
 
     scans = sorted(DEMO.glob("*.pcd"))
     clouds = [read_points(p) for p in scans]
-    names = list(completers)
-    completions = {n: c.complete(clouds) for n, c in completers.items()}
+    names = list(columns)
+    completions = {n: complete(clouds) for n, complete in columns.items()}
     turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
     rows, titles = [], []
     for i, (scan, cloud) in enumerate(zip(scans, clouds)):
@@ -101,6 +114,11 @@ def main(argv=None) -> None:
         "keep_input) instead of the network's output alone",
     )
     p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
+    p.add_argument(
+        "--figure-keep-input",
+        action="store_true",
+        help="beside each weights' column of the real-scans figure, one with the scan kept in it",
+    )
     p.add_argument("--out", default="results/model_quality")
     p.add_argument(
         "--figure-only", action="store_true", help="draw the real-scans figure, score nothing"
@@ -121,7 +139,8 @@ def main(argv=None) -> None:
     figure_model = "dpcg" if "dpcg" in models else models[0]  # the real scans' completions
     if args.figure_only:
         completers = {n: load(n, model=figure_model) for n in names}
-        real_scans_figure(completers, pathlib.Path(args.figure))
+        columns = figure_columns(completers, args.figure_keep_input)
+        real_scans_figure(columns, pathlib.Path(args.figure))
         print(f"wrote {args.figure}")
         return
     partials, masked80, completes, labels = test_inputs(args.per_category)
@@ -168,7 +187,7 @@ def main(argv=None) -> None:
     print(f"wrote {out}/table.md")
     if args.figure:
         chosen = {n: completers[n, figure_model] for n in names}
-        real_scans_figure(chosen, pathlib.Path(args.figure))
+        real_scans_figure(figure_columns(chosen, args.figure_keep_input), pathlib.Path(args.figure))
         print(f"wrote {args.figure}")
 
 

@@ -1,10 +1,29 @@
 import os
 import pathlib
+import shutil
+import tempfile
 
 import pytest
 
 # Fast CPU compiles in tests (flax examples do the same).
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+
+def _share_compiled_programs() -> str | None:
+    """One persistent compilation cache for the whole run, made here in the first process (the
+    xdist controller) and inherited through the environment by the workers and by every
+    subprocess a test starts: the same programs (the tiny model's steps, the CLI's evaluations)
+    compile once instead of once per worker, test and child. An existing
+    JAX_COMPILATION_CACHE_DIR is used as it is (and kept). Returns the folder made, if any."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return None
+    path = tempfile.mkdtemp(prefix="dpcgjax-test-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+    return path
+
+
+_CACHE_MADE = _share_compiled_programs()
 
 import jax  # noqa: E402
 
@@ -50,3 +69,8 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "heavy" in item.keywords:
             item.add_marker(skip)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_MADE is not None:  # only the process that made the folder removes it
+        shutil.rmtree(_CACHE_MADE, ignore_errors=True)

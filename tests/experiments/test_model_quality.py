@@ -28,11 +28,34 @@ def test_score_matches_independent_references():
     assert out["emd_x10"]["mean"] == pytest.approx(np.mean(em), rel=1e-4)
 
 
-def test_figure_only_draws_the_real_scans_and_scores_nothing(tmp_path):
+def test_figure_only_draws_the_real_scans_and_scores_nothing(tmp_path, monkeypatch):
+    from dpcgjax import viz
+    from dpcgjax.io import read_points
     from experiments import model_quality
 
+    drawn = {}
+    plot = viz.plot_clouds
+
+    def spy(rows, titles, path):
+        drawn.update(rows=rows, titles=titles)
+        plot(rows, titles, path)
+
+    monkeypatch.setattr(viz, "plot_clouds", spy)
     fig, out = tmp_path / "scans.png", tmp_path / "mq"
     model_quality.main(
-        ["--weights", "cpu", "--figure", str(fig), "--figure-only", "--out", str(out)]
+        ["--weights", "cpu", "--figure", str(fig), "--figure-only", "--figure-keep-input"]
+        + ["--out", str(out)]
     )
     assert fig.stat().st_size > 10_000 and not out.exists()
+    scans = sorted(model_quality.DEMO.glob("*.pcd"))
+    assert len(drawn["rows"]) == len(scans)
+    assert drawn["titles"][0][:3] == [
+        f"{scans[0].stem} scan ({len(read_points(scans[0]))} pts), front",
+        "cpu, front",
+        "cpu + input kept, front",
+    ]
+    # the kept column holds every scan point (in the figure's frame); the plain one does not
+    for row in drawn["rows"]:
+        scan, plain, kept = (np.asarray(a, np.float64) for a in row[:3])
+        assert cKDTree(kept).query(scan)[0].max() < 1e-5
+        assert cKDTree(plain).query(scan)[0].max() > 1e-3
