@@ -165,9 +165,12 @@ def run(args) -> dict:
         "inputs": args.inputs,
         "per_category": args.per_category,
     }
+    # the file's SHA-1 decides, not its name: rows of a weights file that was shipped once go on
+    # from its copy (e.g. `git show REV:dpcgjax/weights/cpu-long.npz`), under their first name
     found = {k: rows[0].get(k) for k in run_key} if rows else run_key
-    if found != run_key:
+    if any(found[k] != run_key[k] for k in ("weights_sha1", "inputs", "per_category")):
         raise SystemExit(f"{path} holds rows of {found}, not {run_key}: use another --out")
+    run_key["weights"] = found["weights"]
     if not args.report_only:
         rows += score_missing(args, {(r["model"], r["item"]) for r in rows}, path, run_key)
     summary = {
@@ -176,7 +179,7 @@ def run(args) -> dict:
         if any(r["model"] == m for r in rows)
     }
     (out / "results.json").write_text(json.dumps({**run_key, "models": summary}, indent=2))
-    (out / "table.md").write_text(table(summary, args.weights, args.inputs))
+    (out / "table.md").write_text(table(summary, run_key["weights"], args.inputs))
     print((out / "table.md").read_text())
     return summary
 

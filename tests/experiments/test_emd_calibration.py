@@ -58,6 +58,21 @@ def test_rows_resume_and_refuse_another_run(tmp_path):
             cal.run(args)
 
 
+def test_rows_go_on_under_another_name_of_the_same_file(tmp_path):
+    from dpcgjax.api import resolve_checkpoint
+
+    key = {"inputs": "depth", "per_category": 8, "model": "ned", "item": 0}
+    row = {"weights": "cpu-long", "weights_sha1": weights_digest("cpu-long"), **key}
+    row.update(full_lower=0.5, full_upper=0.5, sub1024=0.6, sub2048=0.55, cpu_seconds=1.0)
+    (tmp_path / "rows.jsonl").write_text(json.dumps(row) + "\n")
+    copy = tmp_path / "copy.npz"
+    copy.write_bytes(resolve_checkpoint("cpu-long").read_bytes())
+    args = ["--out", str(tmp_path), "--weights", str(copy), "--report-only"]
+    summary = cal.run(cal.build_args(args))
+    assert summary["ned"]["n"] == 1
+    assert "cpu-long weights" in (tmp_path / "table.md").read_text()
+
+
 def test_unknown_weights_are_a_one_line_error(tmp_path):
     with pytest.raises(SystemExit, match="no checkpoint at"):
         cal.main(["--out", str(tmp_path), "--weights", "no-such-weights", "--report-only"])
