@@ -5,8 +5,10 @@ import tempfile
 
 import pytest
 
-# Fast CPU compiles in tests (flax examples do the same).
+# Fast CPU compiles in tests (flax examples do the same); through the environment so that the
+# subprocesses tests start (CLI, notebook kernel, two-device and two-process runs) compile fast too.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 
 def _share_compiled_programs() -> str | None:

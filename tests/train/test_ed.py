@@ -91,7 +91,7 @@ def test_overfits_four_clouds(xla_optimized):
     state = ed.create_train_state(cfg, jax.random.key(0))
     step = ed.make_train_step(cfg)
     before = _eq1(state, batch, 512)
-    for _ in range(150):  # the ratio is past 8x by 150 steps and flat after
+    for _ in range(100):  # the ratio is past 6x by 100 steps (5.7x at 80, 7.2x at 150)
         state, m = step(state, batch)
     after = _eq1(state, batch, 512)
     assert np.isfinite(float(m["loss"]))
