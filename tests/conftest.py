@@ -27,9 +27,7 @@ def _share_compiled_programs() -> str | None:
 
 _CACHE_MADE = _share_compiled_programs()
 
-import jax  # noqa: E402
-
-jax.config.update("jax_disable_most_optimizations", True)
+import jax  # noqa: E402  (it reads JAX_DISABLE_MOST_OPTIMIZATIONS above)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

@@ -94,6 +94,7 @@ def test_certified_method_brackets_exact_within_1pct():
 
 
 @pytest.mark.heavy
+@pytest.mark.usefixtures("xla_optimized")  # minutes of solver loops: the compile pays for itself
 def test_16384_points_against_lsa():
     # One bench pair at the paper's size against scipy's LSA (heavy: LSA of 16384 x 16384).
     x, y = surface_pair("sphere", 16384, "near", seed=0)
@@ -107,6 +108,7 @@ def test_16384_points_against_lsa():
 
 
 @pytest.mark.heavy
+@pytest.mark.usefixtures("xla_optimized")
 @pytest.mark.parametrize("kind", KINDS)
 def test_16384_points_certificate_on_completion_pairs(kind):
     # At the paper's size LSA takes minutes per pair; the certificate is checked instead: a
