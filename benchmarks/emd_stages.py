@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmarks.emd_pairs import load_pair
 from dpcgjax.losses.emd import certified as C
-from dpcgjax.losses.emd.options import options_for
+from dpcgjax.losses.emd.options import EMDOptions, options_for
 
 STAGES = ("coarse_guide", "candidate_sets", "auction", "complete_permutation", "best_columns")
 STAGES += ("_graph", "add_edges", "slack", "chain_rows", "shortest_path_completion")
@@ -40,12 +40,30 @@ def timed(name, fn, log):
     return run
 
 
+def _value(default, text: str):
+    """`text` as the type of an option's default; a bool takes 1/0, true/false, yes/no
+    (bool("0") would be True)."""
+    if isinstance(default, bool):
+        if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
+            raise SystemExit(f"a boolean option takes 1 or 0, got {text!r}")
+        return text.lower() in ("1", "true", "yes")
+    return type(default)(text)
+
+
+def parse_options(args: list[str]) -> EMDOptions:
+    """The eval preset with the `name=value` items of `args` as overrides."""
+    base = options_for("eval")
+    over = dict(a.split("=", 1) for a in args if "=" in a)
+    unknown = sorted(k for k in over if not hasattr(base, k))
+    if unknown:
+        raise SystemExit(f"unknown EMD option(s) {unknown}")
+    return options_for("eval", **{k: _value(getattr(base, k), v) for k, v in over.items()})
+
+
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     n, kinds = int(argv[0]), [a for a in argv[1:] if "=" not in a]
-    base = options_for("eval")
-    over = dict(a.split("=") for a in argv[1:] if "=" in a)
-    opts = options_for("eval", **{k: type(getattr(base, k))(v) for k, v in over.items()})
+    opts = parse_options(argv[1:])
     log = collections.defaultdict(list)
     for name in STAGES:
         setattr(C, name, timed(name, getattr(C, name), log))

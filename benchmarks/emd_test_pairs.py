@@ -1,6 +1,8 @@
 """The certified EMD's bracket, rounds and time on the heavy tests' 16384-point pairs.
 
-    PYTHONPATH=. python -m benchmarks.emd_test_pairs [KIND ...]   # default: every kind once
+    PYTHONPATH=. python -m benchmarks.emd_test_pairs [KIND ...] [option=value ...]
+
+With no KIND, every kind once; `option=value` overrides an `EMDOptions` field (e.g. k_grow=64).
 
 Kinds are those of `tests.losses.test_emd_certified.completion_pair` (good, blob, wrong,
 partial, surface), solved in the order given in one process, so a kind named twice shows its
@@ -15,16 +17,17 @@ import time
 
 import numpy as np
 
+from benchmarks.emd_stages import parse_options
 from dpcgjax.losses.emd import certified
-from dpcgjax.losses.emd.options import options_for
+from dpcgjax.losses.emd.options import EMDOptions
 from tests.losses.test_emd_certified import KINDS, completion_pair
 
 
-def solve(kind: str, n: int, gap: float) -> dict:
+def solve(kind: str, n: int, opts: EMDOptions) -> dict:
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
     t0, p0 = time.perf_counter(), time.process_time()
-    out = certified.certified_pair(x - c, y - c, options_for("eval", gap=gap))
+    out = certified.certified_pair(x - c, y - c, opts)
     wall, cpu = time.perf_counter() - t0, time.process_time() - p0
     bracket = (out.upper - out.lower) / out.upper
     return dict(
@@ -40,13 +43,18 @@ def solve(kind: str, n: int, gap: float) -> dict:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("kinds", nargs="*", default=list(KINDS), choices=KINDS)
+    p.add_argument("items", nargs="*", help=f"kinds ({', '.join(KINDS)}) and option=value")
     p.add_argument("--n", type=int, default=16384)
     p.add_argument("--gap", type=float, default=0.01, help="the bracket to stop at")
     args = p.parse_args(argv)
+    kinds = [a for a in args.items if "=" not in a] or list(KINDS)
+    bad = sorted(set(kinds) - set(KINDS))
+    if bad:
+        p.error(f"unknown kind(s) {bad}; kinds are {list(KINDS)}")
+    opts = parse_options([f"gap={args.gap}"] + [a for a in args.items if "=" in a])
     print(f"load average at the start: {os.getloadavg()[0]:.2f}")
-    for kind in args.kinds:
-        r = solve(kind, args.n, args.gap)
+    for kind in kinds:
+        r = solve(kind, args.n, opts)
         print(
             f"{kind}: lower {r['lower']:.6f} upper {r['upper']:.6f} bracket "
             f"{100 * r['bracket']:.2f} % rounds {r['rounds']} wall {r['wall']:.1f} s "

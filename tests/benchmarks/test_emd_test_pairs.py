@@ -16,3 +16,15 @@ def test_prints_each_kind_with_a_bracket_within_the_gap(capsys):
             float(v) for v in re.findall(r"(?:lower|upper|bracket) ([\d.]+)", ln)
         )
         assert 0 < lower <= upper and bracket <= 1.0
+
+
+def test_options_parse_bools_and_refuse_unknown_names():
+    import pytest
+
+    from benchmarks.emd_stages import parse_options
+
+    assert parse_options(["path_repair=0"]).path_repair is False
+    assert parse_options(["path_repair=1", "k_grow=64"]).k_grow == 64
+    for bad in (["path_repair=maybe"], ["no_such=1"]):
+        with pytest.raises(SystemExit):
+            parse_options(bad)
