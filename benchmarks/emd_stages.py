@@ -47,7 +47,10 @@ def _value(default, text: str):
         if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
             raise SystemExit(f"a boolean option takes 1 or 0, got {text!r}")
         return text.lower() in ("1", "true", "yes")
-    return type(default)(text)
+    try:
+        return type(default)(text)
+    except ValueError:
+        raise SystemExit(f"an option of type {type(default).__name__} got {text!r}") from None
 
 
 def parse_options(args: list[str]) -> EMDOptions:

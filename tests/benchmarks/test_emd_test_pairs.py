@@ -25,6 +25,6 @@ def test_options_parse_bools_and_refuse_unknown_names():
 
     assert parse_options(["path_repair=0"]).path_repair is False
     assert parse_options(["path_repair=1", "k_grow=64"]).k_grow == 64
-    for bad in (["path_repair=maybe"], ["no_such=1"]):
+    for bad in (["path_repair=maybe"], ["no_such=1"], ["k_grow=6.4"]):
         with pytest.raises(SystemExit):
             parse_options(bad)
