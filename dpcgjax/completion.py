@@ -127,12 +127,13 @@ def keep_observed(
       ``[n, 3]`` (dense's dtype): ``min(K', max_share n)`` scan points (K' distinct), then the
       completion points not replaced, in their original order.
     """
-    dense, observed = np.asarray(dense), np.unique(np.asarray(observed), axis=0)
+    dense, observed = np.asarray(dense), np.asarray(observed)
     if dense.ndim != 2 or dense.shape[1] != 3 or observed.ndim != 2 or observed.shape[1] != 3:
         raise ValueError(
             f"keep_observed expects [n, 3] and [K, 3] clouds, got {list(dense.shape)} and "
             f"{list(observed.shape)}"
         )
+    observed = np.unique(observed, axis=0)
     if not 0.0 <= max_share <= 1.0:
         raise ValueError(f"keep_observed: max_share must lie in [0, 1], got {max_share!r}")
     n = len(dense)

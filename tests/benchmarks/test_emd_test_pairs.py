@@ -2,7 +2,10 @@
 
 import re
 
+import pytest
+
 from benchmarks import emd_test_pairs
+from benchmarks.emd_stages import parse_options
 
 
 def test_prints_each_kind_with_a_bracket_within_the_gap(capsys):
@@ -19,10 +22,6 @@ def test_prints_each_kind_with_a_bracket_within_the_gap(capsys):
 
 
 def test_options_parse_bools_and_refuse_unknown_names():
-    import pytest
-
-    from benchmarks.emd_stages import parse_options
-
     assert parse_options(["path_repair=0"]).path_repair is False
     assert parse_options(["path_repair=1", "k_grow=64"]).k_grow == 64
     for bad in (["path_repair=maybe"], ["no_such=1"], ["k_grow=6.4"]):
