@@ -24,7 +24,14 @@ from benchmarks.emd_pairs import load_pair
 from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import EMDOptions, options_for
 
-STAGES = ("coarse_guide", "candidate_sets", "auction", "complete_permutation", "best_columns")
+STAGES = (
+    "coarse_guide",
+    "candidate_sets",
+    "matched_candidates",
+    "auction",
+    "complete_permutation",
+    "best_columns",
+)
 STAGES += ("_graph", "add_edges", "slack", "chain_rows", "shortest_path_completion")
 
 

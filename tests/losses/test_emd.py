@@ -248,6 +248,10 @@ def test_bad_options_raise():
         emd(x, x, mode="train", method="exact")
     with pytest.raises(ValueError, match="eps_end"):
         emd(x, x, eps_end=2.0)
+    with pytest.raises(ValueError, match="candidates must be one of"):
+        emd(x, x, method="certified", candidates="knn")
+    with pytest.raises(ValueError, match="k_match must be a positive"):
+        emd(x, x, method="certified", k_match=0)
     with pytest.raises(ValueError, match="concrete"):
         jax.jit(lambda a: emd(a, a, method="sparse"))(x)
 

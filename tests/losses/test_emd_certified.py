@@ -4,13 +4,16 @@ on completion-like pairs of the kinds of issue 12 (built from the synthetic mesh
 import json
 import pathlib
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses import emd
 from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
+from dpcgjax.losses.emd.sparse import candidate_sets, coarse_guide
 from tests.helpers import lsa_emd, surface_pair
 
 KINDS = ("good", "blob", "wrong", "partial", "surface")
@@ -81,6 +84,74 @@ def test_certified_brackets_lsa_on_completion_pairs(kind, n):
     out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
     check_certificate(x - c, y - c, out, lsa_emd(x, y))
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
+
+
+def test_certified_with_the_guide_candidates_still_brackets_lsa():
+    # candidates="guide" (the coarse Sinkhorn's destinations, the solver's first graph before
+    # the matched candidates) is kept for comparison; it stays certified and within 1 %.
+    x, y = completion_pair("wrong", 512)
+    c = np.concatenate([x, y]).mean(0)
+    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01, candidates="guide"))
+    check_certificate(x - c, y - c, out, lsa_emd(x, y))
+    assert (out.upper - out.lower) / out.upper <= 0.01
+
+
+def graph_optimum(x, y, rows, cols):
+    """The cheapest perfect matching within the edges (rows, cols) and the rank matchings, as
+    a mean cost: scipy's LSA with every other pair priced out."""
+    n = len(x)
+    r = np.concatenate([rows, np.tile(np.arange(n), 3)])
+    c = np.concatenate([cols, *C.rank_matchings(x, y)])
+    cost = np.full((n, n), 1e3)
+    cost[r, c] = np.linalg.norm(x[r] - y[c], axis=1)
+    i, j = linear_sum_assignment(cost)
+    assert (cost[i, j] < 1e3).all()
+    return cost[i, j].mean()
+
+
+def test_matched_candidates_hold_a_near_optimal_matching_of_a_far_pair():
+    # A chair against a car: mass travels far, past each point's nearest points. The best
+    # matching within the matched candidates is within 1.5 % of the exact EMD (measured
+    # 0.8 %), and nearer than within the coarse Sinkhorn's candidates (1.9 %), with the
+    # subsample at 1/8 of the points as at 16384. (At 1024 points, 128 subsampled, the
+    # guide's are the nearer: 1.3 % against 2.3 %; the matched ones gain with N.)
+    x, y = (a.astype(np.float64) for a in completion_pair("wrong", 1536))
+    c = np.concatenate([x, y]).mean(0)
+    x, y, n, m = x - c, y - c, len(x), 192
+    exact = lsa_emd(x, y)
+    rows, cols = C.matched_candidates(x, y, m=m, k_near=16, k_sub=3, k_match=16)
+    key = rows * n + cols
+    assert np.array_equal(key, np.unique(key)) and rows.min() >= 0 and cols.max() < n
+    near = np.argsort(cdist(x, y), axis=1)[:, :16]  # every row keeps its nearest points
+    assert np.isin(np.repeat(np.arange(n), 16) * n + near.ravel(), key).all()
+    matched = graph_optimum(x, y, rows, cols) / exact
+    sub = jnp.asarray(np.random.default_rng(0).permutation(n)[:m], jnp.int32)
+    guide = coarse_guide(
+        jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), sub, options_for("eval", coarse=m)
+    )
+    ridx, rcost, _, _ = candidate_sets(x, y, np.asarray(guide[2]), np.asarray(guide[3]), 16, 32, 64)
+    fin = np.isfinite(rcost)
+    guided = graph_optimum(x, y, np.nonzero(fin)[0], ridx[fin]) / exact
+    assert matched < 1.015 and matched < guided, (matched, guided)
+
+
+def test_padded_width_steps_are_few_and_tight():
+    widths = [C.padded_width(d) for d in range(1, 1025)]
+    assert all(w >= d and w % 16 == 0 for d, w in zip(range(1, 1025), widths))
+    assert widths == sorted(widths)
+    assert len({w for w in widths if 64 <= w <= 512}) == 13
+    assert max(w / d for d, w in zip(range(64, 1025), widths[63:])) <= 1.25
+    assert max(w / d for d, w in zip(range(256, 1025), widths[255:])) <= 1.21
+
+
+def test_unique_edges_is_numpys_unique():
+    from dpcgjax.losses.emd.sparse import unique_edges
+
+    rng = np.random.default_rng(2)
+    rows, cols = rng.integers(50, size=2000), rng.integers(50, size=2000)
+    r, c = unique_edges(rows, cols, 50)
+    want = np.unique(rows * 50 + cols)
+    assert np.array_equal(r * 50 + c, want) and r.dtype == np.int64
 
 
 def test_certified_method_brackets_exact_within_1pct():

@@ -42,7 +42,13 @@ from scipy.spatial.distance import cdist
 from dpcgjax.losses.checks import blocks
 from dpcgjax.losses.emd.kernels import blockwise
 from dpcgjax.losses.emd.options import EMDOptions
-from dpcgjax.losses.emd.sparse import _padded_view, _rank_within, candidate_sets, coarse_guide
+from dpcgjax.losses.emd.sparse import (
+    _padded_view,
+    _rank_within,
+    candidate_sets,
+    coarse_guide,
+    unique_edges,
+)
 
 
 class Bracket(NamedTuple):
@@ -99,18 +105,28 @@ def best_columns(x, y, price, tiles=(128, 16384), group=512):
     return f, arg.reshape(-1)[: x.shape[0]]
 
 
+def padded_width(degree: int) -> int:
+    """The padded graph width for a largest degree: the smallest multiple of 16 at or above
+    16 * 2^(j/4) for some j that covers it. Each width compiles the jitted kernels anew, and
+    these quarter-octave steps make 13 widths from 64 to 512 instead of 29, at most
+    24 % padding above the degree (from 64; 21 % from 256)."""
+    width = 16.0
+    while 16 * -(-int(width) // 16) < degree:
+        width *= 2**0.25
+    return 16 * -(-int(width) // 16)
+
+
 def add_edges(idx, cost, x, y, rows, cols):
     """The graph idx, cost [N, K] (each row's edges first, then padding: inf cost) with the
     edges (rows, cols) [E] appended to their rows; edges already present are skipped. K grows
-    (by multiples of 16) only where a row runs out of padding. x, y: [N, 3].
+    (to a `padded_width`) only where a row runs out of padding. x, y: [N, 3].
     -> (idx [N, K'] int32, cost [N, K'] float32)."""
     n, k = idx.shape
-    key = np.unique(rows.astype(np.int64) * n + cols)
-    r, c = key // n, key % n
+    r, c = unique_edges(rows, cols, n)
     present = ((idx[r] == c[:, None]) & np.isfinite(cost[r])).any(axis=1)
     r, c = r[~present], c[~present]
     slot = np.isfinite(cost).sum(axis=1)[r] + _rank_within(r, n)
-    width = max(k, 16 * -(-(int(slot.max(initial=-1)) + 1) // 16))
+    width = max(k, padded_width(int(slot.max(initial=-1)) + 1))
     if width > k:
         idx = np.pad(idx, ((0, 0), (0, width - k)))
         cost = np.pad(cost, ((0, 0), (0, width - k)), constant_values=np.inf)
@@ -373,6 +389,51 @@ def shortest_path_completion(
     return perm, p
 
 
+def matched_candidates(
+    x: np.ndarray, y: np.ndarray, m: int, k_near: int, k_sub: int, k_match: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate edges of one pair from an exact matching of subsamples (host, scipy).
+
+    m random points of each cloud are matched exactly (LSA); each x_i's candidates are its
+    k_near nearest y and the k_match nearest y to each partner of its k_sub nearest
+    subsampled x, and each y_j's the k_match nearest x to each partner of its k_sub nearest
+    subsampled y. A far pair's mass goes where the subsamples' matching sends it, and a
+    point between two subsampled ones may follow either (a barycentric destination of an
+    entropic plan falls between the two, on no surface).
+
+    Args:
+      x, y: [N, 3] float64 clouds.
+    Returns:
+      (rows, cols) [E] int64, edges x_rows -> y_cols, unique.
+    """
+    n = x.shape[0]
+    m, k_sub, k_match = min(m, n), min(k_sub, m), min(k_match, n)
+    rng = np.random.default_rng(seed)
+    sx, sy = rng.permutation(n)[:m], rng.permutation(n)[:m]
+    _, partner = linear_sum_assignment(cdist(x[sx], y[sy]))  # sx[a] -> sy[partner[a]]
+    source = np.empty(m, np.int64)
+    source[partner] = np.arange(m)
+    tree_x, tree_y = cKDTree(x), cKDTree(y)
+
+    def reached(points, sub, to, tree_to):
+        """[n, k_sub * k_match]: nearest `tree_to` points to the partners of each point's
+        k_sub nearest subsampled points."""
+        near = cKDTree(points[sub]).query(points, k_sub, workers=-1)[1].reshape(n, -1)
+        return tree_to.query(to[near].reshape(-1, 3), k_match, workers=-1)[1].reshape(n, -1)
+
+    own = np.arange(n)
+    x_side = np.column_stack(
+        [
+            tree_y.query(x, min(k_near, n), workers=-1)[1].reshape(n, -1),
+            reached(x, sx, y[sy[partner]], tree_y),
+        ]
+    )
+    y_side = reached(y, sy, x[sx[source]], tree_x)
+    rows = np.concatenate([np.repeat(own, x_side.shape[1]), y_side.ravel()])
+    cols = np.concatenate([x_side.ravel(), np.repeat(own, y_side.shape[1])])
+    return unique_edges(rows, cols, n)
+
+
 def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     """Permutations [N] matching the k-th point of x to the k-th of y in the order of each
     principal axis of both clouds (3 of them)."""
@@ -398,12 +459,17 @@ def certified_pair(
     xj, yj = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[: min(opts.coarse, n)], jnp.int32)
     guide = coarse_guide(xj, yj, sub, opts)
-    ridx, rcost, _, _ = candidate_sets(
-        x, y, np.asarray(guide[2]), np.asarray(guide[3]), opts.k_near, opts.k_moved, opts.k_cap
-    )
-    fin = np.isfinite(rcost)
-    rows = np.broadcast_to(np.arange(n)[:, None], ridx.shape)[fin].astype(np.int64)
-    cols = ridx[fin].astype(np.int64)
+    if opts.candidates == "matched":
+        rows, cols = matched_candidates(
+            x64, y64, opts.coarse, opts.k_near, opts.match_points, opts.k_match
+        )
+    else:
+        ridx, rcost, _, _ = candidate_sets(
+            x, y, np.asarray(guide[2]), np.asarray(guide[3]), opts.k_near, opts.k_moved, opts.k_cap
+        )
+        fin = np.isfinite(rcost)
+        rows = np.broadcast_to(np.arange(n)[:, None], ridx.shape)[fin].astype(np.int64)
+        cols = ridx[fin].astype(np.int64)
     # Rank matchings along the principal axes: with them the graph has a perfect matching
     # whatever the candidates (a blob's kNN graph may have none: mass has to travel far).
     ranks = rank_matchings(x64, y64)
@@ -534,11 +600,10 @@ def certified_pair(
 
 def _graph(x, y, rows, cols, n):
     """Unique edges (rows, cols) as a padded row view (idx [N, K] int32, cost [N, K] float32,
-    inf on padding), K rounded up to a multiple of 16 so that few widths compile."""
-    key = np.unique(rows * n + cols)
-    r, c = key // n, key % n
+    inf on padding), K the `padded_width` of the largest degree, so that few widths compile."""
+    r, c = unique_edges(rows, cols, n)
     cost = np.linalg.norm(x[r] - y[c], axis=1)
-    width = 16 * -(-int(np.bincount(r, minlength=n).max()) // 16)
+    width = padded_width(int(np.bincount(r, minlength=n).max()))
     idx, val = _padded_view(r, c, cost, n, width)
     return jnp.asarray(idx), jnp.asarray(val)
 

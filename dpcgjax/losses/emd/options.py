@@ -11,6 +11,7 @@ import numpy as np
 MODES = ("eval", "train")
 METHODS = ("auto", "sinkhorn", "sparse", "certified", "exact")
 READOUTS = ("lower", "entropic", "debiased")
+CANDIDATES = ("matched", "guide")
 
 
 # ----------------------------------------------------------------------------- options
@@ -47,6 +48,12 @@ class EMDOptions:
         anneals coarse_eps -> refine_mid, candidates are rebuilt from its plan, the second
         anneals 2 refine_mid -> refine_end, with refine_sweeps per level (the sparse sweep is
         cheap, so many) and refine_final at the end.
+      candidates: certified: the first candidate edges: "matched" (`matched_candidates`:
+        each point's k_near nearest points and the k_match nearest to the partners, in an
+        exact LSA matching of `coarse` subsampled points, of its match_points nearest
+        subsampled points) or "guide" (`candidate_sets` on the coarse Sinkhorn's
+        destinations, as the sparse method).
+      match_points, k_match: certified, "matched": see candidates.
       auction_eps_start, auction_eps_end: certified: the auction's first and smallest bid
         increments, fractions of the pair's diameter; eps decreases by 4 per phase and stops
         once it is at most gap / 2 times the assignment's mean cost.
@@ -98,11 +105,14 @@ class EMDOptions:
     refine_sweeps: int = 40
     refine_final: int = 200
     progress: bool | None = None
+    candidates: str = "matched"
+    match_points: int = 3
+    k_match: int = 16
     auction_eps_start: float = 0.05
     auction_eps_end: float = 1e-6
     auction_iters: int = 5000
     auction_width: int = 512
-    auction_final_iters: int = 2500
+    auction_final_iters: int = 250
     auction_tail: float = 0.004
     k_grow: int = 32
     tight_columns: bool = False
@@ -116,6 +126,8 @@ class EMDOptions:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.candidates not in CANDIDATES:
+            raise ValueError(f"candidates must be one of {CANDIDATES}, got {self.candidates!r}")
         if self.readout not in READOUTS:
             raise ValueError(f"readout must be one of {READOUTS}, got {self.readout!r}")
         for lo, hi in (
@@ -144,7 +156,7 @@ class EMDOptions:
             "k_near",
             "coarse",
         )
-        positive += ("refine_sweeps", "refine_final", "k_cap")
+        positive += ("refine_sweeps", "refine_final", "k_cap", "match_points", "k_match")
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")

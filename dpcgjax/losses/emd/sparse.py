@@ -94,9 +94,7 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int, cap: int | None = No
         r, c = np.broadcast_arrays(p[0].reshape(n, -1), p[1].reshape(n, -1))
         rows.append(r.reshape(-1))
         cols.append(c.reshape(-1))
-    key = np.sort(np.concatenate(rows).astype(np.int64) * n + np.concatenate(cols))
-    key = key[np.r_[True, key[1:] != key[:-1]]]  # unique, on the sorted keys
-    r, c = key // n, key % n
+    r, c = unique_edges(np.concatenate(rows), np.concatenate(cols), n)
     cost = np.linalg.norm(x[r] - y[c], axis=1)
     if cap:
         # Hubs (a point that is many others' candidate) set the padded width: drop their
@@ -109,6 +107,14 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int, cap: int | None = No
         r, c, cost = r[keep], c[keep], cost[keep]
     width = 8 * -(-max(np.bincount(r, minlength=n).max(), np.bincount(c, minlength=n).max()) // 8)
     return _padded_view(r, c, cost, n, width) + _padded_view(c, r, cost, n, width)
+
+
+def unique_edges(rows: np.ndarray, cols: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct edges (rows, cols) [E] of an n x n graph, in row-major order -> [E'] int64
+    each. Sorting the keys is several times faster than np.unique's hash on millions."""
+    key = np.sort(np.asarray(rows, np.int64) * n + np.asarray(cols, np.int64))
+    key = key[np.r_[True, key[1:] != key[:-1]]]
+    return key // n, key % n
 
 
 def _rank_within(group: np.ndarray, n: int) -> np.ndarray:
