@@ -19,7 +19,8 @@ resampled partial, two samples of one surface) with each bracket, time, CPU time
 memory. The exact LSA value is read from the pair's cache (/tmp/emd_pairs, written by
 `python -m benchmarks.emd_pairs --lsa 16384`) where present; else the certified bracket
 itself is the reference (lower from a dual over all N^2 pairs, upper from a permutation).
---certified-only writes them alone to results/bench_losses_certified.json.
+--certified-only writes them alone to results/bench_losses_certified.json, with (at 16384) the
+benchmark batch's certified row against its cached LSA value.
 
 --quick skips the exact LSA at 16384, using results/bench_losses_exact16384.json (written by a
 full run), and runs ott-jax on one pair only.
@@ -430,7 +431,24 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.certified_only:
         out = pathlib.Path(args.out or RESULTS / "bench_losses_certified.json")
-        out.write_text(json.dumps(run_certified(args.kinds, args.n), indent=1))
+        rows = run_certified(args.kinds, args.n)
+        if args.n == 16384 and EXACT_CACHE.exists():
+            # and the benchmark batch's row, its pair 0 (a sphere) against the cached LSA value
+            res = run_emd_case(16384, BATCH, {"method": "certified"})
+            exact, lsa_s = _exact_values(16384, BATCH, 1, quick=True)
+            rows.append(
+                _row(
+                    "certified (auction + column generation)",
+                    16384,
+                    BATCH,
+                    res,
+                    exact,
+                    lsa_s,
+                    "exact on pair 0 only",
+                )
+            )
+            print(format_table(rows[-1:]))
+        out.write_text(json.dumps(rows, indent=1))
         print(f"wrote {out}")
         return
     args.out = args.out or str(RESULTS / "bench_losses.json")

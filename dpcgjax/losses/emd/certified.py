@@ -2,9 +2,11 @@
 
 For one pair, with prices p (the dual v = -p of the columns):
 
-1. A coarse Sinkhorn on subsamples (`sparse.coarse_guide`) gives starting prices and predicts
-   where each point goes; the candidate edges are each point's nearest points and those
-   nearest its predicted destination (`sparse.candidate_sets`).
+1. The candidate edges are each point's nearest points and those nearest the partners, in an
+   exact matching of subsamples, of its nearest subsampled points (`matched_candidates`; or,
+   with candidates="guide", those nearest the coarse Sinkhorn's predicted destination,
+   `sparse.candidate_sets`). A coarse Sinkhorn on subsamples (`sparse.coarse_guide`) gives
+   the starting prices.
 2. A Jacobi auction with epsilon scaling on the candidate edges: every unassigned row bids
    for its best column at once, each column takes its highest bid. At the end of a phase at
    epsilon every row is within epsilon of its best candidate (epsilon-complementary slackness).
