@@ -132,14 +132,14 @@ def _emd_case(n: int, batch: int, options: dict, train: bool, queue) -> None:
         )
     else:
         fn = lambda: jax.block_until_ready(emd(x, y, return_bounds=True, **options))
-        values = lambda: tuple(np.asarray(v) for v in fn())
     t0 = time.perf_counter()
     fn()
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fn()
+    out = fn()
     seconds = time.perf_counter() - t0
-    value, lower, upper = values()
+    # the timed call's own outputs: a third solve cost a certified batch another minutes
+    value, lower, upper = values() if train else tuple(np.asarray(v) for v in out)
     queue.put(
         dict(
             first_call_s=first,
