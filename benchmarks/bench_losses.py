@@ -232,27 +232,37 @@ def _row(
     return row
 
 
+CERTIFIED_16384 = (16384, "certified (auction + column generation)", {"method": "certified"})
+# (n, setting, emd options) of the rows on the benchmark batch
+EMD_PLAN = (
+    (1024, "eval default (exact LSA callback)", {}),
+    (1024, "sparse", {"method": "sparse"}),
+    (2048, "eval default (exact LSA callback)", {}),
+    (2048, "sparse", {"method": "sparse"}),
+    (2048, "dense sinkhorn (lower bound)", {"method": "sinkhorn"}),
+    (2048, "certified (auction + column generation)", {"method": "certified"}),
+    (16384, "eval default (sparse)", {}),
+    CERTIFIED_16384,
+)
+
+
+def _batch_row(n: int, name: str, options: dict, quick: bool) -> dict:
+    """One EMD setting on the benchmark batch against LSA (pair 0 alone at 16384)."""
+    pairs = 1 if n == 16384 else BATCH
+    res = run_emd_case(n, BATCH, options)
+    exact, lsa_s = _exact_values(n, BATCH, pairs, quick)
+    note = "exact on pair 0 only" if n == 16384 else ""
+    return _row(name, n, BATCH, res, exact, lsa_s, note)
+
+
 def run_emd(quick: bool = False) -> list[dict]:
     """Every EMD row (see the module docstring)."""
     from tqdm import tqdm
 
-    rows = []
-    plan = [
-        (1024, "eval default (exact LSA callback)", {}),
-        (1024, "sparse", {"method": "sparse"}),
-        (2048, "eval default (exact LSA callback)", {}),
-        (2048, "sparse", {"method": "sparse"}),
-        (2048, "dense sinkhorn (lower bound)", {"method": "sinkhorn"}),
-        (2048, "certified (auction + column generation)", {"method": "certified"}),
-        (16384, "eval default (sparse)", {}),
-        (16384, "certified (auction + column generation)", {"method": "certified"}),
+    rows = [
+        _batch_row(n, name, options, quick)
+        for n, name, options in tqdm(EMD_PLAN, desc="bench_losses emd", unit="case")
     ]
-    for n, name, options in tqdm(plan, desc="bench_losses emd", unit="case"):
-        pairs = 1 if n == 16384 else BATCH
-        res = run_emd_case(n, BATCH, options)
-        exact, lsa_s = _exact_values(n, BATCH, pairs, quick)
-        note = "exact on pair 0 only" if n == 16384 else ""
-        rows.append(_row(name, n, BATCH, res, exact, lsa_s, note))
     # The training loss: n=1024, batch 32, forward+grad.
     res = run_emd_case(1024, 32, {}, train=True)
     exact, lsa_s = _exact_values(1024, 32, 32, quick)
@@ -434,19 +444,7 @@ def main(argv=None) -> None:
         rows = run_certified(args.kinds, args.n)
         if args.n == 16384 and EXACT_CACHE.exists():
             # and the benchmark batch's row, its pair 0 (a sphere) against the cached LSA value
-            res = run_emd_case(16384, BATCH, {"method": "certified"})
-            exact, lsa_s = _exact_values(16384, BATCH, 1, quick=True)
-            rows.append(
-                _row(
-                    "certified (auction + column generation)",
-                    16384,
-                    BATCH,
-                    res,
-                    exact,
-                    lsa_s,
-                    "exact on pair 0 only",
-                )
-            )
+            rows.append(_batch_row(*CERTIFIED_16384, quick=True))
             print(format_table(rows[-1:]))
         out.write_text(json.dumps(rows, indent=1))
         print(f"wrote {out}")

@@ -13,7 +13,7 @@ from scipy.spatial.distance import cdist
 from dpcgjax.losses import emd
 from dpcgjax.losses.emd import certified as C
 from dpcgjax.losses.emd.options import options_for
-from dpcgjax.losses.emd.sparse import candidate_sets, coarse_guide
+from dpcgjax.losses.emd.sparse import coarse_guide, unique_edges
 from tests.helpers import lsa_emd, surface_pair
 
 KINDS = ("good", "blob", "wrong", "partial", "surface")
@@ -125,13 +125,10 @@ def test_matched_candidates_hold_a_near_optimal_matching_of_a_far_pair():
     near = np.argsort(cdist(x, y), axis=1)[:, :16]  # every row keeps its nearest points
     assert np.isin(np.repeat(np.arange(n), 16) * n + near.ravel(), key).all()
     matched = graph_optimum(x, y, rows, cols) / exact
+    opts = options_for("eval", coarse=m)  # k_near 16, k_moved 32, k_cap 64
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[:m], jnp.int32)
-    guide = coarse_guide(
-        jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), sub, options_for("eval", coarse=m)
-    )
-    ridx, rcost, _, _ = candidate_sets(x, y, np.asarray(guide[2]), np.asarray(guide[3]), 16, 32, 64)
-    fin = np.isfinite(rcost)
-    guided = graph_optimum(x, y, np.nonzero(fin)[0], ridx[fin]) / exact
+    guide = coarse_guide(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), sub, opts)
+    guided = graph_optimum(x, y, *C.guide_candidates(x, y, guide, opts)) / exact
     assert matched < 1.015 and matched < guided, (matched, guided)
 
 
@@ -145,8 +142,6 @@ def test_padded_width_steps_are_few_and_tight():
 
 
 def test_unique_edges_is_numpys_unique():
-    from dpcgjax.losses.emd.sparse import unique_edges
-
     rng = np.random.default_rng(2)
     rows, cols = rng.integers(50, size=2000), rng.integers(50, size=2000)
     r, c = unique_edges(rows, cols, 50)

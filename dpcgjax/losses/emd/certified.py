@@ -436,6 +436,16 @@ def matched_candidates(
     return unique_edges(rows, cols, n)
 
 
+def guide_candidates(x, y, guide, opts: EMDOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate edges of one pair from the coarse Sinkhorn's destinations (`coarse_guide`'s
+    output; `sparse.candidate_sets`, the row view) -> (rows, cols) [E] int64, unique."""
+    ridx, rcost, _, _ = candidate_sets(
+        x, y, np.asarray(guide[2]), np.asarray(guide[3]), opts.k_near, opts.k_moved, opts.k_cap
+    )
+    fin = np.isfinite(rcost)
+    return np.nonzero(fin)[0].astype(np.int64), ridx[fin].astype(np.int64)
+
+
 def rank_matchings(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     """Permutations [N] matching the k-th point of x to the k-th of y in the order of each
     principal axis of both clouds (3 of them)."""
@@ -466,12 +476,7 @@ def certified_pair(
             x64, y64, opts.coarse, opts.k_near, opts.match_points, opts.k_match
         )
     else:
-        ridx, rcost, _, _ = candidate_sets(
-            x, y, np.asarray(guide[2]), np.asarray(guide[3]), opts.k_near, opts.k_moved, opts.k_cap
-        )
-        fin = np.isfinite(rcost)
-        rows = np.broadcast_to(np.arange(n)[:, None], ridx.shape)[fin].astype(np.int64)
-        cols = ridx[fin].astype(np.int64)
+        rows, cols = guide_candidates(x, y, guide, opts)
     # Rank matchings along the principal axes: with them the graph has a perfect matching
     # whatever the candidates (a blob's kNN graph may have none: mass has to travel far).
     ranks = rank_matchings(x64, y64)
