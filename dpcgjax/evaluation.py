@@ -78,9 +78,34 @@ def evaluate(
       top-level figures are means of the per-category means (`metrics.per_category_mean`)
       and each category also holds its item count `n`.
     """
+    dense, rng = complete_items(predict, partials, cfg, progress=progress, desc=desc)
+    return _summarise(score_items(dense, completes, cfg, rng), np.asarray(labels))
+
+
+def complete_items(
+    predict: Callable[[np.ndarray], np.ndarray],
+    partials: Sequence[np.ndarray],
+    cfg: EvalConfig,
+    *,
+    progress: bool = False,
+    desc: str = "eval",
+) -> tuple[np.ndarray, np.random.Generator]:
+    """(dense completions [M, K, 3], the rng that drew the inputs): every partial resampled to
+    `cfg.n_input` by one rng seeded by `cfg.seed`, in order, then completed in batches. The rng
+    goes on to draw `score_items`' EMD subsets, as `evaluate` does."""
     rng = np.random.default_rng(cfg.seed)
     inputs = np.stack([resample(p, cfg.n_input, rng) for p in partials]).astype(np.float32)
-    dense = map_batches(predict, inputs, cfg.batch_size, progress=progress, desc=desc)
+    return map_batches(predict, inputs, cfg.batch_size, progress=progress, desc=desc), rng
+
+
+def score_items(
+    dense: np.ndarray,
+    completes: Sequence[np.ndarray] | np.ndarray,
+    cfg: EvalConfig,
+    rng: np.random.Generator,
+) -> dict[str, np.ndarray]:
+    """{score name: [M]} of each completion dense[i] [K, 3] against completes[i], `SCORES`
+    each; the EMD on random `emd_points` subsets drawn by `rng`, batch by batch."""
     scores: dict[str, list] = {name: [] for name in SCORES}
     for start in range(0, len(dense), cfg.batch_size):
         pred = dense[start : start + cfg.batch_size]
@@ -93,8 +118,7 @@ def evaluate(
         pred_sub = np.stack([_subsample(d, m, rng) for d in pred])
         gt_sub = np.stack([_subsample(g, m, rng) for g in gt])
         scores["emd_x10"].append(np.asarray(metrics.emd_x10(pred_sub, gt_sub)))
-    per_item = {name: np.concatenate(v) for name, v in scores.items()}
-    return _summarise(per_item, np.asarray(labels))
+    return {name: np.concatenate(v) for name, v in scores.items()}
 
 
 def _summarise(per_item: dict[str, np.ndarray], labels: np.ndarray) -> dict:

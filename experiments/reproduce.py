@@ -6,8 +6,11 @@ Runs masking_sweep (Tables II, III, Fig. 5), categories (Table I), kitti_registr
 (Table IV, Fig. 7), ablation (Tables V, VI) and classification (Table VII, Fig. 8) on the same
 preset and runs (missing runs are trained on demand), then writes the report: each table with
 our number and the paper's side by side, and one line per table saying whether the paper's
-qualitative claim holds here, computed from the numbers. `--report-only` rewrites the report
-from the experiments' `results.json` files without running anything.
+qualitative claim holds here, computed from the numbers. `--full-resolution` also scores
+N-DPC and DPCG-Net on the full 16384-point clouds in Tables I-III (`experiments.full_resolution`;
+hours on 2 cores), and the report shows those rows and claims wherever they have been scored.
+`--report-only` rewrites the report from the experiments' `results.json` files without running
+anything.
 """
 
 from __future__ import annotations
@@ -24,6 +27,10 @@ from experiments import output, registry
 from experiments.categories import COLUMN, PAPER_ORDER
 
 EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", "classification")
+# N-DPC's and DPCG-Net's rows of Tables I-III on the full clouds, the paper's metric (hours on
+# 2 cores, so `--full-resolution` opts in; the report shows the conditions scored in full).
+FULL = "full_resolution"
+FULL_TAG = "@full"
 
 # The paper's tables (section IV), transcribed from the seed paper; model keys as in
 # registry.LABELS ("ned" = N-DPC, "dpcg" = DPCG-Net), categories as in dpcgjax ("watercraft" =
@@ -317,7 +324,7 @@ def claim_best(rows: dict[str, dict], target, name=str) -> tuple[str, str]:
 def load_results(out: pathlib.Path) -> dict[str, dict | None]:
     """{experiment: its results.json, or None where it has not run}."""
     found = {}
-    for name in EXPERIMENTS:
+    for name in EXPERIMENTS + (FULL,):
         path = out / name / "results.json"
         found[name] = json.loads(path.read_text()) if path.exists() else None
     return found
@@ -383,6 +390,50 @@ def ours(found: dict) -> dict:
     return t
 
 
+def ours_full(found: dict) -> dict:
+    """N-DPC's and DPCG-Net's full-resolution EMD in PAPER's layout for Tables I-III, from
+    the conditions every test shape of which has been scored (rows keyed "<model>@full")."""
+    res = found.get(FULL)
+    if res is None:
+        return {}
+    done = {
+        cond: {m: s for m, s in by_model.items() if s["complete"]}
+        for cond, by_model in res["conditions"].items()
+    }
+    t: dict = {}
+    if done.get("depth"):
+        t["I"] = {m + FULL_TAG: s["full"] for m, s in done["depth"].items()}
+    for cond, by_model in done.items():
+        if cond == "depth":
+            continue
+        ratio = int(cond.removeprefix("mask")) / 100
+        for m, s in by_model.items():
+            t.setdefault("II", {}).setdefault(m + FULL_TAG, {})[ratio] = s["full"]["mean"]
+            if ratio == 0.8:
+                t.setdefault("III", {})[m + FULL_TAG] = s["full"]
+    return t
+
+
+def with_full(ours_t: dict, full_t: dict, paper_t: dict) -> tuple[dict, dict, list[str]]:
+    """(our rows, the paper's rows, the full-resolution row keys) of one table: the
+    full-resolution rows sit beside the paper's value of the same model, which is the paper's
+    16384-point EMD."""
+    keys = [m + FULL_TAG for m in registry.MODELS if m + FULL_TAG in full_t]
+    paper = paper_t | {k: paper_t.get(k.removesuffix(FULL_TAG), {}) for k in keys}
+    return ours_t | full_t, paper, keys
+
+
+def full_claims(full_t: dict) -> dict[str, tuple[str, str]]:
+    """Claims I and II on the full-resolution rows (N-DPC and DPCG-Net are all they need)."""
+    strip = {k: {m.removesuffix(FULL_TAG): v for m, v in t.items()} for k, t in full_t.items()}
+    out = {}
+    if {"ned", "dpcg"} <= set(strip.get("I", {})):
+        out["I"] = claim_comparable(_mean(strip["I"]["ned"]), _mean(strip["I"]["dpcg"]))
+    if {"ned", "dpcg"} <= set(strip.get("II", {})):
+        out["II"] = claim_gain_grows(strip["II"]["ned"], strip["II"]["dpcg"])
+    return out
+
+
 def _mean(d: dict | None) -> float | None:
     if not d:
         return None
@@ -445,37 +496,45 @@ def _model_rows(*tables: dict) -> list[str]:
 
 
 def report(found: dict, preset: str) -> tuple[str, dict]:
-    """(REPORT.md text, {table: (verdict, detail)})."""
-    t = ours(found)
+    """(REPORT.md text, {table: (verdict, detail)}; "I@full", "II@full": the claims on the
+    16384-point rows, where scored)."""
+    t, full = ours(found), ours_full(found)
     verdicts = claims(t)
     paper_verdicts = claims(PAPER)
     cat = lambda c: COLUMN.get(c, c)  # noqa: E731
     pct = lambda r: f"{int(round(r * 100))}%"  # noqa: E731
-    label = lambda m: registry.LABELS.get(m, m)  # noqa: E731
+    label = lambda m: (  # noqa: E731
+        f"{registry.LABELS[m.removesuffix(FULL_TAG)]}, full clouds"
+        if m.endswith(FULL_TAG)
+        else registry.LABELS.get(m, m)
+    )
     sections: dict[str, list[str]] = {}
     if "I" in t:
         cats = [c for c in PAPER_ORDER if c in next(iter(t["I"].values()))]
         ours_rows = [m for m in _model_rows(t["I"]) if m in t["I"]]
+        rows_i, paper_i, full_rows = with_full(t["I"], full.get("I", {}), PAPER["I"])
         sections["I"] = [
-            _grid(t["I"], PAPER["I"], ours_rows, cats + ["mean"], label, lambda c: cat(c)),
+            _grid(rows_i, paper_i, ours_rows + full_rows, cats + ["mean"], label, cat),
             "",
             "![depth partials and completions](categories/depth_grid.png)",
         ]
     if "II" in t:
         ratios = sorted(next(iter(t["II"].values())))
         rows = [m for m in _model_rows(t["II"]) if m in t["II"]]
+        rows_ii, paper_ii, full_rows = with_full(t["II"], full.get("II", {}), PAPER["II"])
         sections["II"] = [
-            _grid(t["II"], PAPER["II"], rows, ratios, label, pct),
+            _grid(rows_ii, paper_ii, rows + full_rows, ratios, label, pct),
             "",
             "![Fig. 5: completions at 80% missing](masking_sweep/fig5_grid.png)",
         ]
         if "III" in t:
             cats = [c for c in PAPER_ORDER if c in next(iter(t["III"].values()))]
+            rows_iii, paper_iii, full_rows = with_full(t["III"], full.get("III", {}), PAPER["III"])
             sections["III"] = [
                 _grid(
-                    t["III"],
-                    PAPER["III"],
-                    [m for m in rows if m in t["III"]],
+                    rows_iii,
+                    paper_iii,
+                    [m for m in rows if m in t["III"]] + full_rows,
                     cats + ["mean"],
                     label,
                     cat,
@@ -565,6 +624,11 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
         f"| {k} | {CLAIM_TEXT[k]} | **{v[0]}** | {v[1]} | {paper_verdicts[k][0]} |"
         for k, v in verdicts.items()
     ]
+    lines += [
+        f"| {k} | {CLAIM_TEXT[k]}, on the full clouds | **{v[0]}** | {v[1]} | "
+        f"{paper_verdicts[k][0]} |"
+        for k, v in full_claims(full).items()
+    ]
     lines.append("")
     for key, heading in HEADINGS.items():
         lines += [f"## {heading}", ""]
@@ -572,13 +636,16 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
         source = found.get(EMD_SOURCE.get(key, ""))
         if key in sections and source and (key != "IV" or source.get("fidelity")):
             lines += ["", emd_line(source.get("emd"), fidelity=key == "IV")]
+        if key in sections and key in full:
+            lines += ["", full_line(found[FULL])]
         lines += ["", f"Claim: {CLAIM_TEXT[key]}: **{verdicts[key][0]}** ({verdicts[key][1]}).", ""]
     lines += [
         "Per-experiment details (notes, CD, per-pair errors): `"
-        + "`, `".join(f"{n}/table.md" for n in EXPERIMENTS)
+        + "`, `".join(f"{n}/table.md" for n in EXPERIMENTS + ((FULL,) if full else ()))
         + "`."
     ]
-    return "\n".join(lines) + "\n", verdicts
+    at_full = {k + FULL_TAG: v for k, v in full_claims(full).items()}
+    return "\n".join(lines) + "\n", verdicts | at_full
 
 
 def emd_line(protocol: dict | None, fidelity: bool = False) -> str:
@@ -598,6 +665,20 @@ def emd_line(protocol: dict | None, fidelity: bool = False) -> str:
         else "the full clouds"
     )
     return f"{what}: {solver} on {on}."
+
+
+def full_line(res: dict) -> str:
+    """The sentence under Tables I-III that says how their full-cloud rows were scored."""
+    rows = [s for by_model in res["conditions"].values() for s in by_model.values()]
+    worst = max(s["bracket_max"] for s in rows)
+    points = sorted({n for s in rows for n in s["points"]})
+    return (
+        f"Rows on the full clouds: the certified EMD of all {'/'.join(map(str, points))} "
+        'points of output and ground truth (`method="certified"`; the cost of a real '
+        f"matching, at most {100 * worst:.2f} % above a feasible dual's bound), on the same "
+        "completions, so the paper's own value is beside each (`experiments/full_resolution.py`; "
+        "the subsets' calibration against it: `full_resolution/table.md`)."
+    )
 
 
 def write_report(out: pathlib.Path, preset: str) -> pathlib.Path:
@@ -650,12 +731,27 @@ def experiment_argv(args, name: str) -> list[str]:
     return argv
 
 
+def full_argv(args) -> list[str]:
+    """`experiments.full_resolution`'s command line from reproduce's arguments: N-DPC and
+    DPCG-Net (of those asked for) on Table I's inputs and each of Table II's ratios."""
+    models = [m for m in registry.parse_models(args.models) if m in ("ned", "dpcg")]
+    ratios = registry.parse_ratios(args.ratios) if args.ratios else list(registry.RATIOS)
+    conditions = ["depth"] + [f"mask{int(round(100 * r))}" for r in ratios]
+    argv = experiment_argv(args, "categories")
+    argv[argv.index("--models") + 1] = ",".join(models)
+    return argv + ["--conditions", ",".join(conditions)]
+
+
 def run(args) -> dict:
     out = pathlib.Path(args.out)
     if not args.report_only:
         for name in tqdm(EXPERIMENTS, desc="experiments"):
             module = importlib.import_module(f"experiments.{name}")
             module.run(module.build_args(experiment_argv(args, name)))
+        if args.full_resolution:
+            from experiments import full_resolution
+
+            full_resolution.run(full_resolution.build_args(full_argv(args)))
     path = write_report(out, args.config)
     print(path.read_text())
     return {"report": str(path), "claims": claims(ours(load_results(out)))}
@@ -692,6 +788,11 @@ def build_args(argv=None):
         "--report-only",
         action="store_true",
         help="only rewrite REPORT.md from the existing results",
+    )
+    p.add_argument(
+        "--full-resolution",
+        action="store_true",
+        help="also score N-DPC and DPCG-Net at 16384 points in Tables I-III (hours on 2 cores)",
     )
     args = p.parse_args(argv)
     registry.parse_models(args.models)  # fail before hours of work, not after

@@ -12,16 +12,18 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dpcgjax.evaluation import EvalConfig, evaluate, masked_inputs
+from dpcgjax.evaluation import EvalConfig, complete_items, evaluate, masked_inputs
 from experiments import (
     ablation,
     categories,
     classification,
+    full_resolution,
     kitti_registration,
     masking_sweep,
     registry,
     reproduce,
 )
+from tests.helpers import lsa_emd
 
 EVAL_POINTS = 128  # the tiny model outputs 32 x 4 = 128 points
 
@@ -294,3 +296,61 @@ def test_report_states_each_tables_emd():
     sparse = reproduce.emd_line({"points": None, "solver": "sparse"}, fidelity=True)
     assert sparse.startswith("The completion fidelity's EMD: the certified lower bound")
     assert sparse.endswith("on the full clouds.")
+
+
+def test_full_resolution_scores_the_tables_completions_and_resumes(env):
+    """Each row holds the table's own subset EMD of the same completion (here the tiny model's
+    whole 128-point output, so exact LSA on the full clouds), bracketed by the certified
+    bounds; an interrupted run goes on without re-scoring, and rows of other completions are
+    refused."""
+    argv = env.argv("full") + ["--conditions", "depth,mask80"]
+    results = full_resolution.run(full_resolution.build_args(argv))
+    table_i = categories.run(categories.build_args(env.argv("full")))
+    for model in ("ned", "dpcg"):
+        s = results["depth"][model]
+        assert s["complete"] and s["points"] == [EVAL_POINTS]
+        # the tables' per-category means, from the same completions and subsets
+        for cat, v in table_i[model]["per_category"].items():
+            assert s["subset"][cat] == pytest.approx(v["emd_x10"], rel=1e-6)
+    # the certified bounds bracket scipy's exact assignment of the pair each row scored
+    path = env.tmp / "full" / "full_resolution" / "rows" / "mask80.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    _, completes, _ = registry.test_items(env.runs.data_root())
+    predict, n_input = registry.predictor(env.runs, "dpcg", train_missing=False)
+    ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
+    dense, _ = complete_items(predict, masked_inputs(completes, 0.8), ecfg)
+    for r in (r for r in rows if r["model"] == "dpcg"):
+        exact = 10.0 * lsa_emd(
+            *full_resolution.equal_sizes(dense[r["item"]], completes[r["item"]], 0, r["item"])
+        )
+        assert r["full_lower"] <= exact * (1 + 1e-5) and exact <= r["full_upper"] * (1 + 1e-5)
+    # drop the last row, mark the first: only the dropped one is scored again
+    rows[0]["seconds"] = -1.0
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows[:-1]))
+    full_resolution.run(full_resolution.build_args(argv))
+    again = [json.loads(line) for line in path.read_text().splitlines()]
+    assert len(again) == len(rows) and again[0]["seconds"] == -1.0
+    assert again[-1]["full_upper"] == pytest.approx(rows[-1]["full_upper"], rel=1e-5)
+    # the report puts the full-cloud rows beside the paper's values, with their claims
+    text, verdicts = reproduce.report(reproduce.load_results(env.tmp / "full"), "tiny")
+    assert "| N-DPC, full clouds |" in text and "| DPCG-Net (ours), full clouds |" in text
+    assert "on the full clouds |" in text and "I@full" in verdicts
+    assert f"certified EMD of all {EVAL_POINTS} points" in text
+    again[0]["fingerprint"][0] += 0.01
+    path.write_text("".join(json.dumps(r) + "\n" for r in again))
+    with pytest.raises(SystemExit, match="another completion"):
+        full_resolution.run(full_resolution.build_args(argv))
+
+
+def test_full_resolution_options_are_checked():
+    assert full_resolution.condition_ratio("depth") is None
+    assert full_resolution.condition_ratio("mask80") == 0.8
+    with pytest.raises(ValueError, match="maskNN"):
+        full_resolution.condition_ratio("mask100")
+    for bad in (["--conditions", "depth,masked"], ["--models", "pcn"]):
+        with pytest.raises(SystemExit):
+            full_resolution.build_args(bad)
+    args = reproduce.build_args(["--models", "fc,ned,dpcg", "--ratios", "0.3,0.8"])
+    argv = reproduce.full_argv(args)
+    assert argv[argv.index("--models") + 1] == "ned,dpcg"
+    assert argv[argv.index("--conditions") + 1] == "depth,mask30,mask80"
