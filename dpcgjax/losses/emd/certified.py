@@ -125,7 +125,11 @@ def add_edges(idx, cost, x, y, rows, cols):
     -> (idx [N, K'] int32, cost [N, K'] float32)."""
     n, k = idx.shape
     r, c = unique_edges(rows, cols, n)
-    present = ((idx[r] == c[:, None]) & np.isfinite(cost[r])).any(axis=1)
+    fin = np.isfinite(cost)
+    held = np.sort(np.nonzero(fin)[0] * n + idx[fin].astype(np.int64))
+    key = r * n + c
+    # sorted keys, not a gather of each new edge's row: [E, K] took seconds on 10^5 edges
+    present = held[np.minimum(np.searchsorted(held, key), len(held) - 1)] == key
     r, c = r[~present], c[~present]
     slot = np.isfinite(cost).sum(axis=1)[r] + _rank_within(r, n)
     width = max(k, padded_width(int(slot.max(initial=-1)) + 1))
@@ -305,26 +309,27 @@ def _trace_path(pred: np.ndarray, end: int) -> list[int]:
     return path[::-1]
 
 
-def _residual_graph(idx, reduced, arcs, owner) -> csr_matrix:
-    """The assignment's residual graph on 2N nodes (rows, then N + columns): row i -> column
-    idx[i, k] where arcs[i, k], weighted by reduced[i, k] (values down to -eps, the auction's
-    slack, read as 0), and column j -> its owner row (weight 0). Rows come in order, so the
-    CSR arrays are written directly. A small floor keeps zero weights as arcs."""
+def _edge_list(idx: np.ndarray, cost: np.ndarray):
+    """The padded graph idx, cost [N, K] as flat edges in row order -> (indptr [N + 1],
+    rows [E], cols [E] int64, costs [E] float64)."""
+    fin = np.isfinite(cost)
+    indptr = np.concatenate([[0], np.cumsum(fin.sum(axis=1))])
+    rows = np.repeat(np.arange(len(idx)), np.diff(indptr))
+    return indptr, rows, idx[fin].astype(np.int64), cost[fin].astype(np.float64)
+
+
+def _residual_graph(indptr, cols, reduced, owner) -> csr_matrix:
+    """The assignment's residual graph on 2N nodes (rows, then N + columns): row i -> each
+    of its columns, weighted by the edge's reduced cost (values down to -eps, the auction's
+    slack, read as 0), and column j -> its owner row (weight 0). A row's arc to its own column
+    only closes a zero cycle, so it stays. Rows come in order, so the CSR arrays are written
+    directly; a small floor keeps zero weights as arcs."""
     n = len(owner)
     held = owner >= 0
-    counts = np.concatenate([arcs.sum(axis=1), held.astype(np.int64)])
-    indptr = np.concatenate([[0], np.cumsum(counts)])
-    indices = np.concatenate([n + idx[arcs], owner[held]])
-    data = np.concatenate([np.maximum(reduced[arcs], 0.0), np.zeros(int(held.sum()))]) + 1e-12
-    return csr_matrix((data, indices, indptr), shape=(2 * n, 2 * n))
-
-
-def _row_values(idx, cost, fin, price, perm):
-    """Per edge z = C_ik + p_k ([N, K], inf on padding), and per row its best value, which of
-    its edges is its own column (mine [N, K]) and that edge's value (own [N]; inf if none)."""
-    z = np.where(fin, cost + price[idx], np.inf)
-    mine = fin & (idx == perm[:, None])
-    return z, z.min(axis=1), mine, np.where(mine, z, np.inf).min(axis=1)
+    ptr = np.concatenate([indptr, indptr[-1] + np.cumsum(held)])
+    indices = np.concatenate([n + cols, owner[held]])
+    data = np.concatenate([np.maximum(reduced, 0.0), np.zeros(int(held.sum()))]) + 1e-12
+    return csr_matrix((data, indices, ptr), shape=(2 * n, 2 * n))
 
 
 def shortest_path_completion(
@@ -351,19 +356,26 @@ def shortest_path_completion(
     """
     n = len(person)
     perm, p = np.asarray(person, np.int64).copy(), np.asarray(price, np.float64).copy()
-    fin = np.isfinite(cost)
-    _, best, _, own = _row_values(idx, cost, fin, p, perm)
-    perm[own - best > tol] = -1  # also a column that is not among the row's edges
+    # Flat edges: each round's work is one pass over the E edges, not several over N x K.
+    indptr, rows, cols, c = _edge_list(np.asarray(idx), np.asarray(cost))
+    z = c + p[cols]
+    own = np.full(n, -1)  # the edge of each row's own column
+    hit = np.flatnonzero(cols == perm[rows])
+    own[rows[hit]] = hit
+    slack = np.where(own >= 0, z[own], np.inf) - np.minimum.reduceat(z, indptr[:-1])
+    free = slack > tol  # also a column that is not among the row's edges
+    perm[free], own[free] = -1, -1
     limit = None
     while (perm < 0).any():
-        z, best, mine, own = _row_values(idx, cost, fin, p, perm)
-        owner = _owners(perm)
-        u = np.where(perm >= 0, own, best)
-        graph = _residual_graph(idx, z - u[:, None], fin & ~mine, owner)
+        z = c + p[cols]
         start = np.flatnonzero(perm < 0)
+        u = np.where(perm >= 0, z[own], np.minimum.reduceat(z, indptr[:-1]))
+        owner = _owners(perm)
+        reduced = z - u[rows]
+        graph = _residual_graph(indptr, cols, reduced, owner)
         if limit is None:  # a first search radius: a few typical steps from the free rows
-            step = np.maximum(z[start] - u[start, None], 0.0)
-            limit = 4.0 * float(np.mean(step[np.isfinite(step)])) + 1e-9
+            step = np.maximum(reduced[np.isin(rows, start)], 0.0)
+            limit = 4.0 * float(np.mean(step)) + 1e-9
         # Dijkstra stops at `limit`: only the region near the free rows is searched, and the
         # radius grows until a free column is reached.
         while True:
@@ -385,8 +397,10 @@ def shortest_path_completion(
                 continue
             used[path] = True
             reach = dist[end]
-            for r, c in zip(path[0::2], path[1::2]):
-                perm[r] = c - n
+            for r, col in zip(path[0::2], path[1::2]):
+                perm[r] = col - n
+                e = indptr[r] + np.flatnonzero(cols[indptr[r] : indptr[r + 1]] == col - n)
+                own[r] = e[np.argmin(c[e])]
         p -= np.minimum(dist[n:], reach)
     return perm, p
 
