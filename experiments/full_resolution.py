@@ -48,6 +48,14 @@ def condition_ratio(condition: str) -> float | None:
     return int(digits) / 100
 
 
+def is_condition(name: str) -> bool:
+    try:
+        condition_ratio(name)
+    except ValueError:
+        return False
+    return True
+
+
 def fingerprint(pred: np.ndarray) -> list[float]:
     """Per-axis mean and spread of a completion [N, 3]: rows scored on other completions (other
     weights, another seed) are told apart from these without hashing floats bit for bit."""
@@ -202,15 +210,19 @@ def run(args) -> dict:
     out = output.out_dir("full_resolution", args.out)
     (out / "rows").mkdir(exist_ok=True)
     data = registry.test_items(runs.data_root(), args.per_category)
+    # every condition with rows is summarised (another process may have scored it), the
+    # ones asked for are scored first
+    stored = {f.stem for f in (out / "rows").glob("*.jsonl") if is_condition(f.stem)}
+    listed = [c for c in CONDITIONS if c in stored or c in args.conditions]
     results = {}
-    for condition in args.conditions:
+    for condition in listed + sorted((stored | set(args.conditions)) - set(listed)):
         path = out / "rows" / f"{condition}.jsonl"
-        rows = (
-            read_rows(path)
-            if args.report_only
-            else score_condition(args, runs, condition, data, path)
-        )
-        results[condition] = summary(rows, len(data[1]), args.eval_points)
+        if condition in args.conditions and not args.report_only:
+            rows = score_condition(args, runs, condition, data, path)
+        else:
+            rows = read_rows(path)
+        if rows:
+            results[condition] = summary(rows, len(data[1]), args.eval_points)
     notes = [
         f"Test split, {len(data[1])} shapes ({args.per_category} per category); preset "
         f"`{args.config}`; the tables' completions (same runs, inputs and seed {args.seed}).",

@@ -299,10 +299,10 @@ def test_report_states_each_tables_emd():
 
 
 def test_full_resolution_scores_the_tables_completions_and_resumes(env):
-    """Each row holds the table's own subset EMD of the same completion (here the tiny model's
-    whole 128-point output, so exact LSA on the full clouds), bracketed by the certified
-    bounds; an interrupted run goes on without re-scoring, and rows of other completions are
-    refused."""
+    """Each row holds the table's own subset EMD of the same completion, and certified bounds
+    that bracket scipy's exact assignment of the pair it scored (the tiny model's 128 points
+    against a seeded 128 of the truth's); an interrupted run goes on without re-scoring, and
+    rows of other completions are refused."""
     argv = env.argv("full") + ["--conditions", "depth,mask80"]
     results = full_resolution.run(full_resolution.build_args(argv))
     table_i = categories.run(categories.build_args(env.argv("full")))
@@ -327,7 +327,10 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     # drop the last row, mark the first: only the dropped one is scored again
     rows[0]["seconds"] = -1.0
     path.write_text("".join(json.dumps(r) + "\n" for r in rows[:-1]))
-    full_resolution.run(full_resolution.build_args(argv))
+    only = full_resolution.run(
+        full_resolution.build_args(env.argv("full") + ["--conditions", "mask80"])
+    )
+    assert set(only) == {"depth", "mask80"}  # the other condition's rows are still summarised
     again = [json.loads(line) for line in path.read_text().splitlines()]
     assert len(again) == len(rows) and again[0]["seconds"] == -1.0
     assert again[-1]["full_upper"] == pytest.approx(rows[-1]["full_upper"], rel=1e-5)
