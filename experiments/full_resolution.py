@@ -155,14 +155,13 @@ def tables(results: dict, eval_points: int) -> dict[str, str]:
     for condition, by_model in results.items():
         if not by_model:
             continue
-        cats = [c for c in next(iter(by_model.values()))["full"] if c != "mean"]
+        # a condition still being scored may cover fewer categories for one model
+        cats = [c for c in PAPER_ORDER if any(c in s["full"] for s in by_model.values())]
         body = []
         for model, s in by_model.items():
             label = registry.LABELS[model] + ("" if s["complete"] else f" ({s['n']} shapes)")
-            body.append([f"{label}, full"] + [s["full"][c] for c in cats + ["mean"]])
-            body.append(
-                [f"{label}, {eval_points} subset"] + [s["subset"][c] for c in cats + ["mean"]]
-            )
+            for name, key in (("full", "full"), (f"{eval_points} subset", "subset")):
+                body.append([f"{label}, {name}"] + [s[key].get(c, "—") for c in cats + ["mean"]])
         md[f"{condition}: EMD x10"] = output.markdown_table(
             ["Model"] + [COLUMN.get(c, c) for c in cats] + ["mean"], body
         )

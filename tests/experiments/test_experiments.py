@@ -357,3 +357,30 @@ def test_full_resolution_options_are_checked():
     argv = reproduce.full_argv(args)
     assert argv[argv.index("--models") + 1] == "ned,dpcg"
     assert argv[argv.index("--conditions") + 1] == "depth,mask30,mask80"
+
+
+def test_full_resolution_tables_show_a_condition_still_being_scored():
+    def row(model, category, v):
+        return dict(
+            model=model,
+            category=category,
+            points=16384,
+            full_lower=0.99 * v,
+            full_upper=v,
+            sub1024=1.2 * v,
+            sub2048=1.1 * v,
+            cpu_seconds=20.0,
+        )
+
+    rows = [row("ned", c, v) for c, v in (("chair", 1.0), ("car", 0.5), ("lamp", 2.0))]
+    rows += [row("dpcg", "chair", 0.8)]
+    s = full_resolution.summary(rows, n_items=3, eval_points=1024)
+    assert s["ned"]["complete"] and not s["dpcg"]["complete"]
+    assert s["ned"]["full"]["mean"] == pytest.approx(3.5 / 3)  # the mean of category means
+    md = full_resolution.tables({"mask80": s}, 1024)["mask80: EMD x10"]
+    assert "| DPCG-Net (ours) (1 shapes), full | 0.800 | — | — | 0.800 |" in md
+    assert (
+        not reproduce.ours_full({"full_resolution": {"conditions": {"mask80": s}}})
+        .get("III", {})
+        .get("dpcg@full")
+    )
