@@ -15,6 +15,8 @@ Training: `dpcgjax.train.ed.train_and_evaluate(cfg, workdir)` and
 
 __version__ = "0.1.0"
 
+# first: on a single CPU it sizes XLA's thread pool before anything starts it (see hostcall)
+from dpcgjax import hostcall  # noqa: F401, I001
 from dpcgjax.api import Completer, load
 from dpcgjax.config import preset
 from dpcgjax.io import read_points, write_points

@@ -1,8 +1,11 @@
 """Host callbacks run with the default floating-point environment (see dpcgjax/hostcall.py)."""
 
+import os
 import subprocess
 import sys
 import textwrap
+
+import pytest
 
 # Under XLA's flush-to-zero state, cKDTree's build on this synthetic airplane recursed until
 # the stack overflowed (a segfault), so the check runs in a child process.
@@ -44,3 +47,42 @@ def test_default_fpu_restores_the_callers_state():
         pass
     hostcall._LIBM.fegetenv(after)
     assert before.raw[:32] == after.raw[:32]
+
+
+# Pinned to one CPU, without NPROC, this hung on its fifth batch: JAX's copy of the callback's
+# arguments waited for the one pool thread, which waited for the callback.
+ONE_CPU = textwrap.dedent(
+    """
+    import os
+    os.environ.pop("NPROC", None)
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    import numpy as np
+    from dpcgjax import metrics
+    assert os.environ["NPROC"] == "2"
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        x, y = (rng.normal(size=(8, 16384, 3)).astype(np.float32) for _ in range(2))
+        assert np.isfinite(np.asarray(metrics.cd_paper_x1e3(x, y))).all()
+    print("ok")
+    """
+)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity (Linux)")
+def test_callbacks_finish_on_a_single_cpu():
+    env = {k: v for k, v in os.environ.items() if k != "NPROC"}
+    out = subprocess.run(
+        [sys.executable, "-c", ONE_CPU], capture_output=True, text=True, timeout=240, env=env
+    )
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
+def test_spare_thread_only_where_one_cpu_and_no_nproc(monkeypatch):
+    from dpcgjax import hostcall
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    env = {}
+    assert hostcall.spare_thread(env) and env == {"NPROC": "2"}
+    assert not hostcall.spare_thread({"NPROC": "1"})  # the user's own setting stands
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert not hostcall.spare_thread({})
