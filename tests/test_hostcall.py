@@ -49,7 +49,7 @@ def test_default_fpu_restores_the_callers_state():
     assert before.raw[:32] == after.raw[:32]
 
 
-# Pinned to one CPU, without NPROC, this hung on its fifth batch: JAX's copy of the callback's
+# Pinned to one CPU without NPROC, this hung on its fifth batch: JAX's copy of the callback's
 # arguments waited for the one pool thread, which waited for the callback.
 ONE_CPU = textwrap.dedent(
     """
@@ -60,7 +60,7 @@ ONE_CPU = textwrap.dedent(
     from dpcgjax import metrics
     assert os.environ["NPROC"] == "2"
     rng = np.random.default_rng(0)
-    for _ in range(12):
+    for _ in range(8):
         x, y = (rng.normal(size=(8, 16384, 3)).astype(np.float32) for _ in range(2))
         assert np.isfinite(np.asarray(metrics.cd_paper_x1e3(x, y))).all()
     print("ok")

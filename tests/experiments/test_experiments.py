@@ -305,19 +305,22 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     rows of other completions are refused."""
     argv = env.argv("full") + ["--conditions", "depth,mask80"]
     results = full_resolution.run(full_resolution.build_args(argv))
-    table_i = categories.run(categories.build_args(env.argv("full")))
+    partials, completes, labels = registry.test_items(env.runs.data_root())
+    table_i = {}
     for model in ("ned", "dpcg"):
         s = results["depth"][model]
         assert s["complete"] and s["points"] == [EVAL_POINTS]
-        # the tables' per-category means, from the same completions and subsets
+        # Table I's per-category means (`experiments.categories` calls `evaluate` so), from the
+        # same completions and subsets
+        predict, n_input = registry.predictor(env.runs, model, train_missing=False)
+        ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
+        table_i[model] = evaluate(predict, partials, completes, labels, ecfg)
         for cat, v in table_i[model]["per_category"].items():
             assert s["subset"][cat] == pytest.approx(v["emd_x10"], rel=1e-6)
     # the certified bounds bracket scipy's exact assignment of the pair each row scored
     path = env.tmp / "full" / "full_resolution" / "rows" / "mask80.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()]
-    _, completes, _ = registry.test_items(env.runs.data_root())
-    predict, n_input = registry.predictor(env.runs, "dpcg", train_missing=False)
-    ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
+    predict, _ = registry.predictor(env.runs, "dpcg", train_missing=False)
     dense, _ = complete_items(predict, masked_inputs(completes, 0.8), ecfg)
     for r in (r for r in rows if r["model"] == "dpcg"):
         exact = 10.0 * lsa_emd(
@@ -335,7 +338,8 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     assert len(again) == len(rows) and again[0]["seconds"] == -1.0
     assert again[-1]["full_upper"] == pytest.approx(rows[-1]["full_upper"], rel=1e-5)
     # the report puts the full-cloud rows beside the paper's values, with their claims
-    text, verdicts = reproduce.report(reproduce.load_results(env.tmp / "full"), "tiny")
+    found = reproduce.load_results(env.tmp / "full") | {"categories": {"results": table_i}}
+    text, verdicts = reproduce.report(found, "tiny")
     assert "| N-DPC, full clouds |" in text and "| DPCG-Net (ours), full clouds |" in text
     assert "on the full clouds |" in text and "I@full" in verdicts
     assert f"certified EMD of all {EVAL_POINTS} points" in text
