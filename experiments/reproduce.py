@@ -393,6 +393,8 @@ def ours(found: dict) -> dict:
 def ours_full(found: dict) -> dict:
     """N-DPC's and DPCG-Net's full-resolution EMD in PAPER's layout for Tables I-III, from
     the conditions every test shape of which has been scored (rows keyed "<model>@full")."""
+    from experiments.full_resolution import condition_ratio
+
     res = found.get(FULL)
     if res is None:
         return {}
@@ -406,7 +408,7 @@ def ours_full(found: dict) -> dict:
     for cond, by_model in done.items():
         if cond == "depth":
             continue
-        ratio = int(cond.removeprefix("mask")) / 100
+        ratio = condition_ratio(cond)
         for m, s in by_model.items():
             t.setdefault("II", {}).setdefault(m + FULL_TAG, {})[ratio] = s["full"]["mean"]
             if ratio == 0.8:
