@@ -1,11 +1,12 @@
 """The certified EMD's bracket, rounds and time on the tables' own 16384-point completions.
 
-    PYTHONPATH=. python -m benchmarks.emd_table_pairs [ITEM ...] [--model ned]
+    PYTHONPATH=. python -m benchmarks.emd_table_pairs [ITEM ...] [--model ned] [--gap G]
 
 N-DPC's (or DPCG-Net's) completions of test items (default 0 14 30: an airplane, a cabinet, a
 chair) from the depth views, exactly as Table I and `experiments.full_resolution` make them,
-each against its truth, solved in one process after a warm-up solve of the first (so every
-row is warm). Run it alone on the cores: the wall times are only fair there.
+each against its truth, solved twice in one process after a warm-up solve of the first: the
+first solve of a pair compiles the graph shapes it meets first, the second is warm. Run it
+alone on the cores: the wall times are only fair there.
 """
 
 from __future__ import annotations
@@ -35,22 +36,30 @@ def table_pairs(items: list[int], model: str) -> list[tuple[np.ndarray, np.ndarr
 
 def main(argv=None) -> None:
     from dpcgjax.losses.emd import certified
-    from dpcgjax.losses.emd.options import EVAL
+    from dpcgjax.losses.emd.options import options_for
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("items", nargs="*", type=int, default=[0, 14, 30])
     p.add_argument("--model", default="ned", choices=("ned", "dpcg"))
+    p.add_argument(
+        "--gap", type=float, default=None, help="the bracket to stop at (default: EVAL's)"
+    )
     args = p.parse_args(argv)
+    opts = options_for("eval", **({} if args.gap is None else {"gap": args.gap}))
     pairs = table_pairs(args.items, args.model)
-    certified.certified_pair(*pairs[0], EVAL)  # compiles the widths
+    certified.certified_pair(*pairs[0], opts)  # compiles the first pair's shapes
     for i, (x, y) in zip(args.items, pairs):
-        t0, c0 = time.perf_counter(), time.process_time()
-        b = certified.certified_pair(x, y, EVAL)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        # The first solve compiles the shapes this pair meets first; the second is warm.
+        times = []
+        for _ in range(2):
+            t0, c0 = time.perf_counter(), time.process_time()
+            b = certified.certified_pair(x, y, opts)
+            times.append((time.perf_counter() - t0, time.process_time() - c0))
+        (wall1, cpu1), (wall, cpu) = times
         print(
             f"item {i}: lower {b.lower:.6f} upper {b.upper:.6f} bracket "
             f"{100 * (b.upper - b.lower) / b.upper:.3f} % rounds {b.rounds} "
-            f"wall {wall:.1f} s cpu {cpu:.1f} s",
+            f"wall {wall:.1f} s cpu {cpu:.1f} s (first solve {wall1:.1f} s, cpu {cpu1:.1f} s)",
             flush=True,
         )
 

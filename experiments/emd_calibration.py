@@ -25,11 +25,17 @@ import numpy as np
 from dpcgjax.data.pcn import CATEGORIES
 
 SUBSETS = (1024, 2048)
+# The tables' bracket: half the solver's default (1 %), since the models they compare differ
+# by about 1 %; their committed rows were all solved at it.
+TABLE_GAP = 0.005
 
 
-def pair_row(pred: np.ndarray, gt: np.ndarray, seed: int, subsets=SUBSETS) -> dict:
-    """Full-resolution certified EMD x10 with its bracket, and exact EMD x10 on one seeded
-    random subset per size in `subsets`, of one completion pred [N, 3] against gt [N, 3]."""
+def pair_row(
+    pred: np.ndarray, gt: np.ndarray, seed: int, subsets=SUBSETS, gap: float = TABLE_GAP
+) -> dict:
+    """Full-resolution certified EMD x10 with its bracket (at most `gap`), and exact EMD x10
+    on one seeded random subset per size in `subsets`, of one completion pred [N, 3] against
+    gt [N, 3]."""
     from dpcgjax.evaluation import _subsample
     from dpcgjax.losses import emd
 
@@ -40,7 +46,7 @@ def pair_row(pred: np.ndarray, gt: np.ndarray, seed: int, subsets=SUBSETS) -> di
         row[f"sub{m}"] = 10.0 * float(emd(*pair)[0])
     c0 = time.process_time()
     t0 = time.perf_counter()
-    out = emd(pred[None], gt[None], method="certified", return_bounds=True, progress=False)
+    out = emd(pred[None], gt[None], method="certified", gap=gap, return_bounds=True, progress=False)
     row["full_lower"] = 10.0 * float(out.lower[0])
     row["full_upper"] = 10.0 * float(out.upper[0])
     row["seconds"] = round(time.perf_counter() - t0, 1)

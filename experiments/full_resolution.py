@@ -29,7 +29,7 @@ import numpy as np
 from dpcgjax.data.synthetic import CATEGORIES
 from experiments import output, registry
 from experiments.categories import COLUMN, PAPER_ORDER
-from experiments.emd_calibration import pair_row, read_rows, summarise
+from experiments.emd_calibration import TABLE_GAP, pair_row, read_rows, summarise
 
 MODELS = ("ned", "dpcg")
 CONDITIONS = ("depth", "mask80", "mask30", "mask50", "mask60")
@@ -203,8 +203,6 @@ def tables(results: dict, eval_points: int) -> dict[str, str]:
 
 
 def run(args) -> dict:
-    from dpcgjax.losses.emd.options import EVAL
-
     runs = registry.runs_from(args)
     out = output.out_dir("full_resolution", args.out)
     (out / "rows").mkdir(exist_ok=True)
@@ -226,7 +224,7 @@ def run(args) -> dict:
         f"Test split, {len(data[1])} shapes ({args.per_category} per category); preset "
         f"`{args.config}`; the tables' completions (same runs, inputs and seed {args.seed}).",
         'Full: the certified EMD of the whole clouds (`emd(..., method="certified")`, gap '
-        f"{EVAL.gap}): the mean of each pair's upper bound, the cost of a real matching; "
+        f"{TABLE_GAP}): the mean of each pair's upper bound, the cost of a real matching; "
         "the worst bracket is the largest (upper - lower) / upper over the pairs.",
         f"Subset: exact EMD (scipy LSA) on the tables' own random {args.eval_points}-point "
         f"subsets; {EXTRA_SUBSET} subset: one more seeded draw per pair. Ratio: subset mean "
@@ -242,7 +240,7 @@ def run(args) -> dict:
             "eval_points": args.eval_points,
             "per_category": args.per_category,
             "seed": args.seed,
-            "gap": EVAL.gap,
+            "gap": TABLE_GAP,
             "conditions": results,
         },
         notes,

@@ -303,3 +303,64 @@ def test_shortest_path_completion_says_when_the_graph_has_no_perfect_matching():
     cost = np.ones((3, 2))
     with pytest.raises(ValueError, match="no perfect matching"):
         C.shortest_path_completion(idx, cost, np.zeros(3), np.full(3, -1))
+
+
+def full_auction(graph, eps: float, width: int):
+    """One auction phase at eps from nothing to a full assignment -> (person [N] numpy, a
+    permutation; price [N])."""
+    n = graph.heavy.shape[0]
+    person, price, _ = C.auction(
+        graph,
+        jnp.zeros(n),
+        jnp.full(n, -1, jnp.int32),
+        jnp.float32(eps),
+        jnp.float32(10.0),
+        jnp.int32(0),
+        100_000,
+        width,
+    )
+    person = np.asarray(person)
+    assert np.array_equal(np.sort(person), np.arange(n))
+    return person, price
+
+
+def test_shortest_path_completion_keeps_an_auctions_eps_slack_rows(monkeypatch):
+    # A float32 auction leaves its last bidders exactly eps-slack, which float32 rounding
+    # reads a few ulps above eps: they are eps-optimal and must stay (session 13 found 2,500
+    # of 16,384 rows of a table pair re-solved for nothing).
+    rng = np.random.default_rng(0)
+    n, eps = 256, 1e-3
+    x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    idx = np.tile(np.arange(n, dtype=np.int32), (n, 1))
+    cost = cdist(x, y).astype(np.float32)
+    person, price = full_auction(C.tiers(idx, cost, 128), eps, width=n)
+    searches, search = [], C.dijkstra
+    monkeypatch.setattr(C, "dijkstra", lambda *a, **k: searches.append(1) or search(*a, **k))
+    perm, _ = C.shortest_path_completion(idx, cost, np.asarray(price, np.float64), person, tol=eps)
+    assert np.array_equal(perm, person) and not searches
+
+
+@pytest.mark.parametrize("split", [8, 1000])
+def test_auction_on_either_table_is_eps_optimal_and_slack_reads_both(split):
+    # A sparse graph whose degrees straddle the split: light and heavy rows bid together.
+    rng = np.random.default_rng(1)
+    n, eps = 200, 1e-3
+    x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    cost = cdist(x, y)
+    degree = rng.integers(4, 40, n)
+    order = np.argsort(cost, axis=1)
+    rows = np.concatenate([np.repeat(np.arange(n), degree), np.arange(n)])
+    cols = np.concatenate([order[r, :d] for r, d in enumerate(degree)] + [rng.permutation(n)])
+    idx, val = C._graph(x, y, rows, cols, n)
+    graph = C.tiers(idx, val, split)
+    assert int(graph.heavy.sum()) == (np.isfinite(val).sum(1) > split).sum()
+    person, price = full_auction(graph, eps, width=64)
+    # eps-complementary slackness on the graph: within eps per row of its optimum
+    ref, _ = C.shortest_path_completion(idx, val, np.zeros(n), np.full(n, -1))
+    assert cost[np.arange(n), person].mean() <= cost[np.arange(n), ref].mean() + eps + 1e-6
+    dense = C.tiers(idx, val, idx.shape[1])
+    for a, b in zip(
+        C.slack(graph, price, jnp.asarray(person)), C.slack(dense, price, jnp.asarray(person))
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(np.max(np.asarray(C.slack(graph, price, jnp.asarray(person))[0]))) <= eps * 1.01

@@ -143,48 +143,102 @@ def add_edges(idx, cost, x, y, rows, cols):
     return idx, cost
 
 
+class Tiers(NamedTuple):
+    """The candidate graph on the device, in two tables so that a round's work follows the
+    typical degree rather than the hubs' (a few rows hold 2-4x the median's edges): every
+    row's first K1 edges in `light`, and the heavy rows (more than K1 edges) whole in
+    `heavy`, padded to H rows.
+
+    light_idx, light_cost: [N, K1] int32 / float32 (inf on padding); heavy_idx, heavy_cost:
+    [H, K]; heavy_rows: [H] int32, the row of each heavy entry (N on padding); heavy: [N]
+    bool, whether a row's edges are in `heavy`."""
+
+    light_idx: jax.Array
+    light_cost: jax.Array
+    heavy_idx: jax.Array
+    heavy_cost: jax.Array
+    heavy_rows: jax.Array
+    heavy: jax.Array
+
+
+def tiers(idx: np.ndarray, cost: np.ndarray, split: int) -> Tiers:
+    """The padded graph idx, cost [N, K] (each row's edges first) as `Tiers`, K1 = min(split,
+    K); H is a power of two (at least 16), so that few shapes compile: each (H, K) compiles
+    the auction anew, about 2-3 s."""
+    n, k = idx.shape
+    k1 = min(split, k)
+    rows = np.flatnonzero(np.isfinite(cost[:, k1:]).any(axis=1))
+    h = max(16, 1 << int(len(rows) - 1).bit_length())
+    heavy_idx, heavy_cost = np.zeros((h, k), np.int32), np.full((h, k), np.inf, np.float32)
+    heavy_idx[: len(rows)], heavy_cost[: len(rows)] = idx[rows], cost[rows]
+    heavy_rows = np.full(h, n, np.int32)
+    heavy_rows[: len(rows)] = rows
+    heavy = np.zeros(n, bool)
+    heavy[rows] = True
+    light = (np.ascontiguousarray(idx[:, :k1]), np.ascontiguousarray(cost[:, :k1]))
+    return Tiers(*(jnp.asarray(a) for a in (*light, heavy_idx, heavy_cost, heavy_rows, heavy)))
+
+
+def _bids(idx, cost, price, slot, span):
+    """The bids of the rows whose edges are rows `slot` [W] of the table idx, cost [R, K]:
+    each one's best column [W] and its bid price + (w1 - w2) [W] (without eps), for the best
+    and second best values w = -(C + p) (a row with one candidate: w2 = w1 - span)."""
+    cand = idx[slot]
+    val = -(cost[slot] + price[cand])
+    k1 = jnp.argmax(val, axis=1)
+    w1 = jnp.take_along_axis(val, k1[:, None], axis=1)[:, 0]
+    w2 = jnp.max(jnp.where(jnp.arange(idx.shape[1])[None, :] == k1[:, None], -jnp.inf, val), 1)
+    w2 = jnp.where(jnp.isfinite(w2), w2, w1 - span)
+    col = jnp.take_along_axis(cand, k1[:, None], axis=1)[:, 0]
+    return col, price[col] + (w1 - w2)
+
+
 @functools.partial(jax.jit, static_argnames=("max_iter", "width"))
-def auction(idx, cost, price, person, eps, span, tail, max_iter: int, width: int):
-    """One auction phase at eps on a padded sparse graph (minimising cost), from a partial
+def auction(graph: Tiers, price, person, eps, span, tail, max_iter: int, width: int):
+    """One auction phase at eps on the candidate graph (minimising cost), from a partial
     assignment whose assigned rows are eps-complementary-slack (all -1: a fresh phase).
 
-    Each round, up to `width` unassigned rows bid at once for their best column and each
-    column takes its highest bid. Bidding on a compacted set keeps a round's work at
-    width x K: the last rounds of a phase have only a few unassigned rows.
+    Each round, up to `width` unassigned light rows and width / 8 heavy ones bid at once for
+    their best column and each column takes its highest bid. Bidding on compacted sets keeps a
+    round's work at width x K1 + width / 8 x K: the last rounds of a phase have only a few
+    unassigned rows.
 
     Args:
-      idx: [N, K] int32 candidate columns of each row; cost: [N, K] their costs (inf on
-        padding); price: [N] column prices; person: [N] int32 the column of each row, -1 if
-        unassigned; eps: bid increment; span: the increment of a row with a single
-        candidate (any length above the cost range); tail: the phase ends once at most this
-        many rows are unassigned (the last rounds displace one row at a time; the caller
-        matches the rest exactly).
+      graph: the candidate graph (`tiers`); price: [N] column prices; person: [N] int32 the
+        column of each row, -1 if unassigned; eps: bid increment; span: the increment of a
+        row with a single candidate (any length above the cost range); tail: the phase ends
+        once at most this many rows are unassigned (the caller matches the rest exactly).
       max_iter: most bidding rounds (a graph without a perfect matching never finishes).
-      width: most rows bidding in one round.
+      width: most light rows bidding in one round.
     Returns:
       (person [N] int32, -1 where still unassigned; price [N]; rounds).
     """
-    n, k = idx.shape
+    n = person.shape[0]
+    h = graph.heavy_rows.shape[0]
     rows = jnp.arange(n, dtype=jnp.int32)
     owner = jnp.full(n + 1, -1, jnp.int32).at[jnp.where(person >= 0, person, n)].set(rows)[:n]
+    heavy_rows = jnp.concatenate([graph.heavy_rows, jnp.array([n], jnp.int32)])
 
     def cond(s):
         return (s[0] < max_iter) & (jnp.sum(s[1] < 0) > tail)
 
+    w_light, w_heavy = min(width, n), max(1, min(h, width // 8))
+
     def body(s):
         it, person, owner, price = s
-        ids = jnp.nonzero(person < 0, size=width, fill_value=n)[0].astype(jnp.int32)
+        free = person < 0
+        light = jnp.nonzero(free & ~graph.heavy, size=w_light, fill_value=n)[0]
+        free_heavy = free[jnp.minimum(graph.heavy_rows, n - 1)] & (graph.heavy_rows < n)
+        entry = jnp.nonzero(free_heavy, size=w_heavy, fill_value=h)[0]
+        col_l, bid_l = _bids(
+            graph.light_idx, graph.light_cost, price, jnp.where(light < n, light, 0), span
+        )
+        slot = jnp.where(entry < h, entry, 0)
+        col_h, bid_h = _bids(graph.heavy_idx, graph.heavy_cost, price, slot, span)
+        ids = jnp.concatenate([light, heavy_rows[entry]]).astype(jnp.int32)
         valid = ids < n
-        safe = jnp.where(valid, ids, 0)
-        cand = idx[safe]
-        val = -(cost[safe] + price[cand])
-        k1 = jnp.argmax(val, axis=1)
-        w1 = jnp.take_along_axis(val, k1[:, None], axis=1)[:, 0]
-        w2 = jnp.max(jnp.where(jnp.arange(k)[None, :] == k1[:, None], -jnp.inf, val), 1)
-        w2 = jnp.where(jnp.isfinite(w2), w2, w1 - span)
-        col = jnp.take_along_axis(cand, k1[:, None], axis=1)[:, 0]
-        bid = price[col] + (w1 - w2) + eps
-        target = jnp.where(valid, col, n)  # n: a slot for padding
+        bid = jnp.concatenate([bid_l, bid_h]) + eps
+        target = jnp.where(valid, jnp.concatenate([col_l, col_h]), n)  # n: padding's slot
         top = jnp.full(n + 1, -jnp.inf, price.dtype).at[target].max(bid)
         wins = valid & (bid >= top[target])
         winner = jnp.full(n + 1, n, jnp.int32).at[jnp.where(wins, target, n)].min(ids)[:n]
@@ -201,16 +255,24 @@ def auction(idx, cost, price, person, eps, span, tail, max_iter: int, width: int
 
 
 @jax.jit
-def slack(idx, cost, price, person):
+def slack(graph: Tiers, price, person):
     """Per row [N] each: the slack (C_i,person(i) + p_person(i)) - min_k (C_ik + p_k) >= 0
     of its column over its best candidate, that best value min_k (C_ik + p_k), and its
     column's cost C_i,person(i) (inf where unassigned)."""
-    z = cost + price[idx]
-    best = jnp.min(z, axis=1)
-    mine = idx == person[:, None]
-    own = jnp.min(jnp.where(mine, cost, jnp.inf), axis=1)
-    reduced = jnp.min(jnp.where(mine, z, jnp.inf), axis=1)
-    return reduced - best, best, own
+    n = person.shape[0]
+
+    def table(idx, cost, mine_col):
+        z = cost + price[idx]
+        best = jnp.min(z, axis=1)
+        mine = idx == mine_col[:, None]
+        own = jnp.min(jnp.where(mine, cost, jnp.inf), axis=1)
+        reduced = jnp.min(jnp.where(mine, z, jnp.inf), axis=1)
+        return reduced - best, best, own
+
+    light = table(graph.light_idx, graph.light_cost, person)
+    heavy = table(graph.heavy_idx, graph.heavy_cost, person[jnp.minimum(graph.heavy_rows, n - 1)])
+    # a heavy row's own values replace its light ones (padding entries, row N, are dropped)
+    return tuple(a.at[graph.heavy_rows].set(b, mode="drop") for a, b in zip(light, heavy))
 
 
 def _owners(person: np.ndarray) -> np.ndarray:
@@ -350,7 +412,8 @@ def shortest_path_completion(
         matching (the rank matchings guarantee one).
       price: [N] column prices (rows minimise C_ik + p_k).
       person: [N] int, the column of each row, -1 if unassigned.
-      tol: the largest slack C_i,person(i) + p_person(i) - min_k (C_ik + p_k) kept.
+      tol: the largest slack C_i,person(i) + p_person(i) - min_k (C_ik + p_k) kept (up to
+        float32 rounding of the values).
     Returns:
       (perm [N] int64, a permutation; price [N] float64, the prices it is tight under).
     """
@@ -363,7 +426,11 @@ def shortest_path_completion(
     hit = np.flatnonzero(cols == perm[rows])
     own[rows[hit]] = hit
     slack = np.where(own >= 0, z[own], np.inf) - np.minimum.reduceat(z, indptr[:-1])
-    free = slack > tol  # also a column that is not among the row's edges
+    # The auction bids in float32: a row whose last bid left it exactly eps-slack reads up
+    # to a few float32 ulps of its values above eps (about 2,500 rows of 16,384 at eps 1e-4).
+    # Freeing them only re-solved rows that were already eps-optimal.
+    rounding = 8 * np.finfo(np.float32).eps * float(np.max(np.abs(z)))
+    free = slack > tol + rounding  # also a column that is not among the row's edges
     perm[free], own[free] = -1, -1
     limit = None
     while (perm < 0).any():
@@ -502,8 +569,8 @@ def certified_pair(
     tail = jnp.int32(int(opts.auction_tail * n))
     eps, floor = opts.auction_eps_start * span, opts.auction_eps_end * span
     person = jnp.full(n, -1, jnp.int32)
-    idx, cost = _graph(x64, y64, rows, cols, n)
-    host_idx, host_cost = np.asarray(idx), np.asarray(cost)
+    host_idx, host_cost = _graph(x64, y64, rows, cols, n)
+    graph = tiers(host_idx, host_cost, opts.auction_split)
     tree_y = cKDTree(y64)
     lower, upper, best_perm = -np.inf, np.inf, None
     for rnd in range(opts.rounds):
@@ -512,11 +579,9 @@ def certified_pair(
         # eps that costs at most half the gap budget (the assignment is eps-optimal).
         while True:
             person, price, _ = auction(
-                idx, cost, price, person, jnp.float32(eps), jnp.float32(span), tail, iters, width
+                graph, price, person, jnp.float32(eps), jnp.float32(span), tail, iters, width
             )
-            row_slack, best, own = (
-                np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
-            )
+            row_slack, best, own = (np.asarray(a, np.float64) for a in slack(graph, price, person))
             est = own[np.isfinite(own)].mean()
             if not np.isfinite(est):
                 est = 0.0
@@ -524,8 +589,7 @@ def certified_pair(
                 # The last rows of the last phase displace one row at a time: a narrow set of
                 # bidders makes those rounds cheap; the rows still left are repaired exactly.
                 person, price, _ = auction(
-                    idx,
-                    cost,
+                    graph,
                     price,
                     person,
                     jnp.float32(eps),
@@ -535,7 +599,7 @@ def certified_pair(
                     min(n, 64),
                 )
                 row_slack, best, _ = (
-                    np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
+                    np.asarray(a, np.float64) for a in slack(graph, price, person)
                 )
                 break
             eps = max(0.25 * eps, floor)
@@ -548,9 +612,7 @@ def certified_pair(
                 host_idx, host_cost, np.asarray(price, np.float64), person_h, tol=eps
             )
             price, person = jnp.asarray(tight_price, jnp.float32), jnp.asarray(perm, jnp.int32)
-            row_slack, best, _ = (
-                np.asarray(a, np.float64) for a in slack(idx, cost, price, person)
-            )
+            row_slack, best, _ = (np.asarray(a, np.float64) for a in slack(graph, price, person))
         else:
             chains = None
             if opts.chain_repair and (person_h < 0).any():
@@ -601,7 +663,7 @@ def certified_pair(
                 # Each column's tight row under (f, g): an edge of the improved dual's support.
                 add_r, add_c = np.concatenate([add_r, tight]), np.concatenate([add_c, np.arange(n)])
             host_idx, host_cost = add_edges(host_idx, host_cost, x64, y64, add_r, add_c)
-            idx, cost = jnp.asarray(host_idx), jnp.asarray(host_cost)
+            graph = tiers(host_idx, host_cost, opts.auction_split)
             person = jnp.where(jnp.asarray(new), -1, person)
             # Their bids displace rows along long chains: at a small eps each step of such a
             # chain is a round, so the eps rises again (warm) and falls by 4 per phase.
@@ -614,19 +676,19 @@ def certified_pair(
             # The columns' side of the dual as the new prices: feasible with f and a higher
             # bound; rows no longer eps-slack under them bid again.
             price = jnp.asarray(-g, jnp.float32)
-            row_slack = np.asarray(slack(idx, cost, price, person)[0])
+            row_slack = np.asarray(slack(graph, price, person)[0])
         person = jnp.where(jnp.asarray(row_slack <= eps), person, -1)
     return Bracket(min(lower, upper), upper, best_perm, best_price, done)
 
 
 def _graph(x, y, rows, cols, n):
-    """Unique edges (rows, cols) as a padded row view (idx [N, K] int32, cost [N, K] float32,
-    inf on padding), K the `padded_width` of the largest degree, so that few widths compile."""
+    """Unique edges (rows, cols) as a padded row view on the host (idx [N, K] int32, cost
+    [N, K] float32, inf on padding), K the `padded_width` of the largest degree, so that few
+    widths compile."""
     r, c = unique_edges(rows, cols, n)
     cost = np.linalg.norm(x[r] - y[c], axis=1)
     width = padded_width(int(np.bincount(r, minlength=n).max()))
-    idx, val = _padded_view(r, c, cost, n, width)
-    return jnp.asarray(idx), jnp.asarray(val)
+    return _padded_view(r, c, cost, n, width)
 
 
 def certified_batch(x, y, opts: EMDOptions):

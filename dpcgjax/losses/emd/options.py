@@ -59,6 +59,8 @@ class EMDOptions:
         once it is at most gap / 2 times the assignment's mean cost.
       auction_iters: certified: most bidding rounds per phase.
       auction_width: certified: most rows bidding in one auction round.
+      auction_split: certified: rows with more candidate edges than this bid from a second
+        table (width / 8 of them a round), so that the hubs do not set every round's work.
       auction_final_iters: certified: most rounds of the last phase's narrow bidding (64
         rows a round) before the rows still unassigned go to the exact repair.
       auction_tail: certified: a phase ends once at most this fraction of the rows is
@@ -112,6 +114,7 @@ class EMDOptions:
     auction_eps_end: float = 1e-6
     auction_iters: int = 5000
     auction_width: int = 512
+    auction_split: int = 128
     auction_final_iters: int = 250
     auction_tail: float = 0.004
     k_grow: int = 32
@@ -121,7 +124,7 @@ class EMDOptions:
     path_repair: bool = True
     second_pass: float = 8.0
     rounds: int = 16
-    gap: float = 0.005
+    gap: float = 0.01
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -157,6 +160,7 @@ class EMDOptions:
             "coarse",
         )
         positive += ("refine_sweeps", "refine_final", "k_cap", "match_points", "k_match")
+        positive += ("auction_split",)
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
