@@ -232,7 +232,11 @@ def _row(
     return row
 
 
-CERTIFIED_16384 = (16384, "certified (auction + column generation)", {"method": "certified"})
+CERTIFIED_16384 = (
+    16384,
+    "eval default (certified: auction + column generation)",
+    {"method": "certified"},
+)
 # (n, setting, emd options) of the rows on the benchmark batch
 EMD_PLAN = (
     (1024, "eval default (exact LSA callback)", {}),
@@ -241,7 +245,7 @@ EMD_PLAN = (
     (2048, "sparse", {"method": "sparse"}),
     (2048, "dense sinkhorn (lower bound)", {"method": "sinkhorn"}),
     (2048, "certified (auction + column generation)", {"method": "certified"}),
-    (16384, "eval default (sparse)", {}),
+    (16384, "sparse", {"method": "sparse"}),
     CERTIFIED_16384,
 )
 

@@ -1,6 +1,6 @@
 """The certified EMD's bracket, rounds and time on the tables' own 16384-point completions.
 
-    PYTHONPATH=. python -m benchmarks.emd_table_pairs [ITEM ...] [--model ned] [--gap G]
+    PYTHONPATH=. python -m benchmarks.emd_table_pairs [ITEM ...] [OPTION=VALUE ...] [--model ned]
 
 N-DPC's (or DPCG-Net's) completions of test items (default 0 14 30: an airplane, a cabinet, a
 chair) from the depth views, exactly as Table I and `experiments.full_resolution` make them,
@@ -35,17 +35,15 @@ def table_pairs(items: list[int], model: str) -> list[tuple[np.ndarray, np.ndarr
 
 
 def main(argv=None) -> None:
+    from benchmarks.emd_stages import parse_options
     from dpcgjax.losses.emd import certified
-    from dpcgjax.losses.emd.options import options_for
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("items", nargs="*", type=int, default=[0, 14, 30])
+    p.add_argument("items", nargs="*", help="test items (default 0 14 30) and option=value")
     p.add_argument("--model", default="ned", choices=("ned", "dpcg"))
-    p.add_argument(
-        "--gap", type=float, default=None, help="the bracket to stop at (default: EVAL's)"
-    )
     args = p.parse_args(argv)
-    opts = options_for("eval", **({} if args.gap is None else {"gap": args.gap}))
+    opts = parse_options(args.items)  # the eval preset with the option=value items
+    args.items = [int(a) for a in args.items if "=" not in a] or [0, 14, 30]
     pairs = table_pairs(args.items, args.model)
     certified.certified_pair(*pairs[0], opts)  # compiles the first pair's shapes
     for i, (x, y) in zip(args.items, pairs):

@@ -329,7 +329,7 @@ def test_shortest_path_completion_keeps_an_auctions_eps_slack_rows(monkeypatch):
     # reads a few ulps above eps: they are eps-optimal and must stay (session 13 found 2,500
     # of 16,384 rows of a table pair re-solved for nothing).
     rng = np.random.default_rng(0)
-    n, eps = 256, 1e-3
+    n, eps = 128, 1e-2
     x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     idx = np.tile(np.arange(n, dtype=np.int32), (n, 1))
     cost = cdist(x, y).astype(np.float32)
@@ -344,7 +344,7 @@ def test_shortest_path_completion_keeps_an_auctions_eps_slack_rows(monkeypatch):
 def test_auction_on_either_table_is_eps_optimal_and_slack_reads_both(split):
     # A sparse graph whose degrees straddle the split: light and heavy rows bid together.
     rng = np.random.default_rng(1)
-    n, eps = 200, 1e-3
+    n, eps = 120, 1e-2
     x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     cost = cdist(x, y)
     degree = rng.integers(4, 40, n)

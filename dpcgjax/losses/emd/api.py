@@ -70,8 +70,8 @@ def emd(x, y, *, mode: str = "eval", return_bounds: bool = False, **options):
         eps_end=1e-3, sweeps=20, tile_threshold=1024).
     Returns:
       [B] EMD values, or an `EMDResult(value, lower, upper)`, each [B], with return_bounds.
-      Eval: the exact value up to `exact_max` points, the certified c-transform lower bound
-      above it.
+      Eval: the exact value up to `exact_max` points; above it the certified solver's upper
+      bound, the cost of a real matching, within `gap` (1 %) of a feasible dual's bound.
       Train: the entropic dual (biased high by the entropy at eps_end; ranks like EMD).
 
     Raises:
@@ -86,9 +86,11 @@ def emd(x, y, *, mode: str = "eval", return_bounds: bool = False, **options):
     traced = not (is_concrete(x) and is_concrete(y))
     method = opts.method
     if method == "auto":
-        method = "sinkhorn" if mode == "train" else ("exact" if n <= opts.exact_max else "sparse")
-        if method == "sparse" and traced:
-            method = "sinkhorn"  # the sparse solver runs on the host between jitted stages
+        method = (
+            "sinkhorn" if mode == "train" else ("exact" if n <= opts.exact_max else "certified")
+        )
+        if method == "certified" and traced:
+            method = "sinkhorn"  # the certified solver runs on the host between jitted stages
     if method in ("sparse", "certified") and traced:
         raise ValueError(
             f"emd: method={method!r} builds its candidate sets on the host and needs concrete "

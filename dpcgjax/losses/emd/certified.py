@@ -151,7 +151,8 @@ class Tiers(NamedTuple):
 
     light_idx, light_cost: [N, K1] int32 / float32 (inf on padding); heavy_idx, heavy_cost:
     [H, K]; heavy_rows: [H] int32, the row of each heavy entry (N on padding); heavy: [N]
-    bool, whether a row's edges are in `heavy`."""
+    bool, whether a row's edges are in `heavy`; entry: [N] int32, the heavy entry of each
+    row (0 for a light row)."""
 
     light_idx: jax.Array
     light_cost: jax.Array
@@ -159,24 +160,33 @@ class Tiers(NamedTuple):
     heavy_cost: jax.Array
     heavy_rows: jax.Array
     heavy: jax.Array
+    entry: jax.Array
 
 
 def tiers(idx: np.ndarray, cost: np.ndarray, split: int) -> Tiers:
     """The padded graph idx, cost [N, K] (each row's edges first) as `Tiers`, K1 = min(split,
-    K); H is a power of two (at least 16), so that few shapes compile: each (H, K) compiles
-    the auction anew, about 2-3 s."""
+    K). Each (H, K) of the heavy table compiles the auction anew (about 3 s with `slack`), so H
+    is a power of two, at least N / 8 (about 600-2,000 of 16,384 rows are heavy on table
+    pairs), and the heavy width steps by about half octaves from K1 (128, 192,
+    288, 416, 608, ...): most pairs of a table then share one or two shapes."""
     n, k = idx.shape
     k1 = min(split, k)
     rows = np.flatnonzero(np.isfinite(cost[:, k1:]).any(axis=1))
-    h = max(16, 1 << int(len(rows) - 1).bit_length())
-    heavy_idx, heavy_cost = np.zeros((h, k), np.int32), np.full((h, k), np.inf, np.float32)
-    heavy_idx[: len(rows)], heavy_cost[: len(rows)] = idx[rows], cost[rows]
+    h = max(16, 1 << int(len(rows) - 1).bit_length(), (1 << int(n - 1).bit_length()) // 8)
+    kh = k1
+    while kh < k:
+        kh = 32 * -(-int(kh * 2**0.5) // 32)
+    heavy_idx, heavy_cost = np.zeros((h, kh), np.int32), np.full((h, kh), np.inf, np.float32)
+    heavy_idx[: len(rows), :k], heavy_cost[: len(rows), :k] = idx[rows], cost[rows]
     heavy_rows = np.full(h, n, np.int32)
     heavy_rows[: len(rows)] = rows
     heavy = np.zeros(n, bool)
     heavy[rows] = True
+    entry = np.zeros(n, np.int32)
+    entry[rows] = np.arange(len(rows))
     light = (np.ascontiguousarray(idx[:, :k1]), np.ascontiguousarray(cost[:, :k1]))
-    return Tiers(*(jnp.asarray(a) for a in (*light, heavy_idx, heavy_cost, heavy_rows, heavy)))
+    tables = (*light, heavy_idx, heavy_cost, heavy_rows, heavy, entry)
+    return Tiers(*(jnp.asarray(a) for a in tables))
 
 
 def _bids(idx, cost, price, slot, span):
@@ -251,6 +261,56 @@ def auction(graph: Tiers, price, person, eps, span, tail, max_iter: int, width: 
         return it + 1, person, owner, price
 
     it, person, _, price = lax.while_loop(cond, body, (jnp.int32(0), person, owner, price))
+    return person, price, it
+
+
+@functools.partial(jax.jit, static_argnames=("max_iter", "capacity"))
+def auction_queue(graph: Tiers, price, person, eps, span, max_iter: int, capacity: int):
+    """The last phase of an auction at eps: the few unassigned rows (at most `capacity` of
+    them; any beyond stay unassigned) bid from a queue until none is left.
+
+    In this phase a bid either takes a free column or displaces one row, which takes the
+    bidder's place in the queue, so the queue never grows and a round touches only its
+    `capacity` rows: no pass over all N rows as in `auction`, whose rounds here cost ~30x
+    more while moving one displacement chain a step each.
+
+    Args and returns as `auction` (without tail and width); max_iter: most rounds.
+    """
+    n = person.shape[0]
+    rows = jnp.arange(n, dtype=jnp.int32)
+    owner = jnp.full(n + 1, -1, jnp.int32).at[jnp.where(person >= 0, person, n)].set(rows)[:n]
+    queue = jnp.nonzero(person < 0, size=capacity, fill_value=n)[0].astype(jnp.int32)
+    order = jnp.arange(capacity)
+
+    def cond(s):
+        return (s[0] < max_iter) & jnp.any(s[1] < n)
+
+    def body(s):
+        it, queue, person, owner, price = s
+        valid = queue < n
+        row = jnp.where(valid, queue, 0)
+        col_l, bid_l = _bids(graph.light_idx, graph.light_cost, price, row, span)
+        col_h, bid_h = _bids(graph.heavy_idx, graph.heavy_cost, price, graph.entry[row], span)
+        heavy = graph.heavy[row]
+        col = jnp.where(heavy, col_h, col_l)
+        bid = jnp.where(heavy, bid_h, bid_l) + eps
+        # the highest bid on each column wins (ties: the first in the queue)
+        same = (col[:, None] == col[None, :]) & valid[None, :]
+        higher = (bid[None, :] > bid[:, None]) | (
+            (bid[None, :] == bid[:, None]) & (order[None, :] < order[:, None])
+        )
+        wins = valid & ~jnp.any(same & higher, axis=1)
+        target = jnp.where(wins, col, n)
+        prev = jnp.where(wins, owner[jnp.minimum(col, n - 1)], -1)
+        person = person.at[jnp.where(prev >= 0, prev, n)].set(-1, mode="drop")
+        person = person.at[jnp.where(wins, queue, n)].set(col, mode="drop")
+        owner = owner.at[target].set(queue, mode="drop")
+        price = price.at[target].set(bid, mode="drop")
+        queue = jnp.where(wins, jnp.where(prev >= 0, prev, n), queue)
+        return it + 1, queue, person, owner, price
+
+    state = (jnp.int32(0), queue, person, owner, price)
+    it, _, person, _, price = lax.while_loop(cond, body, state)
     return person, price, it
 
 
@@ -567,6 +627,7 @@ def certified_pair(
     price = -jnp.asarray(guide[1], jnp.float32)  # the coarse column potential as a start
     width, iters = min(n, opts.auction_width), opts.auction_iters
     tail = jnp.int32(int(opts.auction_tail * n))
+    queue = max(16, min(64, 1 << int(tail).bit_length()))  # the last phase: at most 64 bid
     eps, floor = opts.auction_eps_start * span, opts.auction_eps_end * span
     person = jnp.full(n, -1, jnp.int32)
     host_idx, host_cost = _graph(x64, y64, rows, cols, n)
@@ -586,17 +647,16 @@ def certified_pair(
             if not np.isfinite(est):
                 est = 0.0
             if eps <= max(floor, 0.5 * opts.gap * est):
-                # The last rows of the last phase displace one row at a time: a narrow set of
-                # bidders makes those rounds cheap; the rows still left are repaired exactly.
-                person, price, _ = auction(
+                # The last rows of the last phase displace one row at a time: they bid from a
+                # queue; the rows still left are repaired exactly.
+                person, price, _ = auction_queue(
                     graph,
                     price,
                     person,
                     jnp.float32(eps),
                     jnp.float32(span),
-                    0,
                     opts.auction_final_iters,
-                    min(n, 64),
+                    queue,
                 )
                 row_slack, best, _ = (
                     np.asarray(a, np.float64) for a in slack(graph, price, person)

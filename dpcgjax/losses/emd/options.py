@@ -22,9 +22,11 @@ class EMDOptions:
     """Knobs of the EMD solver. Epsilons are fractions of the pair's diameter (scale-free).
 
     Attributes:
-      method: "auto" (eval: exact up to `exact_max` points, sparse above; train: sinkhorn),
-        "sinkhorn" (dense or tiled JAX Sinkhorn), "sparse" (multiscale kNN Sinkhorn, eval
-        only) or "exact" (scipy's LSA on the host, eval only).
+      method: "auto" (eval: exact up to `exact_max` points, certified above; train:
+        sinkhorn), "sinkhorn" (dense or tiled JAX Sinkhorn), "sparse" (multiscale kNN
+        Sinkhorn, eval only: its value is a certified lower bound, which can be loose),
+        "certified" (auction + column generation: a bracket within `gap`, eval only) or
+        "exact" (scipy's LSA on the host, eval only).
       eps_start, eps_end, eps_factor: the Sinkhorn schedule eps_k = max(eps_end,
         eps_start * eps_factor**k), times the diameter.
       sweeps: Sinkhorn sweeps (an f and a g update each) per epsilon level.
@@ -61,8 +63,8 @@ class EMDOptions:
       auction_width: certified: most rows bidding in one auction round.
       auction_split: certified: rows with more candidate edges than this bid from a second
         table (width / 8 of them a round), so that the hubs do not set every round's work.
-      auction_final_iters: certified: most rounds of the last phase's narrow bidding (64
-        rows a round) before the rows still unassigned go to the exact repair.
+      auction_final_iters: certified: most rounds of the last phase (up to 64 rows bid from a
+        queue, `auction_queue`) before the rows still unassigned go to the exact repair.
       auction_tail: certified: a phase ends once at most this fraction of the rows is
         unassigned; the last phase's leftover rows are matched exactly (scipy LSA).
       k_grow: certified: a row whose best column over all pairs is no candidate gets it and
@@ -115,7 +117,7 @@ class EMDOptions:
     auction_iters: int = 5000
     auction_width: int = 512
     auction_split: int = 128
-    auction_final_iters: int = 250
+    auction_final_iters: int = 1000
     auction_tail: float = 0.004
     k_grow: int = 32
     tight_columns: bool = False
