@@ -189,6 +189,14 @@ def tiers(idx: np.ndarray, cost: np.ndarray, split: int) -> Tiers:
     return Tiers(*(jnp.asarray(a) for a in tables))
 
 
+def _column_owners(person):
+    """The row holding each column of a partial assignment person [N] (-1: none) -> [N]
+    int32 (`_owners` on the device)."""
+    n = person.shape[0]
+    rows = jnp.arange(n, dtype=jnp.int32)
+    return jnp.full(n + 1, -1, jnp.int32).at[jnp.where(person >= 0, person, n)].set(rows)[:n]
+
+
 def _bids(idx, cost, price, slot, span):
     """The bids of the rows whose edges are rows `slot` [W] of the table idx, cost [R, K]:
     each one's best column [W] and its bid price + (w1 - w2) [W] (without eps), for the best
@@ -226,7 +234,7 @@ def auction(graph: Tiers, price, person, eps, span, tail, max_iter: int, width: 
     n = person.shape[0]
     h = graph.heavy_rows.shape[0]
     rows = jnp.arange(n, dtype=jnp.int32)
-    owner = jnp.full(n + 1, -1, jnp.int32).at[jnp.where(person >= 0, person, n)].set(rows)[:n]
+    owner = _column_owners(person)
     heavy_rows = jnp.concatenate([graph.heavy_rows, jnp.array([n], jnp.int32)])
 
     def cond(s):
@@ -277,8 +285,7 @@ def auction_queue(graph: Tiers, price, person, eps, span, max_iter: int, capacit
     Args and returns as `auction` (without tail and width); max_iter: most rounds.
     """
     n = person.shape[0]
-    rows = jnp.arange(n, dtype=jnp.int32)
-    owner = jnp.full(n + 1, -1, jnp.int32).at[jnp.where(person >= 0, person, n)].set(rows)[:n]
+    owner = _column_owners(person)
     queue = jnp.nonzero(person < 0, size=capacity, fill_value=n)[0].astype(jnp.int32)
     order = jnp.arange(capacity)
 
