@@ -19,6 +19,7 @@ from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate, masked_inputs
 from experiments import output, registry
 
 LOSS_COLUMN = {"none": "No", "l1": "With-L1", "l2": "With-L2"}
+LOSS_NAME = {"none": "no feature loss", "l1": "L1 feature loss", "l2": "L2 feature loss"}
 
 
 def variants(losses, chunks, default_chunk: int) -> list[tuple[str, int]]:
@@ -27,11 +28,11 @@ def variants(losses, chunks, default_chunk: int) -> list[tuple[str, int]]:
     return list(dict.fromkeys(out))
 
 
-def check_chunks(chunks, gfv_dim: int) -> None:
+def check_chunks(chunks, gfv_dim: int, option: str = "--chunks") -> None:
     bad = [d for d in chunks if d < 1 or gfv_dim % d]
     if bad:
         raise ValueError(
-            f"--chunks {bad}: the discriminator's d must divide the GFV size {gfv_dim} "
+            f"{option} {bad}: the discriminator's d must divide the GFV size {gfv_dim} "
             f"(e.g. {gfv_dim // 8},{gfv_dim // 4},{gfv_dim // 2})"
         )
 
@@ -40,7 +41,7 @@ def run(args) -> dict:
     runs = registry.runs_from(args)
     ed_cfg, gan_cfg = C.preset(args.config)
     losses = _split(args.losses, str)
-    chunks = _split(args.chunks, int) if args.chunks else _default_chunks(gan_cfg.chunk)
+    chunks = _split(args.chunks, int) if args.chunks else default_chunks(gan_cfg.chunk)
     bad = [x for x in losses if x not in C.FEATURE_LOSSES]
     if bad:
         raise ValueError(
@@ -113,7 +114,7 @@ def _tables(results, losses, chunks, default_chunk) -> dict:
     return {"Table V: feature loss of G": t5, "Table VI: chunk size d of D": t6}
 
 
-def _default_chunks(chunk: int) -> list[int]:
+def default_chunks(chunk: int) -> list[int]:
     """The paper's 64/128/256 around its 128: half, the preset's d, twice."""
     return [chunk // 2, chunk, chunk * 2]
 

@@ -1,17 +1,23 @@
-"""Tables I-III's N-DPC and DPCG-Net rows on the paper's metric: EMD of the whole 16384-point
-clouds, certified (issue 12).
+"""N-DPC's and DPCG-Net's rows of Tables I-III, and DPCG-Net's retrained variants of Tables V-VI,
+on the paper's metric: EMD of the whole 16384-point clouds, certified (issue 12).
 
     python -m experiments.full_resolution [--config cpu] [--models ned,dpcg]
-        [--conditions depth,mask80,mask30,mask50,mask60] [--per-category 8]
-        [--eval-points 1024] [--out results] [--report-only]
+        [--conditions depth,mask80,mask30,mask50,mask60,kitti] [--variants none-d128,...]
+        [--per-category 8] [--eval-points 1024] [--out results] [--report-only]
 
-Each condition is one of the tables' inputs: `depth` (Table I) or `maskNN` (NN % missing,
-Tables II and III). The completions are the tables' own: the same runs (`registry.predictor`),
-inputs and resampling as `experiments.categories` and `experiments.masking_sweep`, so each row
-also holds the table's subset EMD of that very completion (`sub<eval-points>`) beside the
-certified full-resolution bracket (`emd(..., method="certified")`: a feasible dual below, a
-real matching above; the upper bound is the value used) and one more seeded 2048-point subset.
-That makes the rows the calibration of subset against full EMD as well.
+Each condition is one of the tables' inputs: `depth` (Tables I, V, VI), `maskNN` (NN %
+missing, Tables II and III; mask80 also V and VI) or `kitti` (Table IV's completion fidelity:
+the KITTI-format car scans, `--kitti` or the synthetic set, against their truth). A variant is
+one of `experiments.ablation`'s GAN retrains, keyed as its results are (`<feature
+loss>-d<chunk>`; the default, l1 with the preset's d, is `dpcg` itself), scored on the
+ablation's two inputs, depth and mask80 (default: every variant of the preset; `--variants ""`
+for none; missing retrains are trained first). The completions are the tables' own: the same
+runs (`registry.predictor`), inputs and resampling as `experiments.categories`,
+`masking_sweep`, `kitti_registration` and `ablation`, so each row also holds the table's
+subset EMD of that very completion (`sub<eval-points>`) beside the certified full-resolution
+bracket (`emd(..., method="certified")`: a feasible dual below, a real matching above; the
+upper bound is the value used) and one more seeded 2048-point subset. That makes the rows the
+calibration of subset against full EMD as well.
 
 A pair takes tens of seconds on 2 cores, so each row is appended to
 OUT/full_resolution/rows/<condition>.jsonl as soon as it is done: an interrupted run, or a
@@ -26,24 +32,29 @@ import pathlib
 
 import numpy as np
 
+from dpcgjax import config as C
 from dpcgjax.data.synthetic import CATEGORIES
 from experiments import output, registry
+from experiments.ablation import LOSS_COLUMN, LOSS_NAME, check_chunks, default_chunks, variants
 from experiments.categories import COLUMN, PAPER_ORDER
 from experiments.emd_calibration import TABLE_GAP, pair_row, read_rows, summarise
 
 MODELS = ("ned", "dpcg")
-CONDITIONS = ("depth", "mask80", "mask30", "mask50", "mask60")
+KITTI = "kitti"  # Table IV's completion fidelity: each KITTI-format car scan and its truth
+CONDITIONS = ("depth", "mask80", "mask30", "mask50", "mask60", KITTI)
+VARIANT_CONDITIONS = ("depth", "mask80")  # the ablation's inputs (Tables V and VI)
 EXTRA_SUBSET = 2048
 
 
 def condition_ratio(condition: str) -> float | None:
-    """ "depth" -> None (Table I's depth views); "mask80" -> 0.8 (the masking test's ratio)."""
-    if condition == "depth":
+    """ "depth" or "kitti" -> None (the scans as they are); "mask80" -> 0.8 (the masking test's
+    ratio)."""
+    if condition in ("depth", KITTI):
         return None
     digits = condition.removeprefix("mask")
     if not condition.startswith("mask") or not digits.isdigit() or not 0 < int(digits) < 100:
         raise ValueError(
-            f"--conditions: {condition!r} is neither 'depth' nor 'maskNN' with NN in 1..99"
+            f"--conditions: {condition!r} is neither 'depth', 'kitti' nor 'maskNN' with NN in 1..99"
         )
     return int(digits) / 100
 
@@ -54,6 +65,42 @@ def is_condition(name: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def preset_variants(preset: str, losses=None, chunks=None) -> list[str]:
+    """The ablation's retrains of `preset` (its feature losses and d; None: the ablation's
+    defaults) other than DPCG-Net itself, Table V's first."""
+    chunk = C.preset(preset)[1].chunk
+    runs = variants(losses or list(LOSS_COLUMN), chunks or default_chunks(chunk), chunk)
+    return [f"{loss}-d{d}" for loss, d in runs if (loss, d) != ("l1", chunk)]
+
+
+def parse_variant(key: str) -> tuple[str, int]:
+    """ "none-d128" -> ("none", 128); ValueError names a malformed key."""
+    loss, _, d = key.partition("-d")
+    if loss not in C.FEATURE_LOSSES or not d.isdigit():
+        raise ValueError(
+            f"--variants: {key!r} is not <feature loss>-d<chunk> with the loss one of "
+            f"{','.join(C.FEATURE_LOSSES)} (e.g. none-d128)"
+        )
+    return loss, int(d)
+
+
+def label(model: str) -> str:
+    """A row's name: the registry's label, or the variant's one changed field."""
+    if model in registry.LABELS:
+        return registry.LABELS[model]
+    loss, d = parse_variant(model)
+    return f"DPCG-Net ({LOSS_NAME[loss]}, d={d})"
+
+
+def model_predictor(args, runs, model: str):
+    """(predict, n_input) of N-DPC, DPCG-Net or a variant (retrained if missing)."""
+    if model in MODELS:
+        return registry.predictor(runs, model, train_missing=not args.no_train)
+    loss, d = parse_variant(model)
+    workdir = registry.ensure_gan(runs, loss, d, train_missing=not args.no_train)
+    return registry.predictor(runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir)
 
 
 def fingerprint(pred: np.ndarray) -> list[float]:
@@ -95,9 +142,10 @@ def score_condition(args, runs, condition: str, data, path: pathlib.Path) -> lis
     ratio = condition_ratio(condition)
     inputs = partials if ratio is None else masked_inputs(completes, ratio, seed=args.seed)
     rows = read_rows(path)
-    for model in args.models:
+    models = args.models + (args.variants if condition in VARIANT_CONDITIONS else [])
+    for model in models:
         done = [r for r in rows if r["model"] == model]
-        predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
+        predict, n_input = model_predictor(args, runs, model)
         ecfg = EvalConfig(
             n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
         )
@@ -135,10 +183,8 @@ def summary(rows: list[dict], n_items: int, eval_points: int) -> dict:
     """Per model: the calibration figures (`emd_calibration.summarise`), the per-category means
     of the full-resolution value and of the table's subset, and whether every item is in."""
     out = {}
-    for model in MODELS:
+    for model in dict.fromkeys(r["model"] for r in sorted(rows, key=_model_order)):
         mine = [r for r in rows if r["model"] == model]
-        if not mine:
-            continue
         out[model] = summarise(mine) | {
             "points": sorted({r["points"] for r in mine}),
             "complete": len(mine) == n_items,
@@ -147,6 +193,13 @@ def summary(rows: list[dict], n_items: int, eval_points: int) -> dict:
             "subset": per_category(mine, f"sub{eval_points}"),
         }
     return out
+
+
+def _model_order(row: dict) -> tuple[int, str]:
+    """N-DPC, DPCG-Net, then the variants by name."""
+    return (
+        (MODELS.index(row["model"]), "") if row["model"] in MODELS else (len(MODELS), row["model"])
+    )
 
 
 def tables(results: dict, eval_points: int) -> dict[str, str]:
@@ -159,16 +212,16 @@ def tables(results: dict, eval_points: int) -> dict[str, str]:
         cats = [c for c in PAPER_ORDER if any(c in s["full"] for s in by_model.values())]
         body = []
         for model, s in by_model.items():
-            label = registry.LABELS[model] + ("" if s["complete"] else f" ({s['n']} shapes)")
-            for name, key in (("full", "full"), (f"{eval_points} subset", "subset")):
-                body.append([f"{label}, {name}"] + [s[key].get(c, "—") for c in cats + ["mean"]])
+            name = label(model) + ("" if s["complete"] else f" ({s['n']} shapes)")
+            for what, key in (("full", "full"), (f"{eval_points} subset", "subset")):
+                body.append([f"{name}, {what}"] + [s[key].get(c, "—") for c in cats + ["mean"]])
         md[f"{condition}: EMD x10"] = output.markdown_table(
             ["Model"] + [COLUMN.get(c, c) for c in cats] + ["mean"], body
         )
     body = [
         [
             condition,
-            registry.LABELS[model],
+            label(model),
             s["n"],
             f"{100 * s['bracket_max']:.2f} %",
             s["full_upper"],
@@ -206,7 +259,24 @@ def run(args) -> dict:
     runs = registry.runs_from(args)
     out = output.out_dir("full_resolution", args.out)
     (out / "rows").mkdir(exist_ok=True)
-    data = registry.test_items(runs.data_root(), args.per_category)
+    test = registry.test_items(runs.data_root(), args.per_category)
+    kitti: list = []  # Table IV's pairs, loaded (the synthetic set built) only where needed
+
+    def items(condition: str):
+        if condition != KITTI:
+            return test
+        if not kitti:
+            from experiments.kitti_registration import fidelity_items, kitti_root, load_tracklets
+
+            tracklets = load_tracklets(kitti_root(args.kitti))
+            if any(t["complete"] is None for t in tracklets):
+                raise ValueError(
+                    f"--kitti {args.kitti}: the kitti condition needs each tracklet's ground "
+                    "truth (complete/tracklet_<k>.pcd), which this folder lacks"
+                )
+            kitti.extend(fidelity_items(tracklets))
+        return kitti
+
     # every condition with rows is summarised (another process may have scored it), the
     # ones asked for are scored first
     stored = {f.stem for f in (out / "rows").glob("*.jsonl") if is_condition(f.stem)}
@@ -215,13 +285,13 @@ def run(args) -> dict:
     for condition in listed + sorted((stored | set(args.conditions)) - set(listed)):
         path = out / "rows" / f"{condition}.jsonl"
         if condition in args.conditions and not args.report_only:
-            rows = score_condition(args, runs, condition, data, path)
+            rows = score_condition(args, runs, condition, items(condition), path)
         else:
             rows = read_rows(path)
         if rows:
-            results[condition] = summary(rows, len(data[1]), args.eval_points)
+            results[condition] = summary(rows, len(items(condition)[1]), args.eval_points)
     notes = [
-        f"Test split, {len(data[1])} shapes ({args.per_category} per category); preset "
+        f"Test split, {len(test[1])} shapes ({args.per_category} per category); preset "
         f"`{args.config}`; the tables' completions (same runs, inputs and seed {args.seed}).",
         'Full: the certified EMD of the whole clouds (`emd(..., method="certified")`, gap '
         f"{TABLE_GAP}): the mean of each pair's upper bound, the cost of a real matching; "
@@ -232,15 +302,23 @@ def run(args) -> dict:
         "over shapes in the calibration). Spearman: rank correlation of subset and full values "
         "across shapes.",
     ]
+    if KITTI in results:
+        notes.insert(
+            1,
+            f"{KITTI}: Table IV's completion fidelity, every car scan of the KITTI-format set "
+            f"({args.kitti or 'the synthetic one'}) in its box frame against its tracklet's "
+            "truth, completed as `experiments.kitti_registration` does.",
+        )
     output.write_results(
         out,
-        "N-DPC and DPCG-Net at full resolution (paper Tables I-III)",
+        "N-DPC and DPCG-Net at full resolution (paper Tables I-VI)",
         tables(results, args.eval_points),
         {
             "eval_points": args.eval_points,
             "per_category": args.per_category,
             "seed": args.seed,
             "gap": TABLE_GAP,
+            "default_chunk": C.preset(args.config)[1].chunk,
             "conditions": results,
         },
         notes,
@@ -257,12 +335,34 @@ def build_args(argv=None):
     p.add_argument(
         "--conditions",
         default=",".join(CONDITIONS),
-        help="comma-separated: depth (Table I) and / or maskNN (NN %% missing, Tables II-III)",
+        help="comma-separated: depth (Table I), maskNN (NN %% missing, Tables II-III) and / or "
+        "kitti (Table IV's fidelity)",
+    )
+    p.add_argument(
+        "--kitti",
+        default=None,
+        help="kitti condition: a KITTI folder in PCN's layout with complete/ (default: the "
+        "synthetic set)",
+    )
+    p.add_argument(
+        "--variants",
+        default=None,
+        help="comma-separated ablation retrains <loss>-d<chunk> scored on depth and mask80 "
+        "(default: every one of the preset's Tables V-VI; '' for none)",
     )
     p.add_argument(
         "--report-only", action="store_true", help="only rewrite the tables from the rows"
     )
     args = p.parse_args(argv)
+    if args.variants is None:
+        args.variants = preset_variants(args.config)
+    else:
+        args.variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    try:
+        chunks = [parse_variant(v)[1] for v in args.variants]
+        check_chunks(chunks, C.preset(args.config)[0].model.gfv_dim, option="--variants' d")
+    except ValueError as e:
+        p.error(str(e))
     args.models = registry.parse_models(args.models)
     if bad := [m for m in args.models if m not in MODELS]:
         p.error(f"--models takes ned and / or dpcg (the baselines stay on subsets), got {bad}")

@@ -51,6 +51,15 @@ def ensure_kitti(root: pathlib.Path, n_tracklets: int, n_frames: int, seed: int)
     return root
 
 
+def kitti_root(
+    kitti_dir: str | None, n_tracklets: int = 8, n_frames: int = 6, seed: int = 0
+) -> pathlib.Path:
+    """`kitti_dir`, or (None) the synthetic set of these sizes, built first if missing."""
+    if kitti_dir is not None:
+        return pathlib.Path(kitti_dir)
+    return ensure_kitti(synthetic_root(n_tracklets, n_frames, seed), n_tracklets, n_frames, seed)
+
+
 def load_tracklets(root: pathlib.Path) -> list[dict]:
     """Tracklets of >= 2 frames, each
     `{"k", "cars" [KittiCar], "poses" [[4, 4]], "complete" [G, 3] | None}`.
@@ -90,16 +99,7 @@ def run(args) -> dict:
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     synthetic = args.kitti is None
-    root = (
-        ensure_kitti(
-            synthetic_root(args.tracklets, args.frames, args.kitti_seed),
-            args.tracklets,
-            args.frames,
-            args.kitti_seed,
-        )
-        if synthetic
-        else pathlib.Path(args.kitti)
-    )
+    root = kitti_root(args.kitti, args.tracklets, args.frames, args.kitti_seed)
     tracklets = load_tracklets(root)
     cars = [c for t in tracklets for c in t["cars"]]
     normed = [kitti.normalize(c.points, c.corners) for c in cars]  # [(points_n, transform)]
@@ -113,7 +113,7 @@ def run(args) -> dict:
         )
         frames[model] = [kitti.denormalize(d, t) for d, (_, t) in zip(completed_n[model], normed)]
         if all(t["complete"] is not None for t in tracklets):
-            fidelity[model] = _fidelity(predict, n_input, tracklets, [p for p, _ in normed], args)
+            fidelity[model] = _fidelity(predict, n_input, tracklets, args)
     pairs, rows = {}, {}
     for name, clouds in tqdm(frames.items(), desc="register"):
         pairs[name] = _register(tracklets, clouds, args.icp_iters)
@@ -196,10 +196,17 @@ def _register(tracklets: list[dict], clouds: list[np.ndarray], iters: int) -> li
     return out
 
 
-def _fidelity(predict, n_input, tracklets, partials_n, args) -> dict:
-    """EMD/CD of the completions against each synthetic car's 16384-point ground truth."""
+def fidelity_items(tracklets: list[dict]):
+    """(partials [box frame], completes [S, G, 3], labels [S]): every car scan beside its
+    tracklet's ground truth, the pairs of Table IV's completion fidelity."""
+    partials_n = [kitti.normalize(c.points, c.corners)[0] for t in tracklets for c in t["cars"]]
     completes = np.stack([t["complete"] for t in tracklets for _ in t["cars"]])
-    labels = np.full(len(completes), CATEGORIES.index("car"))
+    return partials_n, completes, np.full(len(completes), CATEGORIES.index("car"))
+
+
+def _fidelity(predict, n_input, tracklets, args) -> dict:
+    """EMD/CD of the completions against each synthetic car's 16384-point ground truth."""
+    partials_n, completes, labels = fidelity_items(tracklets)
     ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
     result = evaluate(predict, partials_n, completes, labels, ecfg)
     return {"emd_x10": result["emd_x10"], "cd_paper_x1e3": result["cd_paper_x1e3"]}

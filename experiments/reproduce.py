@@ -7,7 +7,8 @@ Runs masking_sweep (Tables II, III, Fig. 5), categories (Table I), kitti_registr
 preset and runs (missing runs are trained on demand), then writes the report: each table with
 our number and the paper's side by side, and one line per table saying whether the paper's
 qualitative claim holds here, computed from the numbers. `--full-resolution` also scores
-N-DPC and DPCG-Net on the full 16384-point clouds in Tables I-III (`experiments.full_resolution`;
+N-DPC and DPCG-Net on the full 16384-point clouds in Tables I-III, Table IV's completion
+fidelity, and DPCG-Net's retrained variants of Tables V-VI (`experiments.full_resolution`;
 hours on 2 cores), and the report shows those rows and claims wherever they have been scored.
 `--report-only` rewrites the report from the experiments' `results.json` files without running
 anything.
@@ -27,8 +28,8 @@ from experiments import output, registry
 from experiments.categories import COLUMN, PAPER_ORDER
 
 EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", "classification")
-# N-DPC's and DPCG-Net's rows of Tables I-III on the full clouds, the paper's metric (hours on
-# 2 cores, so `--full-resolution` opts in; the report shows the conditions scored in full).
+# The tables' EMD on the full clouds, the paper's metric (hours on 2 cores, so
+# `--full-resolution` opts in; the report shows the conditions scored in full).
 FULL = "full_resolution"
 FULL_TAG = "@full"
 
@@ -205,6 +206,7 @@ PAPER = {
         "dpcg": {0.3: 94.33, 0.5: 92.17, 0.6: 92.00, 0.8: 86.50},
     },
 }
+LOSS_SHORT = {"none": "No", "l1": "L1", "l2": "L2"}
 PAPER_D = 128  # the paper's default d; Table VI's 64/128/256 are half, it and twice
 HEADINGS = {
     "I": "Table I: EMD x10 per category on depth partials",
@@ -391,9 +393,15 @@ def ours(found: dict) -> dict:
 
 
 def ours_full(found: dict) -> dict:
-    """N-DPC's and DPCG-Net's full-resolution EMD in PAPER's layout for Tables I-III, from
-    the conditions every test shape of which has been scored (rows keyed "<model>@full")."""
-    from experiments.full_resolution import condition_ratio
+    """The full-resolution EMD in PAPER's layout, from the conditions every test shape of which
+    has been scored: rows keyed "<model>@full" in Tables I-III, "<input>@full" in V and VI
+    (DPCG-Net's retrained variants); "IV": {model: completion fidelity}."""
+    from experiments.full_resolution import (
+        KITTI,
+        VARIANT_CONDITIONS,
+        condition_ratio,
+        parse_variant,
+    )
 
     res = found.get(FULL)
     if res is None:
@@ -403,36 +411,58 @@ def ours_full(found: dict) -> dict:
         for cond, by_model in res["conditions"].items()
     }
     t: dict = {}
-    if done.get("depth"):
-        t["I"] = {m + FULL_TAG: s["full"] for m, s in done["depth"].items()}
     for cond, by_model in done.items():
+        models = {m: s["full"] for m, s in by_model.items() if m in registry.MODELS}
         if cond == "depth":
+            t["I"] = {m + FULL_TAG: full for m, full in models.items()}
+        if cond == KITTI:
+            t["IV"] = {m: full["mean"] for m, full in models.items()}  # fidelity, not a row
+        if cond in ("depth", KITTI):
             continue
         ratio = condition_ratio(cond)
-        for m, s in by_model.items():
-            t.setdefault("II", {}).setdefault(m + FULL_TAG, {})[ratio] = s["full"]["mean"]
+        for m, full in models.items():
+            t.setdefault("II", {}).setdefault(m + FULL_TAG, {})[ratio] = full["mean"]
             if ratio == 0.8:
-                t.setdefault("III", {})[m + FULL_TAG] = s["full"]
-    return t
+                t.setdefault("III", {})[m + FULL_TAG] = full
+    d0 = res.get("default_chunk")  # absent from results scored before the variants were
+    for cond in VARIANT_CONDITIONS if d0 else ():
+        runs = {
+            ("l1", d0) if m == "dpcg" else parse_variant(m): s["full"]["mean"]
+            for m, s in done.get(cond, {}).items()
+            if m == "dpcg" or m not in registry.MODELS
+        }
+        table_v = {loss: x for (loss, d), x in runs.items() if d == d0}
+        table_vi = {d * PAPER_D // d0: x for (loss, d), x in runs.items() if loss == "l1"}
+        for key, row in (("V", table_v), ("VI", table_vi)):
+            if len(row) >= 2:
+                t.setdefault(key, {})[cond + FULL_TAG] = row
+    return {k: v for k, v in t.items() if v}
 
 
-def with_full(ours_t: dict, full_t: dict, paper_t: dict) -> tuple[dict, dict, list[str]]:
-    """(our rows, the paper's rows, the full-resolution row keys) of one table: the
-    full-resolution rows sit beside the paper's value of the same model, which is the paper's
-    16384-point EMD."""
-    keys = [m + FULL_TAG for m in registry.MODELS if m + FULL_TAG in full_t]
+def with_full(
+    ours_t: dict, full_t: dict, paper_t: dict, rows: Sequence[str] = registry.MODELS
+) -> tuple[dict, dict, list[str]]:
+    """(our rows, the paper's rows, the full-resolution row keys) of one table: each
+    full-resolution row sits beside the paper's value of the same row (a model or an input),
+    which is the paper's 16384-point EMD."""
+    keys = [m + FULL_TAG for m in rows if m + FULL_TAG in full_t]
     paper = paper_t | {k: paper_t.get(k.removesuffix(FULL_TAG), {}) for k in keys}
     return ours_t | full_t, paper, keys
 
 
-def full_claims(full_t: dict) -> dict[str, tuple[str, str]]:
-    """Claims I and II on the full-resolution rows (N-DPC and DPCG-Net are all they need)."""
+def full_claims(full_t: dict, default_chunk: int | None = None) -> dict[str, tuple[str, str]]:
+    """Claims I, II (N-DPC and DPCG-Net), V and VI (DPCG-Net's variants) on the
+    full-resolution rows."""
     strip = {k: {m.removesuffix(FULL_TAG): v for m, v in t.items()} for k, t in full_t.items()}
     out = {}
     if {"ned", "dpcg"} <= set(strip.get("I", {})):
         out["I"] = claim_comparable(_mean(strip["I"]["ned"]), _mean(strip["I"]["dpcg"]))
     if {"ned", "dpcg"} <= set(strip.get("II", {})):
         out["II"] = claim_gain_grows(strip["II"]["ned"], strip["II"]["dpcg"])
+    if "V" in strip:
+        out["V"] = claim_best(strip["V"], "l1", lambda k: LOSS_SHORT.get(k, k))
+    if "VI" in strip and default_chunk:
+        out["VI"] = claim_best(strip["VI"], PAPER_D, lambda k: f"d={k * default_chunk // PAPER_D}")
     return out
 
 
@@ -450,9 +480,7 @@ def claims(t: dict) -> dict[str, tuple[str, str]]:
         "II": claim_gain_grows(ii.get("ned", {}), ii.get("dpcg", {})),
         "III": claim_lowest({m: _mean(v) for m, v in t.get("III", {}).items()}),
         "IV": claim_cuts_error(iv.get("partial", {}), iv.get("dpcg", {})),
-        "V": claim_best(
-            t.get("V", {}), "l1", lambda k: {"none": "No", "l1": "L1", "l2": "L2"}.get(k, k)
-        ),
+        "V": claim_best(t.get("V", {}), "l1", lambda k: LOSS_SHORT.get(k, k)),
         "VI": claim_best(t.get("VI", {}), PAPER_D, lambda k: f"d={t.get('VI_d', {}).get(k, k)}"),
         "VII": claim_beats_input(vii.get("input", {}), vii.get("dpcg", {})),
     }
@@ -498,9 +526,10 @@ def _model_rows(*tables: dict) -> list[str]:
 
 
 def report(found: dict, preset: str) -> tuple[str, dict]:
-    """(REPORT.md text, {table: (verdict, detail)}; "I@full", "II@full": the claims on the
-    16384-point rows, where scored)."""
+    """(REPORT.md text, {table: (verdict, detail)}; "I@full", "II@full", "V@full",
+    "VI@full": the claims on the 16384-point rows, where scored)."""
     t, full = ours(found), ours_full(found)
+    d0 = (found.get(FULL) or {}).get("default_chunk")
     verdicts = claims(t)
     paper_verdicts = claims(PAPER)
     cat = lambda c: COLUMN.get(c, c)  # noqa: E731
@@ -565,25 +594,32 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     if "V" in t:
         losses = [x for x in ("none", "l1", "l2") if x in t["V"]["depth"]]
         rows_v = {"depth": "Depth", "mask80": "80% Missing"}
+        row_label = lambda r: (  # noqa: E731
+            f"{rows_v[r.removesuffix(FULL_TAG)]}, full clouds"
+            if r.endswith(FULL_TAG)
+            else rows_v[r]
+        )
+        rows_5, paper_5, full_5 = with_full(t["V"], full.get("V", {}), PAPER["V"], list(rows_v))
         sections["V"] = [
             _grid(
-                t["V"],
-                PAPER["V"],
-                list(rows_v),
+                rows_5,
+                paper_5,
+                list(rows_v) + full_5,
                 losses,
-                rows_v.get,
+                row_label,
                 {"none": "No", "l1": "With-L1", "l2": "With-L2"}.get,
                 ".4f",
             )
         ]
         ds = sorted(t["VI"]["depth"])
+        rows_6, paper_6, full_6 = with_full(t["VI"], full.get("VI", {}), PAPER["VI"], list(rows_v))
         sections["VI"] = [
             _grid(
-                t["VI"],
-                PAPER["VI"],
-                list(rows_v),
+                rows_6,
+                paper_6,
+                list(rows_v) + full_6,
                 ds,
-                rows_v.get,
+                row_label,
                 lambda d: f"d={t['VI_d'][d]} (paper {d})",
                 ".4f",
             )
@@ -629,7 +665,7 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     lines += [
         f"| {k} | {CLAIM_TEXT[k]}, on the full clouds | **{v[0]}** | {v[1]} | "
         f"{paper_verdicts[k][0]} |"
-        for k, v in full_claims(full).items()
+        for k, v in full_claims(full, d0).items()
     ]
     lines.append("")
     for key, heading in HEADINGS.items():
@@ -638,7 +674,9 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
         source = found.get(EMD_SOURCE.get(key, ""))
         if key in sections and source and (key != "IV" or source.get("fidelity")):
             lines += ["", emd_line(source.get("emd"), fidelity=key == "IV")]
-        if key in sections and key in full:
+        if key == "IV" and key in sections and key in full:
+            lines += ["", fidelity_line(full["IV"], source.get("fidelity") if source else None)]
+        elif key in sections and key in full:
             lines += ["", full_line(found[FULL])]
         lines += ["", f"Claim: {CLAIM_TEXT[key]}: **{verdicts[key][0]}** ({verdicts[key][1]}).", ""]
     lines += [
@@ -646,7 +684,7 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
         + "`, `".join(f"{n}/table.md" for n in EXPERIMENTS + ((FULL,) if full else ()))
         + "`."
     ]
-    at_full = {k + FULL_TAG: v for k, v in full_claims(full).items()}
+    at_full = {k + FULL_TAG: v for k, v in full_claims(full, d0).items()}
     return "\n".join(lines) + "\n", verdicts | at_full
 
 
@@ -680,6 +718,19 @@ def full_line(res: dict) -> str:
         f"matching, at most {100 * worst:.2f} % above a feasible dual's bound), on the same "
         "completions, so the paper's own value is beside each (`experiments/full_resolution.py`; "
         "the subsets' calibration against it: `full_resolution/table.md`)."
+    )
+
+
+def fidelity_line(full: dict[str, float], subset: dict | None) -> str:
+    """The sentence under Table IV with its completion fidelity on the full clouds."""
+    on_subsets = lambda m: (  # noqa: E731
+        f" (subsets {subset[m]['emd_x10']:.3f})" if subset and m in subset else ""
+    )
+    return (
+        "The completion fidelity on the full clouds (certified EMD x10 of all points, "
+        "`full_resolution/table.md`): "
+        + ", ".join(f"{registry.LABELS[m]} {v:.3f}{on_subsets(m)}" for m, v in full.items())
+        + "."
     )
 
 
@@ -741,7 +792,25 @@ def full_argv(args) -> list[str]:
     conditions = ["depth"] + [f"mask{int(round(100 * r))}" for r in ratios]
     argv = experiment_argv(args, "categories")
     argv[argv.index("--models") + 1] = ",".join(models)
-    return argv + ["--conditions", ",".join(conditions)]
+    argv += ["--kitti", args.kitti] if args.kitti else []
+    return argv + [
+        "--conditions",
+        ",".join(conditions + ["kitti"]),
+        "--variants",
+        full_variants(args),
+    ]
+
+
+def full_variants(args) -> str:
+    """The ablation's variants (as `--losses` / `--chunks` ask) for `full_resolution`; none
+    where `--epochs` shortens the retrains (the full rows are of the preset's runs)."""
+    from experiments.full_resolution import preset_variants
+
+    if args.epochs:
+        return ""
+    losses = args.losses.split(",") if args.losses else None
+    chunks = [int(d) for d in args.chunks.split(",")] if args.chunks else None
+    return ",".join(preset_variants(args.config, losses, chunks))
 
 
 def run(args) -> dict:
@@ -794,7 +863,8 @@ def build_args(argv=None):
     p.add_argument(
         "--full-resolution",
         action="store_true",
-        help="also score N-DPC and DPCG-Net at 16384 points in Tables I-III (hours on 2 cores)",
+        help="also score the tables' EMD at 16384 points: N-DPC and DPCG-Net in Tables I-IV, "
+        "DPCG-Net's variants in V-VI (hours on 2 cores)",
     )
     args = p.parse_args(argv)
     registry.parse_models(args.models)  # fail before hours of work, not after

@@ -302,8 +302,9 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     """Each row holds the table's own subset EMD of the same completion, and certified bounds
     that bracket scipy's exact assignment of the pair it scored (the tiny model's 128 points
     against a seeded 128 of the truth's); an interrupted run goes on without re-scoring, and
-    rows of other completions are refused."""
-    argv = env.argv("full") + ["--conditions", "depth,mask80"]
+    rows of other completions are refused. A retrained variant of Tables V-VI is scored
+    beside them."""
+    argv = env.argv("full") + ["--conditions", "depth,mask80", "--variants", "none-d32"]
     results = full_resolution.run(full_resolution.build_args(argv))
     partials, completes, labels = registry.test_items(env.runs.data_root())
     table_i = {}
@@ -317,6 +318,7 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
         table_i[model] = evaluate(predict, partials, completes, labels, ecfg)
         for cat, v in table_i[model]["per_category"].items():
             assert s["subset"][cat] == pytest.approx(v["emd_x10"], rel=1e-6)
+    assert results["mask80"]["none-d32"]["complete"] and "none-d32" in results["depth"]
     # the certified bounds bracket scipy's exact assignment of the pair each row scored
     path = env.tmp / "full" / "full_resolution" / "rows" / "mask80.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()]
@@ -331,7 +333,9 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     rows[0]["seconds"] = -1.0
     path.write_text("".join(json.dumps(r) + "\n" for r in rows[:-1]))
     only = full_resolution.run(
-        full_resolution.build_args(env.argv("full") + ["--conditions", "mask80"])
+        full_resolution.build_args(
+            env.argv("full") + ["--conditions", "mask80", "--variants", "none-d32"]
+        )
     )
     assert set(only) == {"depth", "mask80"}  # the other condition's rows are still summarised
     again = [json.loads(line) for line in path.read_text().splitlines()]
@@ -341,7 +345,7 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     found = reproduce.load_results(env.tmp / "full") | {"categories": {"results": table_i}}
     text, verdicts = reproduce.report(found, "tiny")
     assert "| N-DPC, full clouds |" in text and "| DPCG-Net (ours), full clouds |" in text
-    assert "on the full clouds |" in text and "I@full" in verdicts
+    assert "on the full clouds |" in text and {"I@full", "V@full"} <= set(verdicts)
     assert f"certified EMD of all {EVAL_POINTS} points" in text
     again[0]["fingerprint"][0] += 0.01
     path.write_text("".join(json.dumps(r) + "\n" for r in again))
@@ -349,35 +353,88 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
         full_resolution.run(full_resolution.build_args(argv))
 
 
+def test_full_resolution_scores_table_iv_fidelity(env):
+    """The kitti condition scores the completions of Table IV's fidelity: its rows' subsets
+    are kitti_registration's own figure, the bounds bracket scipy's exact assignment, and the
+    report writes the fidelity on the full clouds under Table IV."""
+    argv = env.argv("full_kitti") + ["--conditions", "kitti", "--kitti", str(env.kitti)]
+    results = full_resolution.run(full_resolution.build_args(argv + ["--variants", ""]))
+    tracklets = kitti_registration.load_tracklets(env.kitti)
+    partials_n, completes, _ = kitti_registration.fidelity_items(tracklets)
+    rows = full_resolution.read_rows(
+        env.tmp / "full_kitti" / "full_resolution" / "rows" / "kitti.jsonl"
+    )
+    assert {r["model"] for r in rows} == {"ned", "dpcg"} and len(rows) == 2 * len(completes)
+    for model in ("ned", "dpcg"):
+        s = results["kitti"][model]
+        assert s["complete"] and list(s["full"]) == ["car", "mean"]
+        predict, n_input = registry.predictor(env.runs, model, train_missing=False)
+        scoring = SimpleNamespace(eval_points=EVAL_POINTS, seed=0)
+        fidelity = kitti_registration._fidelity(predict, n_input, tracklets, scoring)
+        assert s["subset"]["mean"] == pytest.approx(fidelity["emd_x10"], rel=1e-6)
+    ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
+    dense, _ = complete_items(predict, partials_n, ecfg)
+    for r in (r for r in rows if r["model"] == "dpcg"):
+        pair = full_resolution.equal_sizes(dense[r["item"]], completes[r["item"]], 0, r["item"])
+        exact = 10.0 * lsa_emd(*pair)
+        assert r["full_lower"] <= exact * (1 + 1e-5) and exact <= r["full_upper"] * (1 + 1e-5)
+    found = {
+        "full_resolution": json.loads(
+            (env.tmp / "full_kitti" / "full_resolution" / "results.json").read_text()
+        )
+    }
+    assert reproduce.ours_full(found)["IV"] == pytest.approx(
+        {m: results["kitti"][m]["full"]["mean"] for m in ("ned", "dpcg")}
+    )
+    line = reproduce.fidelity_line(reproduce.ours_full(found)["IV"], {"dpcg": {"emd_x10": 0.5}})
+    assert (
+        line.startswith("The completion fidelity on the full clouds") and "(subsets 0.500)" in line
+    )
+
+
 def test_full_resolution_options_are_checked():
     assert full_resolution.condition_ratio("depth") is None
     assert full_resolution.condition_ratio("mask80") == 0.8
     with pytest.raises(ValueError, match="maskNN"):
         full_resolution.condition_ratio("mask100")
-    for bad in (["--conditions", "depth,masked"], ["--models", "pcn"]):
+    assert full_resolution.build_args([]).variants == ["none-d128", "l2-d128", "l1-d64", "l1-d256"]
+    assert full_resolution.parse_variant("l2-d64") == ("l2", 64)
+    assert full_resolution.label("l1-d256") == "DPCG-Net (L1 feature loss, d=256)"
+    for bad in (
+        ["--conditions", "depth,masked"],
+        ["--models", "pcn"],
+        ["--variants", "l3-d128"],
+        ["--variants", "l1-d48"],
+    ):
         with pytest.raises(SystemExit):
             full_resolution.build_args(bad)
     args = reproduce.build_args(["--models", "fc,ned,dpcg", "--ratios", "0.3,0.8"])
     argv = reproduce.full_argv(args)
     assert argv[argv.index("--models") + 1] == "ned,dpcg"
-    assert argv[argv.index("--conditions") + 1] == "depth,mask30,mask80"
+    assert argv[argv.index("--conditions") + 1] == "depth,mask30,mask80,kitti"
+    assert argv[argv.index("--variants") + 1] == "none-d128,l2-d128,l1-d64,l1-d256"
+    args = reproduce.build_args(["--losses", "none,l1", "--chunks", "64,128"])
+    assert reproduce.full_variants(args) == "none-d128,l1-d64"
+    assert reproduce.full_variants(reproduce.build_args(["--epochs", "3"])) == ""
+
+
+def _full_row(model: str, category: str, v: float) -> dict:
+    """A full_resolution row of one pair whose certified EMD x10 is v."""
+    return dict(
+        model=model,
+        category=category,
+        points=16384,
+        full_lower=0.99 * v,
+        full_upper=v,
+        sub1024=1.2 * v,
+        sub2048=1.1 * v,
+        cpu_seconds=20.0,
+    )
 
 
 def test_full_resolution_tables_show_a_condition_still_being_scored():
-    def row(model, category, v):
-        return dict(
-            model=model,
-            category=category,
-            points=16384,
-            full_lower=0.99 * v,
-            full_upper=v,
-            sub1024=1.2 * v,
-            sub2048=1.1 * v,
-            cpu_seconds=20.0,
-        )
-
-    rows = [row("ned", c, v) for c, v in (("chair", 1.0), ("car", 0.5), ("lamp", 2.0))]
-    rows += [row("dpcg", "chair", 0.8)]
+    rows = [_full_row("ned", c, v) for c, v in (("chair", 1.0), ("car", 0.5), ("lamp", 2.0))]
+    rows += [_full_row("dpcg", "chair", 0.8)]
     s = full_resolution.summary(rows, n_items=3, eval_points=1024)
     assert s["ned"]["complete"] and not s["dpcg"]["complete"]
     assert s["ned"]["full"]["mean"] == pytest.approx(3.5 / 3)  # the mean of category means
@@ -388,3 +445,45 @@ def test_full_resolution_tables_show_a_condition_still_being_scored():
         .get("III", {})
         .get("dpcg@full")
     )
+
+
+def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
+    """Tables V and VI get one full-cloud row per input once every variant's shapes are in, and
+    claims (d) and (e) are judged on them too."""
+
+    # depth: L1 (dpcg) best in both tables; mask80: L2 beats it, d=64 beats it
+    values = {
+        "depth": {
+            "dpcg": 0.70,
+            "none-d128": 0.80,
+            "l2-d128": 0.75,
+            "l1-d64": 0.72,
+            "l1-d256": 0.71,
+        },
+        "mask80": {
+            "dpcg": 0.90,
+            "none-d128": 1.00,
+            "l2-d128": 0.85,
+            "l1-d64": 0.88,
+            "l1-d256": 0.95,
+        },
+    }
+    conditions = {
+        cond: full_resolution.summary(
+            [_full_row(m, c, v) for m, v in by.items() for c in ("chair", "car")], 2, 1024
+        )
+        for cond, by in values.items()
+    }
+    ablation_json = pathlib.Path("results/ablation/results.json")
+    found = {
+        "ablation": json.loads(ablation_json.read_text()),
+        "full_resolution": {"default_chunk": 128, "conditions": conditions},
+    }
+    full = reproduce.ours_full(found)
+    assert full["V"]["depth@full"] == pytest.approx({"l1": 0.70, "none": 0.80, "l2": 0.75})
+    assert full["VI"]["mask80@full"] == pytest.approx({128: 0.90, 64: 0.88, 256: 0.95})
+    assert "I" not in full or "none-d128@full" not in full["I"]
+    text, verdicts = reproduce.report(found, "cpu")
+    assert "| Depth, full clouds | 0.8000 / 0.6850 | 0.7000 / 0.6110 | 0.7500 / 0.6320 |" in text
+    assert verdicts["V@full"][0] == verdicts["VI@full"][0] == "partly holds"
+    assert "d=64 0.8800" in verdicts["VI@full"][1]
