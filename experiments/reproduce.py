@@ -425,6 +425,12 @@ def ours_full(found: dict) -> dict:
             if ratio == 0.8:
                 t.setdefault("III", {})[m + FULL_TAG] = full
     d0 = res.get("default_chunk")  # absent from results scored before the variants were
+    abl = found.get("ablation")  # a row waits for every column of its table, where known
+    columns = (
+        {"V": set(abl["losses"]), "VI": {d * PAPER_D // d0 for d in abl["chunks"]}}
+        if abl and d0
+        else {}
+    )
     for cond in VARIANT_CONDITIONS if d0 else ():
         runs = {
             ("l1", d0) if m == "dpcg" else parse_variant(m): s["full"]["mean"]
@@ -434,7 +440,7 @@ def ours_full(found: dict) -> dict:
         table_v = {loss: x for (loss, d), x in runs.items() if d == d0}
         table_vi = {d * PAPER_D // d0: x for (loss, d), x in runs.items() if loss == "l1"}
         for key, row in (("V", table_v), ("VI", table_vi)):
-            if len(row) >= 2:
+            if len(row) >= 2 and set(row) >= columns.get(key, set()):
                 t.setdefault(key, {})[cond + FULL_TAG] = row
     return {k: v for k, v in t.items() if v}
 
@@ -678,6 +684,8 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
             lines += ["", fidelity_line(full["IV"], source.get("fidelity") if source else None)]
         elif key in sections and key in full:
             lines += ["", full_line(found[FULL])]
+            if key in ("V", "VI") and (note := retrain_line(found, key)):
+                lines += ["", note]
         lines += ["", f"Claim: {CLAIM_TEXT[key]}: **{verdicts[key][0]}** ({verdicts[key][1]}).", ""]
     lines += [
         "Per-experiment details (notes, CD, per-pair errors): `"
@@ -718,6 +726,36 @@ def full_line(res: dict) -> str:
         f"matching, at most {100 * worst:.2f} % above a feasible dual's bound), on the same "
         "completions, so the paper's own value is beside each (`experiments/full_resolution.py`; "
         "the subsets' calibration against it: `full_resolution/table.md`)."
+    )
+
+
+def retrain_line(found: dict, table: str) -> str | None:
+    """Where Table V's or VI's full-cloud rows score other retrains than its subset rows (the
+    variants retrained on another machine: a GAN retrain is not bit-reproducible), the
+    sentence that says so, with both subset means; None where they agree."""
+    from experiments.full_resolution import VARIANT_CONDITIONS
+
+    res, abl = found.get(FULL), found.get("ablation")
+    if not res or not abl or not res.get("default_chunk"):
+        return None
+    d0 = res["default_chunk"]
+    differ = []
+    for key, v in abl["results"].items():
+        loss, d = v["feature_loss"], v["chunk"]
+        if (table == "V" and d != d0) or (table == "VI" and loss != "l1"):
+            continue
+        model = "dpcg" if (loss, d) == ("l1", d0) else key
+        for cond in VARIANT_CONDITIONS:
+            s = res["conditions"].get(cond, {}).get(model)
+            if s and s["complete"] and abs(s["subset"]["mean"] - v[cond]) > 1e-4 * v[cond]:
+                name = LOSS_SHORT[loss] if table == "V" else f"d={d}"
+                differ.append(f"{name}, {cond}: {s['subset']['mean']:.4f} against {v[cond]:.4f}")
+    if not differ:
+        return None
+    return (
+        "The full-cloud rows score other retrains than the rows above (retrained on another "
+        f"machine; a GAN retrain is not bit-reproducible): their own {res['eval_points']}-point "
+        "subsets read " + "; ".join(differ) + "."
     )
 
 

@@ -477,13 +477,34 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
     ablation_json = pathlib.Path("results/ablation/results.json")
     found = {
         "ablation": json.loads(ablation_json.read_text()),
-        "full_resolution": {"default_chunk": 128, "conditions": conditions},
+        "full_resolution": {"default_chunk": 128, "eval_points": 1024, "conditions": conditions},
     }
     full = reproduce.ours_full(found)
     assert full["V"]["depth@full"] == pytest.approx({"l1": 0.70, "none": 0.80, "l2": 0.75})
     assert full["VI"]["mask80@full"] == pytest.approx({128: 0.90, 64: 0.88, 256: 0.95})
     assert "I" not in full or "none-d128@full" not in full["I"]
+    # a row waits for every column of its table
+    del conditions["depth"]["l2-d128"]
+    assert "depth@full" not in reproduce.ours_full(found)["V"]
+    assert "depth@full" in reproduce.ours_full(found)["VI"]
+    conditions["depth"] = full_resolution.summary(
+        [_full_row(m, c, v) for m, v in values["depth"].items() for c in ("chair", "car")], 2, 1024
+    )
     text, verdicts = reproduce.report(found, "cpu")
     assert "| Depth, full clouds | 0.8000 / 0.6850 | 0.7000 / 0.6110 | 0.7500 / 0.6320 |" in text
     assert verdicts["V@full"][0] == verdicts["VI@full"][0] == "partly holds"
     assert "d=64 0.8800" in verdicts["VI@full"][1]
+    # the committed ablation scored other retrains (its subsets are not 1.2x these rows')
+    assert "No, depth: 0.9600 against 0.8826" in reproduce.retrain_line(found, "V")
+    assert "d=64" not in reproduce.retrain_line(found, "V")
+    for v in found["ablation"]["results"].values():
+        for cond in ("depth", "mask80"):
+            key = (
+                "dpcg"
+                if (v["feature_loss"], v["chunk"]) == ("l1", 128)
+                else f"{v['feature_loss']}-d{v['chunk']}"
+            )
+            v[cond] = conditions[cond][key]["subset"]["mean"]
+    assert (
+        reproduce.retrain_line(found, "V") is None and reproduce.retrain_line(found, "VI") is None
+    )
