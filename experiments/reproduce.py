@@ -731,8 +731,8 @@ def full_line(res: dict) -> str:
 
 def retrain_line(found: dict, table: str) -> str | None:
     """Where Table V's or VI's full-cloud rows score other retrains than its subset rows (the
-    variants retrained on another machine: a GAN retrain is not bit-reproducible), the
-    sentence that says so, with both subset means; None where they agree."""
+    variants retrained later, on another machine and code), the sentence that says so, with
+    both subset means; None where they agree."""
     from experiments.full_resolution import VARIANT_CONDITIONS
 
     res, abl = found.get(FULL), found.get("ablation")
@@ -753,9 +753,9 @@ def retrain_line(found: dict, table: str) -> str | None:
     if not differ:
         return None
     return (
-        "The full-cloud rows score other retrains than the rows above (retrained on another "
-        f"machine; a GAN retrain is not bit-reproducible): their own {res['eval_points']}-point "
-        "subsets read " + "; ".join(differ) + "."
+        "The full-cloud rows score other retrains than the rows above (retrained later, on "
+        "another machine and code, which did not reproduce those runs bit for bit): their own "
+        f"{res['eval_points']}-point subsets read " + "; ".join(differ) + "."
     )
 
 
