@@ -16,7 +16,9 @@ motion is read off the boxes (PCN does the same).
 
 from __future__ import annotations
 
+import os
 import pathlib
+import shutil
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -42,12 +44,24 @@ def synthetic_root(n_tracklets: int, n_frames: int, seed: int) -> pathlib.Path:
 
 
 def ensure_kitti(root: pathlib.Path, n_tracklets: int, n_frames: int, seed: int) -> pathlib.Path:
-    """`root`, with a synthetic KITTI-format set built there first unless one is finished."""
-    if not (root / "KITTI.json").exists():
-        print(
-            f"[kitti_registration] building {n_tracklets} tracklets x {n_frames} frames in {root}"
-        )
-        kitti.build_kitti(root, n_tracklets, n_frames, seed=seed)
+    """`root`, with a synthetic KITTI-format set built there first unless one is finished.
+
+    The set is built in a folder of its own and renamed into place: two processes that both
+    find it missing never write into each other's files (the second finished copy is dropped),
+    and a build cut short leaves no half set at `root`.
+    """
+    if (root / "KITTI.json").exists():
+        return root
+    print(f"[kitti_registration] building {n_tracklets} tracklets x {n_frames} frames in {root}")
+    building = root.with_name(f"{root.name}.building-{os.getpid()}")
+    shutil.rmtree(building, ignore_errors=True)
+    kitti.build_kitti(building, n_tracklets, n_frames, seed=seed)
+    if root.is_dir() and not (root / "KITTI.json").exists():
+        shutil.rmtree(root)  # a half set left by a build that wrote in place
+    try:
+        os.rename(building, root)
+    except OSError:  # another process renamed its finished set in first
+        shutil.rmtree(building)
     return root
 
 

@@ -168,6 +168,25 @@ def test_kitti_registration_table_iv(env):
     assert np.linalg.norm(dense.mean(0) - centre) < 0.5 * transform.scale < np.linalg.norm(centre)
 
 
+def test_ensure_kitti_builds_aside_and_renames_into_place(tmp_path, monkeypatch):
+    """A half set (no KITTI.json) is replaced, nothing is left beside the finished set, and a
+    finished set is never built again."""
+    root = tmp_path / "kitti-synthetic"
+    (root / "cars").mkdir(parents=True)
+    (root / "cars" / "stale.pcd").write_text("cut short")
+    assert kitti_registration.ensure_kitti(root, 1, 2, seed=0) == root
+    assert (root / "KITTI.json").exists() and not (root / "cars" / "stale.pcd").exists()
+    assert [p.name for p in tmp_path.iterdir()] == [root.name]
+    tracklets = kitti_registration.load_tracklets(root)
+    assert len(tracklets) == 1 and tracklets[0]["complete"].shape == (16384, 3)
+
+    def fail(*args, **kwargs):
+        raise AssertionError("rebuilt a finished set")
+
+    monkeypatch.setattr(kitti_registration.kitti, "build_kitti", fail)
+    assert kitti_registration.ensure_kitti(root, 1, 2, seed=0) == root
+
+
 def test_kitti_bad_folder_raises(env, tmp_path):
     with pytest.raises(FileNotFoundError, match="tracklets"):
         kitti_registration.build_args(env.argv("results") + ["--kitti", str(tmp_path)])
