@@ -195,11 +195,12 @@ def summary(rows: list[dict], n_items: int, eval_points: int) -> dict:
     return out
 
 
-def _model_order(row: dict) -> tuple[int, str]:
-    """N-DPC, DPCG-Net, then the variants by name."""
-    return (
-        (MODELS.index(row["model"]), "") if row["model"] in MODELS else (len(MODELS), row["model"])
-    )
+def _model_order(row: dict) -> tuple[int, int, int]:
+    """N-DPC, DPCG-Net, then the variants in Table V's column order, then by d."""
+    if row["model"] in MODELS:
+        return MODELS.index(row["model"]), 0, 0
+    loss, d = parse_variant(row["model"])
+    return len(MODELS), list(LOSS_COLUMN).index(loss), d
 
 
 def tables(results: dict, eval_points: int) -> dict[str, str]:

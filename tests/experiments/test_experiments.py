@@ -498,6 +498,7 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
         "ablation": json.loads(ablation_json.read_text()),
         "full_resolution": {"default_chunk": 128, "eval_points": 1024, "conditions": conditions},
     }
+    assert list(conditions["depth"]) == ["dpcg", "none-d128", "l1-d64", "l1-d256", "l2-d128"]
     full = reproduce.ours_full(found)
     assert full["V"]["depth@full"] == pytest.approx({"l1": 0.70, "none": 0.80, "l2": 0.75})
     assert full["VI"]["mask80@full"] == pytest.approx({128: 0.90, 64: 0.88, 256: 0.95})
