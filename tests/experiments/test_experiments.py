@@ -493,7 +493,7 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
         )
         for cond, by in values.items()
     }
-    ablation_json = pathlib.Path("results/ablation/results.json")
+    ablation_json = pathlib.Path(__file__).resolve().parents[2] / "results/ablation/results.json"
     found = {
         "ablation": json.loads(ablation_json.read_text()),
         "full_resolution": {"default_chunk": 128, "eval_points": 1024, "conditions": conditions},
