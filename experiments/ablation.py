@@ -22,6 +22,11 @@ LOSS_COLUMN = {"none": "No", "l1": "With-L1", "l2": "With-L2"}
 LOSS_NAME = {"none": "no feature loss", "l1": "L1 feature loss", "l2": "L2 feature loss"}
 
 
+def variant_key(loss: str, d: int) -> str:
+    """A retrain's key in the results (and `full_resolution --variants`): "none-d128"."""
+    return f"{loss}-d{d}"
+
+
 def variants(losses, chunks, default_chunk: int) -> list[tuple[str, int]]:
     """The distinct (feature_loss, d) runs of both tables, Table V's first."""
     out = [(loss, default_chunk) for loss in losses] + [("l1", d) for d in chunks]
@@ -61,7 +66,11 @@ def run(args) -> dict:
         ecfg = EvalConfig(
             n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
         )
-        results[f"{loss}-d{d}"] = {"feature_loss": loss, "chunk": d, "workdir": str(workdir)} | {
+        results[variant_key(loss, d)] = {
+            "feature_loss": loss,
+            "chunk": d,
+            "workdir": str(workdir),
+        } | {
             name: evaluate(predict, x, completes, labels, ecfg, desc=f"{loss} d={d} {name}")[
                 "emd_x10"
             ]
@@ -103,12 +112,15 @@ def _tables(results, losses, chunks, default_chunk) -> dict:
     rows = (("Depth", "depth"), ("80% Missing", "mask80"))
     t5 = output.markdown_table(
         ["EMD (x10)"] + [LOSS_COLUMN[x] for x in losses],
-        [[label] + [results[f"{x}-d{default_chunk}"][key] for x in losses] for label, key in rows],
+        [
+            [label] + [results[variant_key(x, default_chunk)][key] for x in losses]
+            for label, key in rows
+        ],
         ".4f",
     )
     t6 = output.markdown_table(
         ["EMD (x10)"] + [f"d={d}" for d in chunks],
-        [[label] + [results[f"l1-d{d}"][key] for d in chunks] for label, key in rows],
+        [[label] + [results[variant_key("l1", d)][key] for d in chunks] for label, key in rows],
         ".4f",
     )
     return {"Table V: feature loss of G": t5, "Table VI: chunk size d of D": t6}

@@ -35,7 +35,14 @@ import numpy as np
 from dpcgjax import config as C
 from dpcgjax.data.synthetic import CATEGORIES
 from experiments import output, registry
-from experiments.ablation import LOSS_COLUMN, LOSS_NAME, check_chunks, default_chunks, variants
+from experiments.ablation import (
+    LOSS_COLUMN,
+    LOSS_NAME,
+    check_chunks,
+    default_chunks,
+    variant_key,
+    variants,
+)
 from experiments.categories import COLUMN, PAPER_ORDER
 from experiments.emd_calibration import TABLE_GAP, pair_row, read_rows, summarise
 
@@ -72,7 +79,19 @@ def preset_variants(preset: str, losses=None, chunks=None) -> list[str]:
     defaults) other than DPCG-Net itself, Table V's first."""
     chunk = C.preset(preset)[1].chunk
     runs = variants(losses or list(LOSS_COLUMN), chunks or default_chunks(chunk), chunk)
-    return [f"{loss}-d{d}" for loss, d in runs if (loss, d) != ("l1", chunk)]
+    keys = [model_of(loss, d, chunk) for loss, d in runs]
+    return [k for k in keys if k != "dpcg"]
+
+
+def model_of(loss: str, d: int, default_chunk: int) -> str:
+    """The rows' model key of the retrain (loss, d): "dpcg" for the default run (L1 with the
+    preset's d), else its variant key."""
+    return "dpcg" if (loss, d) == ("l1", default_chunk) else variant_key(loss, d)
+
+
+def run_of(model: str, default_chunk: int) -> tuple[str, int]:
+    """`model_of` backwards: "dpcg" -> ("l1", default_chunk), "none-d128" -> ("none", 128)."""
+    return ("l1", default_chunk) if model == "dpcg" else parse_variant(model)
 
 
 def parse_variant(key: str) -> tuple[str, int]:

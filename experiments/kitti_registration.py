@@ -120,14 +120,16 @@ def run(args) -> dict:
     frames = {"partial": [c.points for c in cars]}
     completed_n: dict[str, np.ndarray] = {}
     fidelity: dict = {}
+    with_truth = all(t["complete"] is not None for t in tracklets)
+    items = fidelity_items(tracklets) if with_truth else None  # Table IV's fidelity pairs
     for model in tqdm(models, desc="models"):
         predict, n_input = registry.predictor(runs, model, train_missing=not args.no_train)
         completed_n[model] = registry.complete_all(
             predict, [p for p, _ in normed], n_input, seed=args.seed
         )
         frames[model] = [kitti.denormalize(d, t) for d, (_, t) in zip(completed_n[model], normed)]
-        if all(t["complete"] is not None for t in tracklets):
-            fidelity[model] = _fidelity(predict, n_input, tracklets, args)
+        if items is not None:
+            fidelity[model] = _fidelity(predict, n_input, items, args)
     pairs, rows = {}, {}
     for name, clouds in tqdm(frames.items(), desc="register"):
         pairs[name] = _register(tracklets, clouds, args.icp_iters)
@@ -218,9 +220,9 @@ def fidelity_items(tracklets: list[dict]):
     return partials_n, completes, np.full(len(completes), CATEGORIES.index("car"))
 
 
-def _fidelity(predict, n_input, tracklets, args) -> dict:
-    """EMD/CD of the completions against each synthetic car's 16384-point ground truth."""
-    partials_n, completes, labels = fidelity_items(tracklets)
+def _fidelity(predict, n_input, items, args) -> dict:
+    """EMD/CD of the completions of `fidelity_items` against each car's ground truth."""
+    partials_n, completes, labels = items
     ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
     result = evaluate(predict, partials_n, completes, labels, ecfg)
     return {"emd_x10": result["emd_x10"], "cd_paper_x1e3": result["cd_paper_x1e3"]}

@@ -25,6 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from experiments import output, registry
+from experiments.ablation import LOSS_COLUMN
 from experiments.categories import COLUMN, PAPER_ORDER
 
 EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", "classification")
@@ -396,12 +397,7 @@ def ours_full(found: dict) -> dict:
     """The full-resolution EMD in PAPER's layout, from the conditions every test shape of which
     has been scored: rows keyed "<model>@full" in Tables I-III, "<input>@full" in V and VI
     (DPCG-Net's retrained variants); "IV": {model: completion fidelity}."""
-    from experiments.full_resolution import (
-        KITTI,
-        VARIANT_CONDITIONS,
-        condition_ratio,
-        parse_variant,
-    )
+    from experiments.full_resolution import KITTI, VARIANT_CONDITIONS, condition_ratio, run_of
 
     res = found.get(FULL)
     if res is None:
@@ -433,7 +429,7 @@ def ours_full(found: dict) -> dict:
     )
     for cond in VARIANT_CONDITIONS if d0 else ():
         runs = {
-            ("l1", d0) if m == "dpcg" else parse_variant(m): s["full"]["mean"]
+            run_of(m, d0): s["full"]["mean"]
             for m, s in done.get(cond, {}).items()
             if m == "dpcg" or m not in registry.MODELS
         }
@@ -613,7 +609,7 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
                 list(rows_v) + full_5,
                 losses,
                 row_label,
-                {"none": "No", "l1": "With-L1", "l2": "With-L2"}.get,
+                LOSS_COLUMN.get,
                 ".4f",
             )
         ]
@@ -733,18 +729,18 @@ def retrain_line(found: dict, table: str) -> str | None:
     """Where Table V's or VI's full-cloud rows score other retrains than its subset rows (the
     variants retrained later, on another machine and code), the sentence that says so, with
     both subset means; None where they agree."""
-    from experiments.full_resolution import VARIANT_CONDITIONS
+    from experiments.full_resolution import VARIANT_CONDITIONS, model_of
 
     res, abl = found.get(FULL), found.get("ablation")
     if not res or not abl or not res.get("default_chunk"):
         return None
     d0 = res["default_chunk"]
     differ = []
-    for key, v in abl["results"].items():
+    for v in abl["results"].values():
         loss, d = v["feature_loss"], v["chunk"]
         if (table == "V" and d != d0) or (table == "VI" and loss != "l1"):
             continue
-        model = "dpcg" if (loss, d) == ("l1", d0) else key
+        model = model_of(loss, d, d0)
         for cond in VARIANT_CONDITIONS:
             s = res["conditions"].get(cond, {}).get(model)
             if s and s["complete"] and abs(s["subset"]["mean"] - v[cond]) > 1e-4 * v[cond]:

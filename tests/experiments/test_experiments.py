@@ -379,7 +379,8 @@ def test_full_resolution_scores_table_iv_fidelity(env):
     argv = env.argv("full_kitti") + ["--conditions", "kitti", "--kitti", str(env.kitti)]
     results = full_resolution.run(full_resolution.build_args(argv + ["--variants", ""]))
     tracklets = kitti_registration.load_tracklets(env.kitti)
-    partials_n, completes, _ = kitti_registration.fidelity_items(tracklets)
+    items = kitti_registration.fidelity_items(tracklets)
+    partials_n, completes, _ = items
     rows = full_resolution.read_rows(
         env.tmp / "full_kitti" / "full_resolution" / "rows" / "kitti.jsonl"
     )
@@ -389,7 +390,7 @@ def test_full_resolution_scores_table_iv_fidelity(env):
         assert s["complete"] and list(s["full"]) == ["car", "mean"]
         predict, n_input = registry.predictor(env.runs, model, train_missing=False)
         scoring = SimpleNamespace(eval_points=EVAL_POINTS, seed=0)
-        fidelity = kitti_registration._fidelity(predict, n_input, tracklets, scoring)
+        fidelity = kitti_registration._fidelity(predict, n_input, items, scoring)
         assert s["subset"]["mean"] == pytest.approx(fidelity["emd_x10"], rel=1e-6)
     ecfg = EvalConfig(n_input=n_input, eval_points=EVAL_POINTS, batch_size=8)
     dense, _ = complete_items(predict, partials_n, ecfg)
@@ -418,6 +419,9 @@ def test_full_resolution_options_are_checked():
         full_resolution.condition_ratio("mask100")
     assert full_resolution.build_args([]).variants == ["none-d128", "l2-d128", "l1-d64", "l1-d256"]
     assert full_resolution.parse_variant("l2-d64") == ("l2", 64)
+    assert full_resolution.run_of("dpcg", 128) == ("l1", 128)
+    assert full_resolution.model_of("l1", 128, 128) == "dpcg"
+    assert full_resolution.model_of("l1", 64, 128) == "l1-d64"
     assert full_resolution.label("l1-d256") == "DPCG-Net (L1 feature loss, d=256)"
     for bad in (
         ["--conditions", "depth,masked"],
@@ -519,11 +523,7 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
     assert "d=64" not in reproduce.retrain_line(found, "V")
     for v in found["ablation"]["results"].values():
         for cond in ("depth", "mask80"):
-            key = (
-                "dpcg"
-                if (v["feature_loss"], v["chunk"]) == ("l1", 128)
-                else f"{v['feature_loss']}-d{v['chunk']}"
-            )
+            key = full_resolution.model_of(v["feature_loss"], v["chunk"], 128)
             v[cond] = conditions[cond][key]["subset"]["mean"]
     assert (
         reproduce.retrain_line(found, "V") is None and reproduce.retrain_line(found, "VI") is None
