@@ -5,7 +5,8 @@
 prints, per pair, the bracket, the LSA value cached in the pair file, wall and CPU time, the
 load average and the peak RSS, then each stage's wall time and calls and the auction rounds
 of each phase (the solver's functions wrapped with timers; one call per pair, compile
-included).
+included). The pairs are read from /tmp/emd_pairs, or from the folder in $EMD_PAIRS (npz files
+with x and y, e.g. the heavy tests' pairs saved from `tests.losses.test_emd_certified`).
 """
 
 from __future__ import annotations
@@ -77,8 +78,9 @@ def main(argv=None) -> None:
     log = collections.defaultdict(list)
     for name in STAGES:
         setattr(C, name, timed(name, getattr(C, name), log))
+    root = pathlib.Path(os.environ.get("EMD_PAIRS", "/tmp/emd_pairs"))
     for kind in kinds:
-        x, y, ref, _ = load_pair(pathlib.Path("/tmp/emd_pairs"), kind, n)
+        x, y, ref, _ = load_pair(root, kind, n)
         c = np.concatenate([x, y]).astype(np.float64).mean(0)
         log.clear()
         c0, t0 = time.process_time(), time.perf_counter()

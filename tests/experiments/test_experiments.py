@@ -22,6 +22,7 @@ from experiments import (
     masking_sweep,
     registry,
     reproduce,
+    retrain_spread,
 )
 from tests.helpers import lsa_emd
 
@@ -230,6 +231,26 @@ def test_ablation_tables_v_vi(env):
     assert res["none-d32"]["depth"] != res["l1-d32"]["depth"]
     table = (out / "table.md").read_text()
     assert "Table V" in table and "Table VI" in table and "With-L1" in table and "d=64" in table
+
+
+def test_retrain_spread_retrains_the_default_gan_with_another_seed(env):
+    args = retrain_spread.build_args(env.argv("results") + ["--gan-seeds", "1"])
+    data = retrain_spread.run(args)
+    _outputs(env.tmp / "results" / "retrain_spread")
+    res = data["results"]
+    assert data["seeds"] == [0, 1]
+    assert res["0"]["workdir"] == str(env.runs.gan_dir())  # the default run, not retrained
+    seeded = pathlib.Path(res["1"]["workdir"])
+    assert json.loads((seeded / "config.json").read_text())["seed"] == 1
+    assert res["1"]["depth"] != res["0"]["depth"]  # another init and data order
+    # scored as the ablation scores its (L1, default d) cell
+    abl = ablation.run(
+        ablation.build_args(env.argv("results") + ["--losses", "l1", "--chunks", "32"])
+    )
+    assert res["0"]["depth"] == abl["results"]["l1-d32"]["depth"]
+    assert res["0"]["mask80"] == abl["results"]["l1-d32"]["mask80"]
+    with pytest.raises(ValueError, match="--gan-seeds"):
+        retrain_spread.build_args(["--gan-seeds", "a"])
 
 
 def test_ablation_checks_inputs(env):
@@ -519,7 +540,8 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
     assert verdicts["V@full"][0] == verdicts["VI@full"][0] == "partly holds"
     assert "d=64 0.8800" in verdicts["VI@full"][1]
     # the committed ablation scored other retrains (its subsets are not 1.2x these rows')
-    assert "No, depth: 0.9600 against 0.8826" in reproduce.retrain_line(found, "V")
+    committed = found["ablation"]["results"]["none-d128"]["depth"]
+    assert f"No, depth: 0.9600 against {committed:.4f}" in reproduce.retrain_line(found, "V")
     assert "d=64" not in reproduce.retrain_line(found, "V")
     for v in found["ablation"]["results"].values():
         for cond in ("depth", "mask80"):
