@@ -1,0 +1,113 @@
+"""How far a retrain moves the ablation's scores: DPCG-Net's GAN retrained with other seeds.
+
+    python -m experiments.retrain_spread [--config cpu] [--gan-seeds 1] [--per-category 8]
+
+Each seed retrains the default GAN of `--config` (L1 feature loss, the preset's d) on the same
+frozen N-DPC encoder-decoder, in runs/gan-<preset>-seed<s>; the preset's own seed is the default
+run itself. Every run is scored as `experiments.ablation` scores its variants (EMD x10 on the
+depth partials of the test split and on 80 %-masked ground truths), so the spread between seeds
+is the yardstick for the differences in Tables V and VI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+from dpcgjax import config as C
+from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate, masked_inputs
+from experiments import output, registry
+
+CONDITIONS = ("depth", "mask80")
+
+
+def seeded_gan(runs: registry.Runs, seed: int, train_missing: bool = True) -> pathlib.Path:
+    """The workdir of the preset's default GAN trained with `seed` (trained if missing)."""
+    from dpcgjax.train import gan
+
+    _, cfg = C.preset(runs.preset)
+    if seed == cfg.seed:
+        return registry.ensure_gan(runs, train_missing=train_missing)
+    workdir = runs.root / f"gan-{runs.preset}-seed{seed}"
+    if not registry.finished(workdir):
+        ed_dir = registry.ensure_ed(runs, "ndpc", train_missing)
+        if not train_missing:
+            raise FileNotFoundError(f"no finished GAN run in {workdir}; run without --no-train")
+        print(f"[experiments] training the GAN with seed {seed} in {workdir}")
+        gan.train_and_evaluate(dataclasses.replace(cfg, seed=seed), workdir, ed_dir, runs.data)
+    return workdir
+
+
+def spread(values: list[float]) -> float:
+    """(max - min) / min of one condition's scores across seeds."""
+    return (max(values) - min(values)) / min(values)
+
+
+def run(args) -> dict:
+    runs = registry.runs_from(args)
+    _, gan_cfg = C.preset(args.config)
+    seeds = list(dict.fromkeys([gan_cfg.seed] + args.gan_seeds))
+    partials, completes, labels = registry.test_items(runs.data_root(), args.per_category)
+    inputs = {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=args.seed)}
+    results: dict = {}
+    for seed in seeds:
+        workdir = seeded_gan(runs, seed, train_missing=not args.no_train)
+        predict, n_input = registry.predictor(
+            runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir
+        )
+        ecfg = EvalConfig(
+            n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
+        )
+        results[str(seed)] = {"workdir": str(workdir)} | {
+            name: evaluate(predict, x, completes, labels, ecfg, desc=f"seed {seed} {name}")[
+                "emd_x10"
+            ]
+            for name, x in inputs.items()
+        }
+    rows = [[f"seed {s}"] + [results[str(s)][c] for c in CONDITIONS] for s in seeds]
+    rows.append(
+        ["spread (max - min) / min"]
+        + [f"{100 * spread([results[str(s)][c] for s in seeds]):.2f} %" for c in CONDITIONS]
+    )
+    table = output.markdown_table(["EMD (x10)", "Depth", "80% Missing"], rows, ".4f")
+    notes = [
+        f"DPCG-Net's GAN (preset `{args.config}`, L1, d = {gan_cfg.chunk}) retrained with each "
+        f"seed on the same frozen N-DPC; seed {gan_cfg.seed} is the default run "
+        f"(`experiments.ablation`'s With-L1 / d={gan_cfg.chunk} cell).",
+        f"Test split, {len(labels)} shapes, scored as the ablation scores its variants "
+        f"(input seed {args.seed}).",
+    ]
+    out = output.out_dir("retrain_spread", args.out)
+    data = {"seeds": seeds, "results": results, "emd": emd_protocol(args.eval_points)}
+    output.write_results(
+        out, "DPCG-Net retrained with other seeds", {"EMD x10 per seed": table}, data, notes
+    )
+    print((out / "table.md").read_text())
+    return data
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"--gan-seeds: expected comma-separated seeds >= 0, got {text!r}")
+    return seeds
+
+
+def build_args(argv=None):
+    p = registry.base_parser(__doc__.splitlines()[0])
+    p.add_argument("--gan-seeds", default="1", help="GAN seeds to retrain beside the default run")
+    registry.add_scoring_args(p)
+    args = p.parse_args(argv)
+    args.gan_seeds = _seeds(args.gan_seeds)
+    return args
+
+
+def main(argv=None) -> None:
+    registry.cli(run, build_args, argv)
+
+
+if __name__ == "__main__":
+    main()
