@@ -32,6 +32,7 @@ EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", 
 # The tables' EMD on the full clouds, the paper's metric (hours on 2 cores, so
 # `--full-resolution` opts in; the report shows the conditions scored in full).
 FULL = "full_resolution"
+SPREAD = "retrain_spread"  # run on its own (a GAN retrain per seed); read where present
 FULL_TAG = "@full"
 
 # The paper's tables (section IV), transcribed from the seed paper; model keys as in
@@ -327,7 +328,7 @@ def claim_best(rows: dict[str, dict], target, name=str) -> tuple[str, str]:
 def load_results(out: pathlib.Path) -> dict[str, dict | None]:
     """{experiment: its results.json, or None where it has not run}."""
     found = {}
-    for name in EXPERIMENTS + (FULL,):
+    for name in EXPERIMENTS + (FULL, SPREAD):
         path = out / name / "results.json"
         found[name] = json.loads(path.read_text()) if path.exists() else None
     return found
@@ -682,6 +683,8 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
             lines += ["", full_line(found[FULL])]
             if key in ("V", "VI") and (note := retrain_line(found, key)):
                 lines += ["", note]
+        if key in ("V", "VI") and key in sections and (note := spread_line(found)):
+            lines += ["", note]
         lines += ["", f"Claim: {CLAIM_TEXT[key]}: **{verdicts[key][0]}** ({verdicts[key][1]}).", ""]
     lines += [
         "Per-experiment details (notes, CD, per-pair errors): `"
@@ -752,6 +755,35 @@ def retrain_line(found: dict, table: str) -> str | None:
         "The full-cloud rows score other retrains than the rows above (retrained later, on "
         "another machine and code, which did not reproduce those runs bit for bit): their own "
         f"{res['eval_points']}-point subsets read " + "; ".join(differ) + "."
+    )
+
+
+def spread_line(found: dict) -> str | None:
+    """Under Tables V and VI: how far a reseeded retrain of the default run moves its scores
+    (`experiments.retrain_spread`), the yardstick for the columns' differences; None where it
+    has not run or scored other completions than the ablation's default cell."""
+    from experiments.retrain_spread import CONDITIONS, spread
+
+    sp, abl = found.get(SPREAD), found.get("ablation")
+    if not sp or not abl or len(sp["seeds"]) < 2:
+        return None
+    default = next(
+        (
+            v
+            for v in abl["results"].values()
+            if v["feature_loss"] == "l1" and v["chunk"] == abl["default_chunk"]
+        ),
+        None,
+    )
+    base = sp["results"][str(sp["seeds"][0])]
+    if default is None or any(abs(base[c] - default[c]) > 1e-6 * default[c] for c in CONDITIONS):
+        return None
+    moved = [spread([sp["results"][str(s)][c] for s in sp["seeds"]]) for c in CONDITIONS]
+    others = ", ".join(str(s) for s in sp["seeds"][1:])
+    return (
+        f"Retrained with seed {others}, the default run (With-L1, d={abl['default_chunk']}) moves "
+        f"by {100 * moved[0]:.2f} % on depth and {100 * moved[1]:.2f} % at 80 % missing "
+        "(`retrain_spread/table.md`): columns closer than that are within retraining noise."
     )
 
 

@@ -535,8 +535,21 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
     conditions["depth"] = full_resolution.summary(
         [_full_row(m, c, v) for m, v in values["depth"].items() for c in ("chair", "car")], 2, 1024
     )
+    default = found["ablation"]["results"]["l1-d128"]
+    found["retrain_spread"] = {
+        "seeds": [0, 1],
+        "results": {
+            "0": {"depth": default["depth"], "mask80": default["mask80"]},
+            "1": {"depth": 1.01 * default["depth"], "mask80": 1.03 * default["mask80"]},
+        },
+    }
     text, verdicts = reproduce.report(found, "cpu")
     assert "| Depth, full clouds | 0.8000 / 0.6850 | 0.7000 / 0.6110 | 0.7500 / 0.6320 |" in text
+    spread = "moves by 1.00 % on depth and 3.00 % at 80 % missing"
+    assert text.count(spread) == 2  # under Table V and under Table VI
+    found["retrain_spread"]["results"]["0"]["depth"] *= 1.01  # another default run: no yardstick
+    assert reproduce.spread_line(found) is None
+    found["retrain_spread"] = None
     assert verdicts["V@full"][0] == verdicts["VI@full"][0] == "partly holds"
     assert "d=64 0.8800" in verdicts["VI@full"][1]
     # the committed ablation scored other retrains (its subsets are not 1.2x these rows')
