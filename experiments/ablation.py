@@ -20,6 +20,24 @@ from experiments import output, registry
 
 LOSS_COLUMN = {"none": "No", "l1": "With-L1", "l2": "With-L2"}
 LOSS_NAME = {"none": "no feature loss", "l1": "L1 feature loss", "l2": "L2 feature loss"}
+CONDITIONS = ("depth", "mask80")  # the inputs every retrain is scored on
+
+
+def inputs_of(partials, completes, seed: int) -> dict:
+    """{condition: inputs}: the depth partials and the ground truths 80 % masked."""
+    return {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=seed)}
+
+
+def score_gan(runs, workdir, inputs: dict, completes, labels, args, desc: str) -> dict:
+    """{condition: EMD x10} of DPCG-Net with the GAN of `workdir`, as Tables V and VI score it."""
+    predict, n_input = registry.predictor(
+        runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir
+    )
+    ecfg = EvalConfig(n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed)
+    return {
+        name: evaluate(predict, x, completes, labels, ecfg, desc=f"{desc} {name}")["emd_x10"]
+        for name, x in inputs.items()
+    }
 
 
 def variant_key(loss: str, d: int) -> str:
@@ -54,28 +72,17 @@ def run(args) -> dict:
         )
     check_chunks(chunks, ed_cfg.model.gfv_dim)
     partials, completes, labels = registry.test_items(runs.data_root(), args.per_category)
-    inputs = {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=args.seed)}
+    inputs = inputs_of(partials, completes, args.seed)
     results: dict = {}
     for loss, d in tqdm(variants(losses, chunks, gan_cfg.chunk), desc="ablation runs"):
         workdir = registry.ensure_gan(
             runs, loss, d, train_missing=not args.no_train, epochs=args.epochs
         )
-        predict, n_input = registry.predictor(
-            runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir
-        )
-        ecfg = EvalConfig(
-            n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
-        )
         results[variant_key(loss, d)] = {
             "feature_loss": loss,
             "chunk": d,
             "workdir": str(workdir),
-        } | {
-            name: evaluate(predict, x, completes, labels, ecfg, desc=f"{loss} d={d} {name}")[
-                "emd_x10"
-            ]
-            for name, x in inputs.items()
-        }
+        } | score_gan(runs, workdir, inputs, completes, labels, args, f"{loss} d={d}")
     tables = _tables(results, losses, chunks, gan_cfg.chunk)
     epochs = args.epochs or gan_cfg.epochs
     notes = [

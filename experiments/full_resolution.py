@@ -35,6 +35,7 @@ import numpy as np
 from dpcgjax import config as C
 from dpcgjax.data.synthetic import CATEGORIES
 from experiments import output, registry
+from experiments.ablation import CONDITIONS as ABLATION_CONDITIONS
 from experiments.ablation import (
     LOSS_COLUMN,
     LOSS_NAME,
@@ -49,7 +50,7 @@ from experiments.emd_calibration import TABLE_GAP, pair_row, read_rows, summaris
 MODELS = ("ned", "dpcg")
 KITTI = "kitti"  # Table IV's completion fidelity: each KITTI-format car scan and its truth
 CONDITIONS = ("depth", "mask80", "mask30", "mask50", "mask60", KITTI)
-VARIANT_CONDITIONS = ("depth", "mask80")  # the ablation's inputs (Tables V and VI)
+VARIANT_CONDITIONS = ABLATION_CONDITIONS  # the ablation's inputs (Tables V and VI)
 EXTRA_SUBSET = 2048
 
 

@@ -56,15 +56,23 @@ class Runs:
         return self.root / f"ed-{self.preset}-{decoder}{suffix}"
 
     def gan_dir(
-        self, feature_loss: str = "l1", chunk: int | None = None, epochs: int | None = None
+        self,
+        feature_loss: str = "l1",
+        chunk: int | None = None,
+        epochs: int | None = None,
+        seed: int | None = None,
     ) -> pathlib.Path:
         _, gan_cfg = C.preset(self.preset)
         default_chunk = gan_cfg.chunk
         # a shortened (or lengthened) retrain never shares a folder with the preset's run
         suffix = "" if epochs in (None, gan_cfg.epochs) else f"-e{epochs}"
+        seeded = "" if seed in (None, gan_cfg.seed) else f"-seed{seed}"
         if feature_loss == "l1" and chunk in (None, default_chunk) and not suffix:
-            return self.root / f"gan-{self.preset}"
-        return self.root / f"gan-{self.preset}-{feature_loss}-d{chunk or default_chunk}{suffix}"
+            return self.root / f"gan-{self.preset}{seeded}"
+        return (
+            self.root
+            / f"gan-{self.preset}-{feature_loss}-d{chunk or default_chunk}{suffix}{seeded}"
+        )
 
     def ed_config(self, decoder: str = "ndpc") -> C.EDConfig:
         from dpcgjax.models.baselines import with_decoder
@@ -136,12 +144,13 @@ def ensure_gan(
     chunk: int | None = None,
     train_missing: bool = True,
     epochs: int | None = None,
+    seed: int | None = None,
 ) -> pathlib.Path:
-    """The workdir of a finished GAN run (feature loss, chunk d, epochs; None = the preset's),
-    training it (and the N-DPC encoder-decoder it freezes) if needed."""
+    """The workdir of a finished GAN run (feature loss, chunk d, epochs, seed; None = the
+    preset's), training it (and the N-DPC encoder-decoder it freezes) if needed."""
     from dpcgjax.train import gan
 
-    workdir = runs.gan_dir(feature_loss, chunk, epochs)
+    workdir = runs.gan_dir(feature_loss, chunk, epochs, seed)
     if workdir == runs.gan_dir() and import_shipped(runs):
         return workdir
     if not (workdir / "summary.json").exists():
@@ -153,11 +162,15 @@ def ensure_gan(
             )
         _, cfg = C.preset(runs.preset)
         cfg = dataclasses.replace(
-            cfg, feature_loss=feature_loss, chunk=chunk or cfg.chunk, epochs=epochs or cfg.epochs
+            cfg,
+            feature_loss=feature_loss,
+            chunk=chunk or cfg.chunk,
+            epochs=epochs or cfg.epochs,
+            seed=cfg.seed if seed is None else seed,
         )
         print(
-            f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs) "
-            f"in {workdir}"
+            f"[experiments] training the GAN ({feature_loss}, d={cfg.chunk}, {cfg.epochs} epochs, "
+            f"seed {cfg.seed}) in {workdir}"
         )
         gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
     return workdir

@@ -762,19 +762,13 @@ def spread_line(found: dict) -> str | None:
     """Under Tables V and VI: how far a reseeded retrain of the default run moves its scores
     (`experiments.retrain_spread`), the yardstick for the columns' differences; None where it
     has not run or scored other completions than the ablation's default cell."""
-    from experiments.retrain_spread import CONDITIONS, spread
+    from experiments.ablation import CONDITIONS, variant_key
+    from experiments.retrain_spread import spread
 
     sp, abl = found.get(SPREAD), found.get("ablation")
     if not sp or not abl or len(sp["seeds"]) < 2:
         return None
-    default = next(
-        (
-            v
-            for v in abl["results"].values()
-            if v["feature_loss"] == "l1" and v["chunk"] == abl["default_chunk"]
-        ),
-        None,
-    )
+    default = abl["results"].get(variant_key("l1", abl["default_chunk"]))
     base = sp["results"][str(sp["seeds"][0])]
     if default is None or any(abs(base[c] - default[c]) > 1e-6 * default[c] for c in CONDITIONS):
         return None

@@ -11,31 +11,10 @@ is the yardstick for the differences in Tables V and VI.
 
 from __future__ import annotations
 
-import dataclasses
-import pathlib
-
 from dpcgjax import config as C
-from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate, masked_inputs
+from dpcgjax.evaluation import emd_protocol
 from experiments import output, registry
-
-CONDITIONS = ("depth", "mask80")
-
-
-def seeded_gan(runs: registry.Runs, seed: int, train_missing: bool = True) -> pathlib.Path:
-    """The workdir of the preset's default GAN trained with `seed` (trained if missing)."""
-    from dpcgjax.train import gan
-
-    _, cfg = C.preset(runs.preset)
-    if seed == cfg.seed:
-        return registry.ensure_gan(runs, train_missing=train_missing)
-    workdir = runs.root / f"gan-{runs.preset}-seed{seed}"
-    if not registry.finished(workdir):
-        ed_dir = registry.ensure_ed(runs, "ndpc", train_missing)
-        if not train_missing:
-            raise FileNotFoundError(f"no finished GAN run in {workdir}; run without --no-train")
-        print(f"[experiments] training the GAN with seed {seed} in {workdir}")
-        gan.train_and_evaluate(dataclasses.replace(cfg, seed=seed), workdir, ed_dir, runs.data)
-    return workdir
+from experiments.ablation import CONDITIONS, inputs_of, score_gan
 
 
 def spread(values: list[float]) -> float:
@@ -48,22 +27,13 @@ def run(args) -> dict:
     _, gan_cfg = C.preset(args.config)
     seeds = list(dict.fromkeys([gan_cfg.seed] + args.gan_seeds))
     partials, completes, labels = registry.test_items(runs.data_root(), args.per_category)
-    inputs = {"depth": partials, "mask80": masked_inputs(completes, 0.8, seed=args.seed)}
+    inputs = inputs_of(partials, completes, args.seed)
     results: dict = {}
     for seed in seeds:
-        workdir = seeded_gan(runs, seed, train_missing=not args.no_train)
-        predict, n_input = registry.predictor(
-            runs, "dpcg", train_missing=not args.no_train, gan_dir=workdir
+        workdir = registry.ensure_gan(runs, seed=seed, train_missing=not args.no_train)
+        results[str(seed)] = {"workdir": str(workdir)} | score_gan(
+            runs, workdir, inputs, completes, labels, args, f"seed {seed}"
         )
-        ecfg = EvalConfig(
-            n_input=n_input, eval_points=args.eval_points, batch_size=8, seed=args.seed
-        )
-        results[str(seed)] = {"workdir": str(workdir)} | {
-            name: evaluate(predict, x, completes, labels, ecfg, desc=f"seed {seed} {name}")[
-                "emd_x10"
-            ]
-            for name, x in inputs.items()
-        }
     rows = [[f"seed {s}"] + [results[str(s)][c] for c in CONDITIONS] for s in seeds]
     rows.append(
         ["spread (max - min) / min"]
