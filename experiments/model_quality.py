@@ -34,10 +34,10 @@ def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):
     return partials, masked(completes, ratio, seed), completes, labels
 
 
-def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
-    """Per-category means, then their mean, of CD-L1 x1e3, EMD x10 and F-Score@1 %."""
+def shape_scores(clouds, completes, eval_points: int, seed: int = 0) -> dict[str, list[float]]:
+    """CD-L1 x1e3, EMD x10 (exact, on random `eval_points` subsets) and F-Score@1 % of each
+    cloud against its ground truth, in order."""
     rng = np.random.default_rng(seed)
-    cats = [CATEGORIES[int(c)] for c in labels]
     rows = {"cd_l1_x1e3": [], "emd_x10": [], "fscore": []}
     for pred, gt in zip(clouds, completes):
         pred, gt = np.asarray(pred, np.float32)[None], np.asarray(gt, np.float32)[None]
@@ -47,8 +47,14 @@ def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
         p_s, g_s = sub(pred), sub(gt)
         m = min(p_s.shape[1], g_s.shape[1])
         rows["emd_x10"].append(float(metrics.emd_x10(p_s[:, :m], g_s[:, :m])[0]))
+    return rows
+
+
+def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
+    """Per-category means, then their mean, of CD-L1 x1e3, EMD x10 and F-Score@1 %."""
+    cats = [CATEGORIES[int(c)] for c in labels]
     out = {}
-    for k, v in rows.items():
+    for k, v in shape_scores(clouds, completes, eval_points, seed).items():
         per_cat, mean = metrics.per_category_mean(v, cats)
         out[k] = {"mean": mean, "per_category": per_cat}
     return out
