@@ -33,7 +33,7 @@ from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, gener
 from dpcgjax.models.discriminator import Discriminator
 from dpcgjax.models.generator import Generator
 from dpcgjax.train import loop, sharding
-from dpcgjax.train.ed import load_ed, validation_items
+from dpcgjax.train.ed import load_ed, resolve_data, validation_items
 
 
 class GANState(flax.struct.PyTreeNode):
@@ -48,7 +48,7 @@ def create_gan_state(cfg: C.GANConfig, dim: int, rng: jax.Array) -> GANState:
     x = jnp.zeros((1, dim), jnp.float32)
     g_params = gen.init(kg, x)["params"]
     d_params = disc.init(kd, x, x)["params"]
-    tx = lambda: optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)  # noqa: E731  (paper IV-A2)
+    tx = lambda: optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)
     return GANState(
         g=train_state.TrainState.create(apply_fn=gen.apply, params=g_params, tx=tx()),
         d=train_state.TrainState.create(apply_fn=disc.apply, params=d_params, tx=tx()),
@@ -85,7 +85,7 @@ def make_gan_step(cfg: C.GANConfig):
 
     @partial(jax.jit, donate_argnums=(0,))
     def gan_step(state: GANState, batch: dict):
-        body = lambda d, xy: d_update(state.g.params, state.g.apply_fn, d, xy)  # noqa: E731
+        body = lambda d, xy: d_update(state.g.params, state.g.apply_fn, d, xy)
         d_state, d_metrics = jax.lax.scan(body, state.d, (batch["x"], batch["y"]))
         x, y = batch["x"][-1], batch["y"][-1]
 
@@ -213,10 +213,10 @@ def compare(
 
     `dpcg_metrics`: DPCG-Net's `evaluate` on these items, where the caller already has it.
     """
-    ned = lambda pts: complete_batch(ed_params, None, pts, model_cfg=ed_cfg.model)["dense"]  # noqa: E731
+    ned = lambda pts: complete_batch(ed_params, None, pts, model_cfg=ed_cfg.model)["dense"]
     dpcg = lambda pts: complete_batch(
         ed_params, g_params, pts, model_cfg=ed_cfg.model, gan_cfg=gan_cfg
-    )["dense"]  # noqa: E731
+    )["dense"]
     a = evaluate(ned, *items, ecfg, desc=f"{desc} ned")
     b = dpcg_metrics
     if b is None:
@@ -298,7 +298,7 @@ def train_and_evaluate(
         gx = np.asarray(gen.apply({"params": s.g.params}, vx))
         dense = lambda pts: complete_batch(
             ed_params, s.g.params, pts, model_cfg=ed_cfg.model, gan_cfg=cfg
-        )["dense"]  # noqa: E731
+        )["dense"]
         m = evaluate(dense, *val_items, ecfg)
         last.update(step=step, metrics=m)
         return {
@@ -361,8 +361,6 @@ def train_and_evaluate(
 def _ed_data_root(ed_workdir, ed_cfg: C.EDConfig) -> pathlib.Path:
     """The data the ED run of `ed_workdir` trained on, as its checkpoint records it; where that
     is gone (or an imported run records none), its config's data."""
-    from dpcgjax.train.ed import resolve_data
-
     saved = loop.read_meta(ed_workdir).get("data_root")
     if saved and pathlib.Path(saved).exists():
         return pathlib.Path(saved)
