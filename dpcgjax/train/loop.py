@@ -74,6 +74,8 @@ class Checkpoints:
 
     workdir: pathlib.Path
     keep: int = 3
+    # the workdir's lock while a run trains here: `open_run` sets it, `close` releases it
+    lock: WorkdirLock | None = dataclasses.field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         self.workdir = pathlib.Path(self.workdir).absolute()
@@ -150,7 +152,7 @@ class Checkpoints:
             self.latest.close()
             self.best.close()
         finally:
-            lock, self.lock = getattr(self, "lock", None), None
+            lock, self.lock = self.lock, None
             if lock is not None:
                 lock.release()
 
