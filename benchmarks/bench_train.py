@@ -83,7 +83,7 @@ def half_width(cfg: C.EDConfig) -> C.EDConfig:
     """Case (b): every layer half as wide, 1024 inputs, 512 coarse and 2048 dense points (2x2
     grid)."""
     m = cfg.model
-    halve = lambda widths: tuple(w // 2 for w in widths)  # noqa: E731
+    halve = lambda widths: tuple(w // 2 for w in widths)
     model = dataclasses.replace(
         m,
         enc_mlp1=halve(m.enc_mlp1),
@@ -345,7 +345,7 @@ def bench_inference(name: str, cfg: C.EDConfig, batch_size: int, reps: int, with
         g_params = Generator(gan_cfg, cfg.model.gfv_dim).init(
             jax.random.key(1), jnp.zeros((1, cfg.model.gfv_dim))
         )["params"]
-    run = lambda: complete_batch(  # noqa: E731
+    run = lambda: complete_batch(
         params, g_params, points, model_cfg=cfg.model, gan_cfg=gan_cfg if with_g else None
     )["dense"].block_until_ready()
     first = _timed(run)

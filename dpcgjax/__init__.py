@@ -10,13 +10,13 @@ The notebook API:
 
 Training: `dpcgjax.train.ed.train_and_evaluate(cfg, workdir)` and
 `dpcgjax.train.gan.train_and_evaluate(cfg, workdir, ed_workdir)`, with configs from
-`dpcgjax.config.preset("paper" | "cpu" | "tiny")`.
+`dpcgjax.config.preset("paper" | "cpu" | "cpu-long" | "tiny")`.
 """
 
 __version__ = "0.1.0"
 
 # first: on a single CPU it sizes XLA's thread pool before anything starts it (see hostcall)
-from dpcgjax import hostcall  # noqa: F401, I001
+from dpcgjax import hostcall  # noqa: F401
 from dpcgjax.api import Completer, load
 from dpcgjax.config import preset
 from dpcgjax.io import read_points, write_points

@@ -1,7 +1,8 @@
-"""Configs as frozen dataclasses, with the named presets `paper`, `cpu` and `tiny`.
+"""Configs as frozen dataclasses, with the named presets `paper`, `cpu`, `cpu-long` and `tiny`.
 
 `paper` is the paper's exact sizes and schedule (section III-A, IV-A2); `cpu` is sized for a
-2-core machine; `tiny` is for tests. Every job reads one of these and nothing else: the
+2-core machine; `cpu-long` is `cpu` trained much longer from the `cpu` weights (the shipped
+default); `tiny` is for tests. Every job reads one of these and nothing else: the
 encoder-decoder (`EDConfig`), the GAN (`GANConfig`) and the classifier (`ClassifierConfig`).
 """
 

@@ -43,7 +43,7 @@ def shape_scores(clouds, completes, eval_points: int, seed: int = 0) -> dict[str
         pred, gt = np.asarray(pred, np.float32)[None], np.asarray(gt, np.float32)[None]
         rows["cd_l1_x1e3"].append(float(metrics.cd_l1_x1e3(pred, gt)[0]))
         rows["fscore"].append(float(metrics.fscore(pred, gt)[0]))
-        sub = lambda a: a[:, rng.choice(a.shape[1], min(eval_points, a.shape[1]), replace=False)]  # noqa: E731
+        sub = lambda a: a[:, rng.choice(a.shape[1], min(eval_points, a.shape[1]), replace=False)]
         p_s, g_s = sub(pred), sub(gt)
         m = min(p_s.shape[1], g_s.shape[1])
         rows["emd_x10"].append(float(metrics.emd_x10(p_s[:, :m], g_s[:, :m])[0]))

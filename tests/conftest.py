@@ -27,7 +27,7 @@ def _share_compiled_programs() -> str | None:
 
 _CACHE_MADE = _share_compiled_programs()
 
-import jax  # noqa: E402  (it reads JAX_DISABLE_MOST_OPTIMIZATIONS above)
+import jax
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

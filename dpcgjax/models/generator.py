@@ -39,7 +39,7 @@ class Generator(nn.Module):
                 f"{self.cfg.gen_dims}"
             )
         d1, d2, d3, d4 = self.cfg.gen_dims
-        act = lambda h: nn.leaky_relu(h, 0.2)  # noqa: E731
+        act = lambda h: nn.leaky_relu(h, 0.2)
         v1 = act(nn.Dense(d1, name="fc1")(x))
         v2 = act(nn.Dense(d2, name="fc2")(v1))
         v3 = act(nn.Dense(d3, name="fc3")(v2))

@@ -82,7 +82,7 @@ def test_batches_are_deterministic_and_reshuffled_per_epoch(packed):
     for x, y in zip(a, b, strict=True):
         for k in x:
             np.testing.assert_array_equal(x[k], y[k])
-    order = lambda bs: np.concatenate([x["index"] for x in bs]).tolist()  # noqa: E731
+    order = lambda bs: np.concatenate([x["index"] for x in bs]).tolist()
     assert order(a) != order(run(seed=3, epoch=2)) and order(a) != order(run(seed=4, epoch=1))
     assert order(run(seed=0, epoch=0, shuffle=False)) == list(range(32))
     # start= resumes mid-epoch with exactly the batches an uninterrupted epoch gives.

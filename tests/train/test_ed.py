@@ -126,7 +126,7 @@ def test_resume_is_bit_for_bit(tmp_path, tiny_ed_cfg, tiny_ed_run):
         (r["step"], r["loss"])
         for r in loop.read_metrics(d / "metrics.jsonl")
         if r["split"] == "train"
-    ]  # noqa: E731
+    ]
     assert loss(tmp_path) == loss(tiny_ed_run)
 
 

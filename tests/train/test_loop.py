@@ -79,7 +79,7 @@ def test_keyboard_interrupt_saves_then_resumes_identically(tmp_path):
     spec = loop.LoopSpec(
         num_steps=12, batch_size=2, ckpt_every=100, eval_every=100, meta={}, postfix=lambda m: {}
     )
-    evaluate = lambda s, step: ({"score": 0.0}, 0.0)  # noqa: E731
+    evaluate = lambda s, step: ({"score": 0.0}, 0.0)
 
     def interrupted(start):
         for i in range(start, 12):
