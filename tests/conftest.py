@@ -27,7 +27,7 @@ def _share_compiled_programs() -> str | None:
 
 _CACHE_MADE = _share_compiled_programs()
 
-import jax
+import jax  # it reads JAX_DISABLE_MOST_OPTIMIZATIONS above
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

@@ -48,7 +48,7 @@ def create_gan_state(cfg: C.GANConfig, dim: int, rng: jax.Array) -> GANState:
     x = jnp.zeros((1, dim), jnp.float32)
     g_params = gen.init(kg, x)["params"]
     d_params = disc.init(kd, x, x)["params"]
-    tx = lambda: optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)
+    tx = lambda: optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)  # paper IV-A2
     return GANState(
         g=train_state.TrainState.create(apply_fn=gen.apply, params=g_params, tx=tx()),
         d=train_state.TrainState.create(apply_fn=disc.apply, params=d_params, tx=tx()),
