@@ -535,9 +535,9 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     d0 = (found.get(FULL) or {}).get("default_chunk")
     verdicts = claims(t)
     paper_verdicts = claims(PAPER)
-    cat = lambda c: COLUMN.get(c, c)  # noqa: E731
-    pct = lambda r: f"{int(round(r * 100))}%"  # noqa: E731
-    label = lambda m: (  # noqa: E731
+    cat = lambda c: COLUMN.get(c, c)
+    pct = lambda r: f"{int(round(r * 100))}%"
+    label = lambda m: (
         f"{registry.LABELS[m.removesuffix(FULL_TAG)]}, full clouds"
         if m.endswith(FULL_TAG)
         else registry.LABELS.get(m, m)
@@ -597,7 +597,7 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     if "V" in t:
         losses = [x for x in ("none", "l1", "l2") if x in t["V"]["depth"]]
         rows_v = {"depth": "Depth", "mask80": "80% Missing"}
-        row_label = lambda r: (  # noqa: E731
+        row_label = lambda r: (
             f"{rows_v[r.removesuffix(FULL_TAG)]}, full clouds"
             if r.endswith(FULL_TAG)
             else rows_v[r]
@@ -783,7 +783,7 @@ def spread_line(found: dict) -> str | None:
 
 def fidelity_line(full: dict[str, float], subset: dict | None) -> str:
     """The sentence under Table IV with its completion fidelity on the full clouds."""
-    on_subsets = lambda m: (  # noqa: E731
+    on_subsets = lambda m: (
         f" (subsets {subset[m]['emd_x10']:.3f})" if subset and m in subset else ""
     )
     return (

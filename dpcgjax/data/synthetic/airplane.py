@@ -197,7 +197,7 @@ def build(p: Params) -> Parts:
         fr, fy = [0.1, 0.6, 0.9, 1.0, 0.42, 0.32, 0.25], [-0.1, -0.05, 0, 0, 0.25, 0.4, 0.55]
     else:
         fr, fy = [0.08, 0.5, 0.8, 1.0, 1.0, 0.6, 0.18], [-0.15, -0.1, -0.05, 0, 0, 0.3, 0.65]
-    x_of = lambda u: 0.5 - u  # noqa: E731 - nose at +x
+    x_of = lambda u: 0.5 - u  # nose at +x
     parts: Parts = [
         loft(
             [
