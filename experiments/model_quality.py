@@ -2,7 +2,7 @@
 
 For each shipped weights file: CD-L1 x1e3, EMD x10 (exact, on random subsets) and F-Score@1 %
 of N-DPC and DPCG-Net on the test split's depth partials and at 80 % missing, with the input
-itself as a floor to beat; and a figure of the real scans in ../shared/data/pcn_demo beside
+itself as a floor to beat; and a figure of the real scans in examples/scans beside
 their completions from two viewpoints.
 
     python -m experiments.model_quality --weights cpu,cpu-long [--per-category N]
@@ -21,7 +21,7 @@ from dpcgjax import metrics
 from dpcgjax.data.pcn import CATEGORIES
 from dpcgjax.points import resample
 
-DEMO = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pcn_demo"
+DEMO = pathlib.Path(__file__).resolve().parents[1] / "examples" / "scans"
 
 
 def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):

@@ -30,14 +30,17 @@ _CACHE_MADE = _share_compiled_programs()
 import jax  # it reads JAX_DISABLE_MOST_OPTIMIZATIONS above
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+# Real inputs kept in the repository: PCN's demo scans (what the README completes) and the
+# test-only files (meshes, the PCN and KITTI split files); each folder has its LICENSE.
+EXAMPLE_SCANS = REPO / "examples" / "scans"
+DATA_FILES = REPO / "tests" / "data_files"
 
 
 @pytest.fixture
 def xla_optimized():
     """Full XLA optimisation inside one test: for a test that runs one compiled program
-    hundreds of times, the run time saved outweighs the longer compile (the session trades
-    the other way). Programs compiled here stay in jax's cache, optimised."""
+    hundreds of times, the run time saved outweighs the longer compile (the rest of the
+    run trades the other way). Programs compiled here stay in jax's cache, optimised."""
     before = jax.config.read("jax_disable_most_optimizations")
     jax.config.update("jax_disable_most_optimizations", False)
     yield
@@ -45,11 +48,15 @@ def xla_optimized():
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> pathlib.Path:
-    path = SHARED / "data"
-    if not path.exists():
-        pytest.skip("../shared/data is not present")
-    return path
+def example_scans() -> pathlib.Path:
+    """examples/scans: the four PCN demo scans (airplane, car, chair, lamp .pcd)."""
+    return EXAMPLE_SCANS
+
+
+@pytest.fixture(scope="session")
+def data_files() -> pathlib.Path:
+    """tests/data_files: meshes/*.ply and pcn_meta/ (PCN.json, KITTI.json, ...)."""
+    return DATA_FILES
 
 
 def pytest_addoption(parser):

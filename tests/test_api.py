@@ -102,24 +102,26 @@ def test_cli_errors_are_one_line(tmp_path):
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
 
 
-def test_shipped_weights_complete_a_real_scan(tmp_path, shared_data):
-    """`python -m dpcgjax complete ../shared/data/pcn_demo/car.pcd -o car_completed.ply` works."""
+def test_shipped_weights_complete_a_real_scan(tmp_path, example_scans):
+    """The README's `python -m dpcgjax complete examples/scans/car.pcd -o car_completed.ply`,
+    run from the repository root as written (the output path aside)."""
     assert SHIPPED.exists(), "shipped weights dpcgjax/weights/cpu.npz are missing"
     assert SHIPPED.stat().st_size < 25 * 2**20
     dst = tmp_path / "car_completed.ply"
     out = _cli(
         "complete",
-        str(shared_data / "pcn_demo" / "car.pcd"),
+        "examples/scans/car.pcd",
         "-o",
         str(dst),
         "--render",
         str(tmp_path / "car.png"),
+        cwd=example_scans.parents[1],
     )
     assert out.returncode == 0, out.stderr[-2000:]
     from dpcgjax.io import read_points
 
     dense = read_points(dst)
-    scan = read_points(shared_data / "pcn_demo" / "car.pcd")
+    scan = read_points(example_scans / "car.pcd")
     assert f"({len(scan)} points)" in out.stdout  # the scan's own count, not the resampled 16384
     assert dense.shape == (16384, 3) and np.isfinite(dense).all()
     # The completion overlays the scan: the scan's points lie near the completed surface.

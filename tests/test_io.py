@@ -22,8 +22,8 @@ def _header_and_numpy(path):
 
 
 @pytest.mark.parametrize("name", sorted(PCN_DEMO_COUNTS))
-def test_real_pcn_scans(shared_data, name):
-    path = shared_data / "pcn_demo" / f"{name}.pcd"
+def test_real_pcn_scans(example_scans, name):
+    path = example_scans / f"{name}.pcd"
     pts = read_points(path)
     assert pts.shape == (PCN_DEMO_COUNTS[name], 3) and pts.dtype == np.float32
     declared, ref = _header_and_numpy(path)
@@ -33,8 +33,8 @@ def test_real_pcn_scans(shared_data, name):
 
 
 @pytest.mark.parametrize("name", ["featuretype", "fuze", "reference", "suzanne"])
-def test_real_meshes_sample_on_surface(shared_data, name):
-    path = shared_data / "meshes" / f"{name}.ply"
+def test_real_meshes_sample_on_surface(data_files, name):
+    path = data_files / "meshes" / f"{name}.ply"
     pts = read_points(path, n=400, seed=3)
     assert pts.shape == (400, 3) and pts.dtype == np.float32
     mesh = trimesh.load_mesh(path, process=False)

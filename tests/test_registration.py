@@ -14,8 +14,8 @@ def _random_rotation(rng, degrees):
 
 
 @pytest.fixture(scope="module")
-def car_scan(shared_data):
-    return read_points(shared_data / "pcn_demo" / "car.pcd").astype(np.float64)
+def car_scan(example_scans):
+    return read_points(example_scans / "car.pcd").astype(np.float64)
 
 
 @pytest.mark.parametrize("seed,degrees", [(0, 10.0), (1, 15.0), (2, 20.0)])

@@ -54,9 +54,9 @@ def test_layout_is_exactly_pcn(built):
     assert _tree(built) == _expected_files(3, CATS)
 
 
-def test_split_file_schema(built, shared_data):
+def test_split_file_schema(built, data_files):
     ours = json.loads((built / "PCN.json").read_text())
-    theirs = json.loads((shared_data / "pcn_meta" / "PCN.json").read_text())
+    theirs = json.loads((data_files / "pcn_meta" / "PCN.json").read_text())
     assert [set(e) for e in ours] == [set(theirs[0])] * len(CATS)
     assert [e["taxonomy_name"] for e in ours] == list(CATS)
     assert ours[1] == {

@@ -66,8 +66,8 @@ def tree(tmp_path):
     return tmp_path, make_tree(tmp_path)
 
 
-def test_real_split_file(shared_data):
-    entries = pcn.load_split_file(shared_data / "pcn_meta" / "PCN.json")
+def test_real_split_file(data_files):
+    entries = pcn.load_split_file(data_files / "pcn_meta" / "PCN.json")
     assert len(entries) == 8
     assert {e["taxonomy_id"]: e["taxonomy_name"] for e in entries} == pcn.TAXONOMY
     assert sum(len(e["train"]) for e in entries) == 28974
@@ -258,9 +258,9 @@ def test_inconsistent_packed_split_is_refused():
         )
 
 
-def test_read_points_on_real_pcn_tree_file(shared_data, tmp_path):
+def test_read_points_on_real_pcn_tree_file(example_scans, tmp_path):
     # A real PCN scan placed in the layout reads back through the same path.
-    real = read_points(shared_data / "pcn_demo" / "car.pcd")
+    real = read_points(example_scans / "car.pcd")
     write_points(tmp_path / "test" / "partial" / "02958343" / "demo" / "00.pcd", real)
     write_points(tmp_path / "test" / "complete" / "02958343" / "demo.pcd", real)
     (sample,) = pcn.iter_pcn(tmp_path, "test")

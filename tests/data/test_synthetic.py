@@ -9,9 +9,9 @@ import trimesh
 from dpcgjax.data import synthetic as syn
 
 
-def test_categories_match_pcn_split_file(shared_data):
+def test_categories_match_pcn_split_file(data_files):
     """PCN's own split file is the reference for names, synsets and their order."""
-    entries = json.loads((shared_data / "pcn_meta" / "PCN.json").read_text())
+    entries = json.loads((data_files / "pcn_meta" / "PCN.json").read_text())
     assert tuple(e["taxonomy_name"] for e in entries) == syn.CATEGORIES
     assert {e["taxonomy_name"]: e["taxonomy_id"] for e in entries} == syn.SYNSETS
 

@@ -65,10 +65,8 @@ def test_variants_relate_as_defined():
 
 
 @pytest.fixture(scope="module")
-def real_scans(shared_data):
-    return [
-        read_points(shared_data / "pcn_demo" / f"{name}.pcd") for name in ("car", "chair", "lamp")
-    ]
+def real_scans(example_scans):
+    return [read_points(example_scans / f"{name}.pcd") for name in ("car", "chair", "lamp")]
 
 
 def test_real_scans_padded_batch_matches_ckdtree(real_scans):
