@@ -138,10 +138,10 @@ def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
     return batch * (enc + dec) + 2 * gg * 2 * h0
 
 
-def matmul_peak(n: int = 2048, reps: int = 8) -> float:
-    """Best float32 FLOP/s of a jitted [n, n] @ [n, n] over `reps` timings."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+def matmul_peak(n: int = 2048, reps: int = 8, dtype=jnp.float32) -> float:
+    """Best FLOP/s of a jitted [n, n] @ [n, n] of `dtype` (float32) over `reps` timings."""
+    a = jax.random.normal(jax.random.key(0), (n, n), dtype)
+    b = jax.random.normal(jax.random.key(1), (n, n), dtype)
     dot = jax.jit(jnp.dot)
     dot(a, b).block_until_ready()
     best = min(_timed(lambda: dot(a, b).block_until_ready()) for _ in range(reps))
