@@ -12,7 +12,7 @@ REPRO_ARGS ?= --per-category 8 --eval-points 1024
 # train-gan's WORKDIR is the GAN run's when given on the command line, else runs/gan-<config>.
 GAN_DIR = $(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR))
 
-.PHONY: setup test lint bench data data-wide train-ed train-gan sweep demo reproduce
+.PHONY: setup test test-fast lint bench data data-wide train-ed train-gan sweep demo reproduce
 
 setup:
 	python3 -m venv .venv
@@ -22,6 +22,10 @@ setup:
 # Two workers, one per core; a file's tests stay in one worker so its module fixtures build once.
 test:
 	$(PY) -m pytest -n 2 --dist loadfile
+
+# For development: the same without the tests marked slow (the longest end-to-end runs).
+test-fast:
+	$(PY) -m pytest -n 2 --dist loadfile -m "not slow"
 
 lint:
 	.venv/bin/ruff check .
