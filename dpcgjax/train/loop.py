@@ -173,17 +173,49 @@ def read_meta(workdir: str | pathlib.Path) -> dict:
     return dict(out["meta"] or {})
 
 
-def _restore_or_explain(ckpts: Checkpoints, state: PyTree, which: str = "latest") -> PyTree:
+def _restore_or_explain(
+    ckpts: Checkpoints, state: PyTree, which: str = "latest", what: str = ""
+) -> PyTree:
+    """Restores, or says in one line why the checkpoint does not fit: a run of another kind
+    (an ED run where a GAN run was expected) is named as what it is, never offered for deletion.
+    `what` (e.g. "an encoder-decoder run") marks a run being read, not trained into."""
     try:
         restored, _ = ckpts.restore(state, which=which)
     except FileNotFoundError:
         raise
     except Exception as e:  # orbax raises several types for a tree of other shapes
+        try:
+            kind = read_meta(ckpts.workdir).get("kind")
+        except Exception:
+            kind = None
+        held = RUN_KINDS.get(kind, f"a {kind}") + " run" if kind else None
+        if what and held and held != what:
+            raise ValueError(f"{ckpts.workdir} holds {held}, not {what}; name {what}") from None
+        if held:
+            raise ValueError(
+                f"{ckpts.workdir} holds {held} whose checkpoint does not fit this config "
+                f"({type(e).__name__}); pick another workdir"
+            ) from None
         raise ValueError(
             f"{ckpts.workdir}: its checkpoint does not fit this config ({type(e).__name__}); "
             "pick another workdir or delete this one"
         ) from None
     return restored
+
+
+# A checkpoint's meta "kind", as the loaders' `what` names it.
+RUN_KINDS = {"ed": "an encoder-decoder", "gan": "a GAN", "classifier": "a classifier"}
+
+
+def write_text_atomic(path: str | pathlib.Path, text: str) -> None:
+    """Writes `path` through a temporary file renamed over it: a symbolic link planted at
+    `path` is replaced, never followed, and a crash never leaves half a file."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -213,7 +245,13 @@ class WorkdirLock:
         stale = _HELD.pop(self.path, None)
         if stale is not None:  # this process left it behind (a run that failed before closing)
             stale.release()
-        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # O_NOFOLLOW: a link planted at .lock must not truncate the file it points to
+            self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as e:
+            raise ValueError(
+                f"{self.path} is not a plain lock file ({e.strerror}); a symbolic link there is "
+                "never followed: remove it"
+            ) from None
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -237,9 +275,24 @@ class WorkdirLock:
             self._fd = None
 
 
+def lock_early(workdir: str | pathlib.Path) -> WorkdirLock:
+    """A command line's first act: the workdir's lock, taken before the seconds of building a
+    model, so that a busy workdir is reported at once. `open_run` in this process takes it over."""
+    pathlib.Path(workdir).mkdir(parents=True, exist_ok=True)
+    return WorkdirLock(workdir)
+
+
 def config_json(cfg: Any) -> str:
     """The `config.json` text of a frozen config dataclass."""
     return json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True)
+
+
+def read_json(path: pathlib.Path) -> Any:
+    """A run's JSON file, or a one-line ValueError naming it."""
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({type(e).__name__}: {e})") from None
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -276,12 +329,22 @@ def check_resumable(
     path = workdir / "config.json"
     if not path.exists():
         return
-    saved = dataclasses.asdict(read_config(json.loads(path.read_text())))
+    saved = dataclasses.asdict(read_config(read_json(path)))
     changes = changed_settings(saved, dataclasses.asdict(cfg), extends)
     for name, content in (sidecars or {}).items():
         side = workdir / name
         if side.exists():
-            changes += changed_settings(json.loads(side.read_text()), content)
+            held = read_json(side)
+            # a key the run does not record yet (written before it was recorded) is not compared
+            changes += changed_settings(held, {k: v for k, v in content.items() if k in held})
+    wanted = dataclasses.asdict(cfg)
+    for key in extends:  # counts may only grow: a shorter count would leave a longer run
+        old, new = saved.get(key), wanted.get(key)
+        if isinstance(old, int) and isinstance(new, int) and new < old:
+            raise ValueError(
+                f"{workdir} holds a run of {key} {old}; {key} {new} would shorten it ({key} may "
+                "only grow on resume); pick another workdir for a shorter run"
+            )
     if changes:
         key, old, new = changes[0]
         more = f" (and {len(changes) - 1} more)" if len(changes) > 1 else ""
@@ -339,10 +402,11 @@ def open_run(
             start = int(state.step)
             if desc:
                 print(f"[{desc}] resuming from step {start} in {workdir}")
-        (workdir / "config.json").write_text(config_json(cfg))
-        for name, content in (sidecars or {}).items():
-            (workdir / name).write_text(json.dumps(content))
+        # The log is read (a damaged line refused) before anything of the run is rewritten.
         log = MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+        write_text_atomic(workdir / "config.json", config_json(cfg))
+        for name, content in (sidecars or {}).items():
+            write_text_atomic(workdir / name, json.dumps(content))
     except BaseException:
         lock.release()
         raise
@@ -369,14 +433,14 @@ def load_run(
         )
     try:
         cfg = read_config(json.loads(path.read_text()))
-    except (json.JSONDecodeError, TypeError, ValueError) as e:
+    except (json.JSONDecodeError, TypeError, ValueError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not a readable config ({type(e).__name__}: {e})") from None
     ckpts = Checkpoints(workdir, keep=cfg.keep)
     try:
         try:
-            state = _restore_or_explain(ckpts, make_state(cfg), which)
+            state = _restore_or_explain(ckpts, make_state(cfg), which, what)
         except FileNotFoundError:
-            state = _restore_or_explain(ckpts, make_state(cfg), "latest")
+            state = _restore_or_explain(ckpts, make_state(cfg), "latest", what)
     finally:
         ckpts.close()
     return state, cfg
@@ -410,6 +474,19 @@ def lr_schedule(
     return optax.exponential_decay(lr, decay_steps, decay_rate, staircase=True)
 
 
+def positive_int(text: str) -> int:
+    """argparse type of a count (steps, epochs, sizes): an integer >= 1, else one line."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def steps_per_epoch(n_items: int, per_step: int) -> int:
     """Steps that show each of n_items once, per_step a step (at least 1: fewer items wrap)."""
     if per_step < 1:
@@ -430,11 +507,8 @@ class MetricsLog:
         self.path = pathlib.Path(path)
         rows = read_metrics(self.path, drop_torn=True) if self.path.exists() else []
         kept = [r for r in rows if r.get("step", 0) <= resume_step]
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w") as f:
-            for r in kept:
-                f.write(json.dumps(r) + "\n")
-        os.replace(tmp, self.path)  # a crash here keeps the old log whole
+        # a crash here keeps the old log whole; a link planted there is replaced, not followed
+        write_text_atomic(self.path, "".join(json.dumps(r) + "\n" for r in kept))
 
     def write(self, step: int, split: str, values: dict) -> None:
         row = {"step": int(step), "split": split, "time": time.time()}
