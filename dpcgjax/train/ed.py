@@ -294,10 +294,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         choices=C.DECODERS,
         help="train a baseline decoder instead of N-DPC",
     )
-    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument(
+        "--steps",
+        type=loop.positive_int,
+        default=None,
+        help="override the preset's number of steps (may only grow on resume)",
+    )
     p.add_argument(
         "--lr-decay-steps",
-        type=int,
+        type=loop.positive_int,
         default=None,
         metavar="N",
         help="override where the cosine decay ends (or the staircase period); a new run's setting",
@@ -310,7 +315,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="a constant eq. 1 alpha (the dense CD's weight) instead of the preset's schedule; "
         "a new run's setting",
     )
-    p.add_argument("--batch-size", type=int, default=None, help="override the batch size")
+    p.add_argument(
+        "--batch-size", type=loop.positive_int, default=None, help="override the batch size"
+    )
     p.add_argument(
         "--train-grid",
         type=int,
@@ -360,14 +367,17 @@ FIELD_FLAGS = {
 def config_from_args(args: argparse.Namespace) -> C.EDConfig:
     """The preset with the command line's overrides."""
     cfg, _ = C.preset(args.config)
-    if args.data:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.data))
+    if args.data is not None:  # absolute: a GAN run started elsewhere finds the same data
+        root = str(pathlib.Path(args.data).absolute())
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=root))
     if args.decoder:
         from dpcgjax.models.baselines import with_decoder
 
         cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
-    changes = {field: v for flag, field in FIELD_FLAGS.items() if (v := getattr(args, flag))}
-    if args.alpha:
+    changes = {
+        field: v for flag, field in FIELD_FLAGS.items() if (v := getattr(args, flag)) is not None
+    }
+    if args.alpha is not None:
         changes.update(alpha_boundaries=(), alpha_values=(args.alpha,))
     return dataclasses.replace(cfg, **changes)
 
@@ -378,7 +388,12 @@ def main(argv=None) -> None:
     cfg = config_from_args(args)
     workdir = args.workdir or f"runs/ed-{args.config}"
     limit = None if args.max_minutes is None else 60 * args.max_minutes
-    summary = loop.cli(lambda: train_and_evaluate(cfg, workdir, limit), workdir, "train-ed")
+
+    def body():
+        loop.lock_early(workdir)  # a busy workdir is reported before the model is built
+        return train_and_evaluate(cfg, workdir, limit)
+
+    summary = loop.cli(body, workdir, "train-ed")
     v = summary["val"]
     done = "stopped" if "stopped" in summary else "done"
     print(
