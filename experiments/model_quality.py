@@ -34,15 +34,21 @@ def test_inputs(per_category: int | None, ratio: float = 0.8, seed: int = 0):
     return partials, masked(completes, ratio, seed), completes, labels
 
 
-def shape_scores(clouds, completes, eval_points: int, seed: int = 0) -> dict[str, list[float]]:
-    """CD-L1 x1e3, EMD x10 (exact, on random `eval_points` subsets) and F-Score@1 % of each
-    cloud against its ground truth, in order."""
+def shape_scores(
+    clouds, completes, eval_points: int | None, seed: int = 0
+) -> dict[str, list[float]]:
+    """CD-L1 x1e3, EMD x10 (exact, on random `eval_points` subsets; None: no EMD) and
+    F-Score@1 % of each cloud against its ground truth, in order."""
     rng = np.random.default_rng(seed)
     rows = {"cd_l1_x1e3": [], "emd_x10": [], "fscore": []}
+    if eval_points is None:
+        del rows["emd_x10"]
     for pred, gt in zip(clouds, completes):
         pred, gt = np.asarray(pred, np.float32)[None], np.asarray(gt, np.float32)[None]
         rows["cd_l1_x1e3"].append(float(metrics.cd_l1_x1e3(pred, gt)[0]))
         rows["fscore"].append(float(metrics.fscore(pred, gt)[0]))
+        if eval_points is None:
+            continue
         sub = lambda a: a[:, rng.choice(a.shape[1], min(eval_points, a.shape[1]), replace=False)]
         p_s, g_s = sub(pred), sub(gt)
         m = min(p_s.shape[1], g_s.shape[1])
