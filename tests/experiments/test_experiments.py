@@ -16,17 +16,41 @@ from dpcgjax.evaluation import EvalConfig, complete_items, evaluate, masked_inpu
 from experiments import (
     ablation,
     categories,
+    claims,
     classification,
+    findings,
     full_resolution,
     kitti_registration,
     masking_sweep,
+    paper,
     registry,
+    report,
     reproduce,
     retrain_spread,
 )
 from tests.helpers import lsa_emd
 
 EVAL_POINTS = 128  # the tiny model outputs 32 x 4 = 128 points
+
+
+def _value(cell: str):
+    """A markdown cell's number: None for "—", a pair for "ours / paper"."""
+    if " / " in cell:
+        return tuple(_value(c) for c in cell.split(" / "))
+    return None if cell == "—" else float(cell)
+
+
+def _row(md: str, label: str) -> dict:
+    """The row labelled `label` of a markdown table in `md`, as {column header: value}."""
+    lines = md.splitlines()
+    split = lambda line: [c.strip() for c in line.strip().strip("|").split("|")]
+    for i, line in enumerate(lines):
+        if line.startswith("|") and split(line)[0] == label:
+            j = i
+            while not set(lines[j].replace("|", "")) <= set("-: "):
+                j -= 1
+            return dict(zip(split(lines[j - 1])[1:], map(_value, split(line)[1:])))
+    raise AssertionError(f"no row {label!r} in the table")
 
 
 @pytest.fixture(scope="session")
@@ -269,33 +293,29 @@ def test_ablation_checks_inputs(env):
 
 
 def test_paper_tables_satisfy_paper_claims():
-    verdicts = reproduce.claims(reproduce.PAPER)
-    assert set(verdicts) == set(reproduce.HEADINGS)
-    assert {v for v, _ in verdicts.values()} == {reproduce.HOLDS}, verdicts
+    verdicts = claims.claims(paper.PAPER)
+    assert set(verdicts) == set(paper.HEADINGS)
+    assert {v for v, _ in verdicts.values()} == {claims.HOLDS}, verdicts
     assert "50%: +2.0%" in verdicts["II"][1]  # the paper: DPCG-Net leads N-DPC by 2 % at 50 %
 
 
 def test_claims_can_fail():
+    assert claims.claim_gain_grows({0.3: 1.0, 0.8: 1.0}, {0.3: 0.9, 0.8: 1.0})[0] == claims.FAILS
     assert (
-        reproduce.claim_gain_grows({0.3: 1.0, 0.8: 1.0}, {0.3: 0.9, 0.8: 1.0})[0] == reproduce.FAILS
+        claims.claim_gain_grows({0.3: 1.0, 0.5: 1.0, 0.8: 1.0}, {0.3: 1.0, 0.5: 0.8, 0.8: 0.9})[0]
+        == claims.PARTLY
     )
     assert (
-        reproduce.claim_gain_grows({0.3: 1.0, 0.5: 1.0, 0.8: 1.0}, {0.3: 1.0, 0.5: 0.8, 0.8: 0.9})[
-            0
-        ]
-        == reproduce.PARTLY
-    )
-    assert (
-        reproduce.claim_cuts_error(
+        claims.claim_cuts_error(
             {"rotation": 5, "translation": 1}, {"rotation": 6, "translation": 0.5}
         )[0]
-        == reproduce.PARTLY
+        == claims.PARTLY
     )
-    assert reproduce.claim_beats_input({0.8: 50.0}, {0.8: 40.0})[0] == reproduce.FAILS
-    assert reproduce.claim_best({"depth": {"none": 0.5, "l1": 0.6}}, "l1")[0] == reproduce.FAILS
-    assert reproduce.claim_comparable(0.6, 0.7)[0] == reproduce.FAILS
-    assert reproduce.claim_lowest({"ned": 0.8, "pcn": 0.7, "dpcg": 0.75})[0] == reproduce.PARTLY
-    assert reproduce.claims({})["IV"][0] == reproduce.MISSING
+    assert claims.claim_beats_input({0.8: 50.0}, {0.8: 40.0})[0] == claims.FAILS
+    assert claims.claim_best({"depth": {"none": 0.5, "l1": 0.6}}, "l1")[0] == claims.FAILS
+    assert claims.claim_comparable(0.6, 0.7)[0] == claims.FAILS
+    assert claims.claim_lowest({"ned": 0.8, "pcn": 0.7, "dpcg": 0.75})[0] == claims.PARTLY
+    assert claims.claims({})["IV"][0] == claims.MISSING
 
 
 def test_reproduce_writes_report(env):
@@ -312,19 +332,19 @@ def test_reproduce_writes_report(env):
     result = reproduce.run(reproduce.build_args(argv))
     out = env.tmp / "repro"
     text = (out / "REPORT.md").read_text()
-    for heading in reproduce.HEADINGS.values():
+    for heading in paper.HEADINGS.values():
         assert f"## {heading}" in text
     assert "Not run yet" not in text
-    for name in reproduce.EXPERIMENTS:
+    for name in findings.EXPERIMENTS:
         assert (out / name / "results.json").exists()
     # every linked figure exists
     links = [line.split("](")[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
     assert len(links) == 5 and all((out / link).is_file() for link in links)
     # the claims in the report are the ones computed from the written numbers
-    assert set(result["claims"]) == set(reproduce.HEADINGS)
+    assert set(result["claims"]) == set(paper.HEADINGS)
     for key, (verdict, _) in result["claims"].items():
-        assert verdict in (reproduce.HOLDS, reproduce.PARTLY, reproduce.FAILS)
-        assert f"Claim: {reproduce.CLAIM_TEXT[key]}: **{verdict}**" in text
+        assert verdict in (claims.HOLDS, claims.PARTLY, claims.FAILS)
+        assert f"Claim: {paper.CLAIM_TEXT[key]}: **{verdict}**" in text
     # ours / paper: the paper's 80 % DPCG-Net EMD sits beside ours
     assert " / 0.845 |" in text
     # each table with an EMD (I-VI) says which EMD it uses
@@ -332,8 +352,8 @@ def test_reproduce_writes_report(env):
 
 
 def test_report_states_each_tables_emd():
-    assert "not recorded" in reproduce.emd_line(None)
-    sparse = reproduce.emd_line({"points": None, "solver": "sparse"}, fidelity=True)
+    assert "not recorded" in report.emd_line(None)
+    sparse = report.emd_line({"points": None, "solver": "sparse"}, fidelity=True)
     assert sparse.startswith("The completion fidelity's EMD: the certified lower bound")
     assert sparse.endswith("on the full clouds.")
 
@@ -382,9 +402,14 @@ def test_full_resolution_scores_the_tables_completions_and_resumes(env):
     assert len(again) == len(rows) and again[0]["seconds"] == -1.0
     assert again[-1]["full_upper"] == pytest.approx(rows[-1]["full_upper"], rel=1e-5)
     # the report puts the full-cloud rows beside the paper's values, with their claims
-    found = reproduce.load_results(env.tmp / "full") | {"categories": {"results": table_i}}
-    text, verdicts = reproduce.report(found, "tiny")
-    assert "| N-DPC, full clouds |" in text and "| DPCG-Net (ours), full clouds |" in text
+    found = findings.load_results(env.tmp / "full") | {"categories": {"results": table_i}}
+    text, verdicts = report.report(found, "tiny")
+    for model, label in (("ned", "N-DPC, full clouds"), ("dpcg", "DPCG-Net (ours), full clouds")):
+        row, full = _row(text, label), results["depth"][model]["full"]  # Table I's row
+        assert {c: ours for c, (ours, _) in row.items()} == {
+            c: pytest.approx(v, abs=5e-4) for c, v in full.items()
+        }
+        assert row["chair"][1] == paper.PAPER["I"][model]["chair"]  # beside the paper's
     assert "on the full clouds |" in text and {"I@full", "V@full"} <= set(verdicts)
     assert f"certified EMD of all {EVAL_POINTS} points" in text
     again[0]["fingerprint"][0] += 0.01
@@ -424,10 +449,10 @@ def test_full_resolution_scores_table_iv_fidelity(env):
             (env.tmp / "full_kitti" / "full_resolution" / "results.json").read_text()
         )
     }
-    assert reproduce.ours_full(found)["IV"] == pytest.approx(
+    assert findings.ours_full(found)["IV"] == pytest.approx(
         {m: results["kitti"][m]["full"]["mean"] for m in ("ned", "dpcg")}
     )
-    line = reproduce.fidelity_line(reproduce.ours_full(found)["IV"], {"dpcg": {"emd_x10": 0.5}})
+    line = report.fidelity_line(findings.ours_full(found)["IV"], {"dpcg": {"emd_x10": 0.5}})
     assert (
         line.startswith("The completion fidelity on the full clouds") and "(subsets 0.500)" in line
     )
@@ -483,9 +508,10 @@ def test_full_resolution_tables_show_a_condition_still_being_scored():
     assert s["ned"]["complete"] and not s["dpcg"]["complete"]
     assert s["ned"]["full"]["mean"] == pytest.approx(3.5 / 3)  # the mean of category means
     md = full_resolution.tables({"mask80": s}, 1024)["mask80: EMD x10"]
-    assert "| DPCG-Net (ours) (1 shapes), full | 0.800 | — | — | 0.800 |" in md
+    row = _row(md, "DPCG-Net (ours) (1 shapes), full")
+    assert row == {"chair": 0.8, "car": None, "lamp": None, "mean": 0.8}
     assert (
-        not reproduce.ours_full({"full_resolution": {"conditions": {"mask80": s}}})
+        not findings.ours_full({"full_resolution": {"conditions": {"mask80": s}}})
         .get("III", {})
         .get("dpcg@full")
     )
@@ -524,14 +550,14 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
         "full_resolution": {"default_chunk": 128, "eval_points": 1024, "conditions": conditions},
     }
     assert list(conditions["depth"]) == ["dpcg", "none-d128", "l1-d64", "l1-d256", "l2-d128"]
-    full = reproduce.ours_full(found)
+    full = findings.ours_full(found)
     assert full["V"]["depth@full"] == pytest.approx({"l1": 0.70, "none": 0.80, "l2": 0.75})
     assert full["VI"]["mask80@full"] == pytest.approx({128: 0.90, 64: 0.88, 256: 0.95})
     assert "I" not in full or "none-d128@full" not in full["I"]
     # a row waits for every column of its table
     del conditions["depth"]["l2-d128"]
-    assert "depth@full" not in reproduce.ours_full(found)["V"]
-    assert "depth@full" in reproduce.ours_full(found)["VI"]
+    assert "depth@full" not in findings.ours_full(found)["V"]
+    assert "depth@full" in findings.ours_full(found)["VI"]
     conditions["depth"] = full_resolution.summary(
         [_full_row(m, c, v) for m, v in values["depth"].items() for c in ("chair", "car")], 2, 1024
     )
@@ -543,23 +569,25 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
             "1": {"depth": 1.01 * default["depth"], "mask80": 1.03 * default["mask80"]},
         },
     }
-    text, verdicts = reproduce.report(found, "cpu")
-    assert "| Depth, full clouds | 0.8000 / 0.6850 | 0.7000 / 0.6110 | 0.7500 / 0.6320 |" in text
+    text, verdicts = report.report(found, "cpu")
+    depth_v = paper.PAPER["V"]["depth"]
+    assert _row(text, "Depth, full clouds") == {
+        ablation.LOSS_COLUMN[loss]: (pytest.approx(values["depth"][m]), depth_v[loss])
+        for loss, m in (("none", "none-d128"), ("l1", "dpcg"), ("l2", "l2-d128"))
+    }
     spread = "moves by 1.00 % on depth and 3.00 % at 80 % missing"
     assert text.count(spread) == 2  # under Table V and under Table VI
     found["retrain_spread"]["results"]["0"]["depth"] *= 1.01  # another default run: no yardstick
-    assert reproduce.spread_line(found) is None
+    assert report.spread_line(found) is None
     found["retrain_spread"] = None
     assert verdicts["V@full"][0] == verdicts["VI@full"][0] == "partly holds"
     assert "d=64 0.8800" in verdicts["VI@full"][1]
     # the committed ablation scored other retrains (its subsets are not 1.2x these rows')
     committed = found["ablation"]["results"]["none-d128"]["depth"]
-    assert f"No, depth: 0.9600 against {committed:.4f}" in reproduce.retrain_line(found, "V")
-    assert "d=64" not in reproduce.retrain_line(found, "V")
+    assert f"No, depth: 0.9600 against {committed:.4f}" in report.retrain_line(found, "V")
+    assert "d=64" not in report.retrain_line(found, "V")
     for v in found["ablation"]["results"].values():
         for cond in ("depth", "mask80"):
             key = full_resolution.model_of(v["feature_loss"], v["chunk"], 128)
             v[cond] = conditions[cond][key]["subset"]["mean"]
-    assert (
-        reproduce.retrain_line(found, "V") is None and reproduce.retrain_line(found, "VI") is None
-    )
+    assert report.retrain_line(found, "V") is None and report.retrain_line(found, "VI") is None
