@@ -1,0 +1,63 @@
+"""Every command line's error-to-exit wrapper (`cli`), and the errors it knows.
+
+Standard library only, so a command's `--help` and its one-line errors never wait for jax or
+orbax to import, and any layer (the data builder, the trainers, the API's command line) can
+use it without importing what sits above it.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import signal
+import sys
+from collections.abc import Callable
+from typing import Any
+
+
+class WorkdirInUse(RuntimeError):
+    """Another process holds the workdir's lock."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by a signal or Ctrl-C after saving the checkpoint of `step`."""
+
+    def __init__(self, step: int, signum: int = signal.SIGINT):
+        super().__init__(f"interrupted at step {step} by signal {signum}")
+        self.step, self.signum = step, signum
+
+
+KNOWN_ERRORS = (ValueError, FileNotFoundError, WorkdirInUse)  # what a user can cause
+
+
+def cli(
+    body: Callable[[], Any],
+    workdir: str | pathlib.Path | None = None,
+    prog: str = "",
+    *,
+    errors: tuple[type[BaseException], ...] = KNOWN_ERRORS,
+) -> Any:
+    """Runs a command line body: a known error (one of `errors`) prints one line,
+    `<prog>: error: <message>`, and exits with status 2, never a traceback.
+
+    For a trainer (`workdir` given), an interrupt also says what was saved and exits with
+    128 + the signal's number; any other command lets an interrupt through as it is.
+    """
+    try:
+        return body()
+    except Interrupted as e:
+        if workdir is None:
+            raise
+        print(
+            f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
+            "re-run the same command to resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + int(e.signum)) from None
+    except KeyboardInterrupt:
+        if workdir is None:
+            raise
+        print(f"\n{prog}: interrupted before training began; nothing was saved", file=sys.stderr)
+        raise SystemExit(128 + int(signal.SIGINT)) from None
+    except errors as e:
+        print(f"{prog + ': ' if prog else ''}error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
