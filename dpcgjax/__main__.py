@@ -10,6 +10,7 @@ import pathlib
 import sys
 
 from dpcgjax.api import DEFAULT_WEIGHTS
+from dpcgjax.exits import cli
 
 OUT_FORMATS = (".pcd", ".ply", ".npy", ".xyz")
 
@@ -161,7 +162,6 @@ def main(argv: list[str] | None = None) -> None:
 
         return data_main(argv[1:])
     args = build_parser().parse_args(argv)
-    from dpcgjax.train.loop import cli  # here: --help need not import orbax
 
     cli(lambda: args.fn(args), prog="dpcgjax", errors=(ValueError, OSError))
 

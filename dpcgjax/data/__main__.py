@@ -8,6 +8,7 @@ import time
 
 from dpcgjax.data.build import DEFAULT_PER_CATEGORY, build, default_root
 from dpcgjax.data.synthetic import CATEGORIES, VARIETIES
+from dpcgjax.exits import cli
 
 
 def _categories(text: str) -> tuple[str, ...]:
@@ -72,7 +73,7 @@ def _run(args: argparse.Namespace) -> None:
         )
         print(f"built {root} in {time.perf_counter() - start:.1f} s")
     else:
-        from dpcgjax.viz import dataset_gallery
+        from dpcgjax.data.gallery import dataset_gallery
 
         out = dataset_gallery(args.out, args.seed, args.partials, None, args.variety, args.models)
         print(f"wrote {out}")
@@ -80,7 +81,6 @@ def _run(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from dpcgjax.train.loop import cli  # here: --help need not import orbax
 
     cli(lambda: _run(args), prog="python -m dpcgjax.data", errors=(ValueError, FileNotFoundError))
 

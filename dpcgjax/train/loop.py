@@ -31,6 +31,11 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
+# The command-line wrapper and its errors (standard library only); importable from here too.
+from dpcgjax.exits import KNOWN_ERRORS as KNOWN_ERRORS
+from dpcgjax.exits import Interrupted, WorkdirInUse
+from dpcgjax.exits import cli as cli
+
 PyTree = Any
 
 
@@ -220,10 +225,6 @@ def write_text_atomic(path: str | pathlib.Path, text: str) -> None:
 
 # ---------------------------------------------------------------------------------------------
 # Opening and loading a run: one lock, one config check, then restore, then write.
-
-
-class WorkdirInUse(RuntimeError):
-    """Another process holds the workdir's lock."""
 
 
 _HELD: dict[pathlib.Path, WorkdirLock] = {}  # the locks this process holds, by path
@@ -606,14 +607,6 @@ class LoopSpec:
     time_limit_s: float | None = None
 
 
-class Interrupted(KeyboardInterrupt):
-    """A run stopped by a signal or Ctrl-C after saving the checkpoint of `step`."""
-
-    def __init__(self, step: int, signum: int = signal.SIGINT):
-        super().__init__(f"interrupted at step {step} by signal {signum}")
-        self.step, self.signum = step, signum
-
-
 def run_loop(
     spec: LoopSpec,
     state: PyTree,
@@ -708,43 +701,6 @@ class _StopFlag:
 
         old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
         return lambda: [signal.signal(s, h) for s, h in old.items()]
-
-
-KNOWN_ERRORS = (ValueError, FileNotFoundError, WorkdirInUse)  # what a user can cause
-
-
-def cli(
-    body: Callable[[], Any],
-    workdir: str | pathlib.Path | None = None,
-    prog: str = "",
-    *,
-    errors: tuple[type[BaseException], ...] = KNOWN_ERRORS,
-) -> Any:
-    """Runs a command line body: a known error (one of `errors`) prints one line,
-    `<prog>: error: <message>`, and exits with status 2, never a traceback.
-
-    For a trainer (`workdir` given), an interrupt also says what was saved and exits with
-    128 + the signal's number; any other command lets an interrupt through as it is.
-    """
-    try:
-        return body()
-    except Interrupted as e:
-        if workdir is None:
-            raise
-        print(
-            f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
-            "re-run the same command to resume",
-            file=sys.stderr,
-        )
-        raise SystemExit(128 + int(e.signum)) from None
-    except KeyboardInterrupt:
-        if workdir is None:
-            raise
-        print(f"\n{prog}: interrupted before training began; nothing was saved", file=sys.stderr)
-        raise SystemExit(128 + int(signal.SIGINT)) from None
-    except errors as e:
-        print(f"{prog + ': ' if prog else ''}error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
 
 
 def _fmt(v: Any) -> str:

@@ -239,7 +239,7 @@ def test_wide_build_adds_lidar_views(tmp_path, monkeypatch):
 
 
 def test_dataset_gallery(tmp_path):
-    from dpcgjax.viz import dataset_gallery
+    from dpcgjax.data.gallery import dataset_gallery
 
     out = dataset_gallery(
         tmp_path / "g.png", categories=("car",), n_partials=1, variety="wide", n_models=2
