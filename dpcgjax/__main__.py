@@ -88,7 +88,7 @@ def cmd_demo(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from dpcgjax.api import save_weights
+    from dpcgjax.weights_format import save_weights
     from dpcgjax.train.ed import load_ed
     from dpcgjax.train.gan import load_gan
 

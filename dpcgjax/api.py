@@ -1,4 +1,5 @@
-"""Completing a user's own scans: `Completer`, `load`, and the shipped-weights format.
+"""Completing a user's own scans: `Completer` and `load` (the shipped-weights format is
+`dpcgjax.weights_format`; its names import from here too).
 
 The models are trained on PCN-normalised clouds (centred, inside [-0.5, 0.5]^3, +y up). A scan
 already in that frame is completed as it is; any other scan is centred at its bounding-box
@@ -8,7 +9,6 @@ view of a unit-sized object), and the completion is mapped back into the scan's 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pathlib
 from collections.abc import Sequence
@@ -16,17 +16,17 @@ from dataclasses import dataclass
 
 import jax
 import numpy as np
-from flax import traverse_util
 
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, keep_observed, map_batches
 from dpcgjax.data.pipeline import resample
+from dpcgjax.weights_format import DEFAULT_WEIGHTS, load_weights, resolve_checkpoint
+from dpcgjax.weights_format import WEIGHTS_DIR as WEIGHTS_DIR
+from dpcgjax.weights_format import save_weights as save_weights
+from dpcgjax.weights_format import weights_digest as weights_digest
 
 MIN_POINTS = 32
 MIN_EXTENT = 0.05  # a cloud inside the training box but smaller than this is rescaled (`auto`)
-WEIGHTS_DIR = pathlib.Path(__file__).parent / "weights"
-# What `load()`, `dpcgjax complete` and `dpcgjax demo` use: the longest-trained shipped pair.
-DEFAULT_WEIGHTS = "cpu-long"
 
 
 @dataclass(frozen=True)
@@ -197,91 +197,10 @@ class Completer:
         return results, frames
 
 
-def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:
-    """A shipped weights name (`"cpu"`) -> its .npz; an existing path as it is; else
-    FileNotFoundError."""
-    path = pathlib.Path(name_or_path)
-    if not path.exists() and (WEIGHTS_DIR / f"{path}.npz").exists():
-        path = WEIGHTS_DIR / f"{path}.npz"
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no checkpoint at {path} (shipped weights: "
-            f"{sorted(p.stem for p in WEIGHTS_DIR.glob('*.npz'))})"
-        )
-    return path
-
-
-def weights_digest(name_or_path: str | pathlib.Path) -> str:
-    """The first 12 hex digits of the checkpoint file's SHA-1: results keyed by a weights name
-    (`"cpu-long"`) stay tied to the file that made them when the shipped file changes."""
-    return hashlib.sha1(resolve_checkpoint(name_or_path).read_bytes()).hexdigest()[:12]
-
-
 def load(name_or_path: str | pathlib.Path = DEFAULT_WEIGHTS, **kw) -> Completer:
     """`dpcgjax.load()`: the shipped DPCG-Net trained longest (`DEFAULT_WEIGHTS`); `"cpu"` is
     the pair that the experiments' tables compare at the baselines' budget."""
     return Completer.from_checkpoint(name_or_path, **kw)
-
-
-# ---------------------------------------------------------------------------------------------
-# Shipped weights: one .npz of float16 parameters plus the configs as JSON.
-
-
-def save_weights(
-    path: str | pathlib.Path,
-    ed_params,
-    ed_cfg: C.EDConfig,
-    g_params=None,
-    gan_cfg: C.GANConfig | None = None,
-    dtype=np.float16,
-) -> pathlib.Path:
-    path = pathlib.Path(path)
-    arrays = {}
-    for prefix, params in (("ed", ed_params), ("g", g_params)):
-        if params is None:
-            continue
-        for k, v in traverse_util.flatten_dict(jax.device_get(params), sep="/").items():
-            arrays[f"{prefix}/{k}"] = np.asarray(v).astype(dtype)
-    meta = {"ed": C.to_dict(ed_cfg), "gan": C.to_dict(gan_cfg) if gan_cfg else None}
-    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **arrays)
-    return path
-
-
-def load_weights(path: str | pathlib.Path):
-    """(ed_params, ed_cfg, g_params or None, gan_cfg or None) from `save_weights`' file, in float32.
-
-    Raises:
-      ValueError: (one line) the file is not a readable weights file: not an .npz, truncated,
-        or an .npz without the configs and parameters `save_weights` writes.
-    """
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(bytes(z["__meta__"]).decode())
-            groups: dict[str, dict] = {"ed": {}, "g": {}}
-            for k in z.files:
-                if k == "__meta__":
-                    continue
-                prefix, rest = k.split("/", 1)
-                groups[prefix][rest] = np.asarray(z[k], dtype=np.float32)
-        ed_cfg = C.from_dict(C.EDConfig, meta["ed"])
-        gan_cfg = C.from_dict(C.GANConfig, meta["gan"]) if meta["gan"] else None
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # np.load and the zip reader raise many types for a bad file
-        raise ValueError(
-            f"{path}: not a readable weights file ({type(e).__name__}: {e}); "
-            "expected an .npz written by `dpcgjax export-weights` (save_weights)"
-        ) from None
-    if not groups["ed"]:
-        raise ValueError(
-            f"{path}: holds no encoder-decoder parameters; "
-            "expected a file of `dpcgjax export-weights`"
-        )
-    ed_params = traverse_util.unflatten_dict(groups["ed"], sep="/")
-    g_params = traverse_util.unflatten_dict(groups["g"], sep="/") if groups["g"] else None
-    return ed_params, ed_cfg, g_params, gan_cfg
 
 
 def weights_to_runs(

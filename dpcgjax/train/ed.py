@@ -25,10 +25,12 @@ from dpcgjax.completion import complete_batch
 from dpcgjax.data.augment import augment_batch
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import batch_iterator
+from dpcgjax.data.splits import resolve_data, validation_items
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.completion import ed_loss
 from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.train import loop, sharding
+from dpcgjax.weights_format import load_weights, resolve_checkpoint
 
 
 def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
@@ -114,44 +116,6 @@ def batches_from(packed: PackedSplit, cfg: C.EDConfig, start_step: int) -> Itera
             step += 1
             yield {"partial": b["partial"], "complete": b["complete"]}
         epoch, start = epoch + 1, 0
-
-
-def validation_items(packed: PackedSplit, n_val: int | None, seed: int = 0):
-    """(partials, completes, labels) of the first view of every model (or n_val models,
-    stratified over categories) of a split."""
-    first_view = {}
-    for v in range(len(packed)):
-        first_view.setdefault(int(packed.partial_model[v]), v)
-    models = np.array(sorted(first_view))
-    labels = packed.labels[models]
-    if n_val is not None and n_val < len(models):
-        rng = np.random.default_rng(seed)
-        order = rng.permutation(len(models))
-        # round-robin over categories so every category is represented
-        chosen, per_cat = [], {}
-        for i in order:
-            per_cat.setdefault(int(labels[i]), []).append(i)
-        while len(chosen) < n_val:
-            for c in sorted(per_cat):
-                if per_cat[c] and len(chosen) < n_val:
-                    chosen.append(per_cat[c].pop())
-        models = models[np.sort(chosen)]
-        labels = packed.labels[models]
-    partials = [packed.partial(first_view[int(m)]) for m in models]
-    completes = packed.complete[models]
-    return partials, completes, labels
-
-
-def resolve_data(cfg: C.EDConfig) -> pathlib.Path:
-    """The dataset root: the configured one, or the embedded synthetic set (built if absent)."""
-    from dpcgjax.data.build import ensure_dataset
-
-    if cfg.data.root is not None:
-        root = pathlib.Path(cfg.data.root)
-        if not root.exists():
-            raise FileNotFoundError(f"dataset root {root} does not exist (expected the PCN layout)")
-        return root
-    return ensure_dataset(None, per_category=cfg.data.per_category, seed=cfg.data.seed)
 
 
 def eval_config(cfg: C.EDConfig) -> EvalConfig:
@@ -241,8 +205,6 @@ def init_params(name_or_path: str, like):
     if path.is_dir():
         params, _ = load_ed(path)
     else:
-        from dpcgjax.api import load_weights, resolve_checkpoint
-
         params = load_weights(resolve_checkpoint(name_or_path))[0]
     want = jax.tree.map(lambda a: a.shape, like)
     got = jax.tree.map(lambda a: a.shape, params)

@@ -28,12 +28,13 @@ from dpcgjax.completion import complete_batch, encode, map_batches
 from dpcgjax.data.partials import mask_partial
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import resample
+from dpcgjax.data.splits import resolve_data, validation_items
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, generator_loss
 from dpcgjax.models.discriminator import Discriminator
 from dpcgjax.models.generator import Generator
 from dpcgjax.train import loop, sharding
-from dpcgjax.train.ed import load_ed, resolve_data, validation_items
+from dpcgjax.train.ed import load_ed
 
 
 class GANState(flax.struct.PyTreeNode):
