@@ -88,9 +88,9 @@ def cmd_demo(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from dpcgjax.weights_format import save_weights
     from dpcgjax.train.ed import load_ed
     from dpcgjax.train.gan import load_gan
+    from dpcgjax.weights_format import save_weights
 
     ed_params, ed_cfg = load_ed(args.ed)
     g_params, gan_cfg = load_gan(args.gan, ed_cfg.model.gfv_dim) if args.gan else (None, None)
