@@ -30,6 +30,7 @@ test-fast:
 lint:
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
+	.venv/bin/lint-imports
 
 bench:
 	$(PY) -m benchmarks.bench_losses
