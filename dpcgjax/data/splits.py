@@ -7,7 +7,7 @@ import pathlib
 
 import numpy as np
 
-from dpcgjax import config as C
+from dpcgjax.config import EDConfig
 from dpcgjax.data.pcn import PackedSplit
 
 
@@ -37,7 +37,7 @@ def validation_items(packed: PackedSplit, n_val: int | None, seed: int = 0):
     return partials, completes, labels
 
 
-def resolve_data(cfg: C.EDConfig) -> pathlib.Path:
+def resolve_data(cfg: EDConfig) -> pathlib.Path:
     """The dataset root: the configured one, or the embedded synthetic set (built if absent)."""
     from dpcgjax.data.build import ensure_dataset
 
