@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 
@@ -82,7 +83,16 @@ def _run(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
 
-    cli(lambda: _run(args), prog="python -m dpcgjax.data", errors=(ValueError, FileNotFoundError))
+    try:
+        cli(lambda: _run(args), prog="python -m dpcgjax.data", errors=(ValueError, OSError))
+    except KeyboardInterrupt as e:  # SIGTERM or Ctrl-C: one line, the workers stopped silently
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(
+            "\npython -m dpcgjax.data: interrupted; the finished models are kept: re-run the "
+            "same command to resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + int(signum)) from None
 
 
 if __name__ == "__main__":

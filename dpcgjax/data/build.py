@@ -25,16 +25,21 @@ the default ("base") build's files and manifest are unchanged by it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import multiprocessing
 import os
 import pathlib
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
-from collections.abc import Sequence
+import threading
+import time
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -183,6 +188,75 @@ def _write_model_job(args: tuple[str, ModelTask]) -> str:
     return write_model(pathlib.Path(args[0]), args[1])
 
 
+def _worker_init(parent: int) -> None:
+    """A pool worker leaves Ctrl-C to its parent (which stops the pool) and ends, silently,
+    once its parent is gone (a kill -9): no orphan goes on writing and printing tracebacks."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+class BuildInterrupted(KeyboardInterrupt):
+    """A build stopped by SIGTERM or Ctrl-C; what is finished stays, a re-run resumes."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"build interrupted by signal {signum}")
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGTERM raises `BuildInterrupted` (as Ctrl-C raises KeyboardInterrupt), so the pool is
+    stopped and every temporary file is removed by the code that made it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise BuildInterrupted(signum)
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+# The temporary files of `pack_split` (``<split>.npz.tmp-<pid>`` and its raw arrays).
+_PACK_TMP = re.compile(r"^(?:train|val|test)\.npz\.(?:tmp|complete|partial_points)-(\d+)$")
+
+
+def remove_stale_files(root: pathlib.Path) -> list[pathlib.Path]:
+    """Removes the packing files that a killed build left in ``root/cache`` (those of a process
+    that no longer runs; a live concurrent build keeps its own). Returns what was removed."""
+    removed = []
+    cache = root / "cache"
+    for path in sorted(cache.iterdir()) if cache.is_dir() else ():
+        m = _PACK_TMP.match(path.name)
+        if m is None or _alive(int(m.group(1))):
+            continue
+        path.unlink(missing_ok=True)
+        removed.append(path)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
 def _manifest(
     per_category: int, seed: int, categories: tuple[str, ...], variety: str = "base"
 ) -> dict:
@@ -204,6 +278,8 @@ def _read_manifest(root: pathlib.Path) -> dict | None:
 
 
 def _check_manifest(root: pathlib.Path, wanted: dict) -> None:
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"{root} is a file; the synthetic build needs a folder there")
     found = _read_manifest(root)
     if found is not None and found != wanted:
         raise ValueError(
@@ -263,6 +339,8 @@ def build(
     """
     root = pathlib.Path(out) if out is not None else default_root(variety)
     categories = _check_categories(categories)
+    if int(seed) != seed or seed < 0:  # checked before anything is written
+        raise ValueError(f"seed must be a whole number >= 0, got {seed}")
     tasks = plan(per_category, seed, categories, variety)
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
@@ -270,9 +348,20 @@ def build(
     wanted = _manifest(per_category, seed, categories, variety)
     _check_manifest(root, wanted)
     if workers > 1 and not _spawn_is_safe():
-        return _build_in_subprocess(root, per_category, seed, workers, categories, progress)
+        return _build_in_subprocess(
+            root, per_category, seed, workers, categories, progress, variety
+        )
     root.mkdir(parents=True, exist_ok=True)
     (root / MANIFEST).write_text(json.dumps(wanted, indent=2))
+    remove_stale_files(root)
+    with _stop_on_signals():
+        _write_and_pack(root, tasks, workers, progress)
+    return root
+
+
+def _write_and_pack(
+    root: pathlib.Path, tasks: list[ModelTask], workers: int, progress: bool
+) -> None:
     todo = [t for t in tasks if not is_done(root, t)]
     bar = tqdm(
         total=len(tasks),
@@ -288,7 +377,8 @@ def build(
                 bar.update()
         else:
             # spawn, not fork: the caller may have started JAX's threads
-            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(min(workers, len(todo)), _worker_init, (os.getpid(),)) as pool:
                 for _ in pool.imap_unordered(
                     _write_model_job, [(str(root), t) for t in todo], chunksize=1
                 ):
@@ -297,7 +387,6 @@ def build(
     write_split_file(root, tasks)
     for split in SPLITS:
         pack_split(root, split, progress=progress)
-    return root
 
 
 def _spawn_is_safe() -> bool:
@@ -318,6 +407,7 @@ def _build_in_subprocess(
     workers: int,
     categories: tuple[str, ...],
     progress: bool,
+    variety: str = "base",
 ) -> pathlib.Path:
     """`python -m dpcgjax.data build` in a child process, whose workers never see user code."""
     env = dict(os.environ)
@@ -338,11 +428,20 @@ def _build_in_subprocess(
         str(workers),
         "--categories",
         ",".join(categories),
+        "--variety",
+        variety,
     ]
-    done = subprocess.run(cmd + ([] if progress else ["--quiet"]), env=env)
-    if done.returncode != 0:
+    with _stop_on_signals():
+        child = subprocess.Popen(cmd + ([] if progress else ["--quiet"]), env=env)
+        try:
+            returncode = child.wait()
+        except BaseException:  # stopped: the child stops too, cleaning up after itself
+            child.terminate()
+            child.wait()
+            raise
+    if returncode != 0:
         raise ValueError(
-            f"building the synthetic data in {root} failed (status {done.returncode}; "
+            f"building the synthetic data in {root} failed (status {returncode}; "
             "its error is above); re-run to resume it"
         )
     return root
@@ -408,5 +507,5 @@ def ensure_dataset(
     seed = found.get("seed", 0) if seed is None else seed
     variety = found.get("variety", "base") if variety is None else variety
     if is_built(root, per_category, seed, variety=variety):
-        return root
-    return build(root, per_category, seed, workers, progress=progress, variety=variety)
+        return root.absolute()  # recorded by runs: it must not depend on the working directory
+    return build(root, per_category, seed, workers, progress=progress, variety=variety).absolute()
