@@ -1,24 +1,24 @@
-"""Machinery shared by the training pipelines: checkpoints, metrics log, progress, curves.
+"""The step loop shared by the training pipelines: opening a run, loading a finished one,
+schedules, the loop itself and its progress.
 
 Each pipeline (`ed.py`, `gan.py`, `classifier.py`) owns its model, loss and update step;
 everything about running a step loop safely lives here once: opening a run (lock the workdir,
 check the saved config, restore, only then write `config.json`), loading a finished run,
-orbax checkpoints (keep the last k and the best by a validation metric), signals that stop
-between steps, JSONL metrics, a tqdm bar, `curves.png`, and `cli`, the one-line errors of every
-command line.
+signals that stop between steps and a tqdm bar. Its parts have modules of their own, whose
+names import from here too: `checkpoints` (orbax checkpoints: the last k steps and the best by
+a validation metric), `lock` (the workdir lock), `metrics_log` (JSONL metrics, `curves.png`)
+and `dpcgjax.exits` (`cli`, the one-line errors of every command line).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import json
 import logging
 import os
 import pathlib
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -26,15 +26,28 @@ from dataclasses import dataclass
 from typing import Any
 
 import jax
-import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
 # The command-line wrapper and its errors (standard library only); importable from here too.
 from dpcgjax.exits import KNOWN_ERRORS as KNOWN_ERRORS
-from dpcgjax.exits import Interrupted, WorkdirInUse
+from dpcgjax.exits import Interrupted
+from dpcgjax.exits import WorkdirInUse as WorkdirInUse
 from dpcgjax.exits import cli as cli
+
+# Checkpoints, the workdir lock and the metrics log have modules of their own; their names
+# import from here too.
+from dpcgjax.train.checkpoints import RUN_KINDS as RUN_KINDS
+from dpcgjax.train.checkpoints import Checkpoints as Checkpoints
+from dpcgjax.train.checkpoints import has_checkpoint as has_checkpoint
+from dpcgjax.train.checkpoints import read_meta as read_meta
+from dpcgjax.train.checkpoints import restore_or_explain as restore_or_explain
+from dpcgjax.train.checkpoints import write_text_atomic as write_text_atomic
+from dpcgjax.train.lock import WorkdirLock as WorkdirLock
+from dpcgjax.train.lock import lock_early as lock_early
+from dpcgjax.train.metrics_log import MetricsLog as MetricsLog
+from dpcgjax.train.metrics_log import plot_curves as plot_curves
+from dpcgjax.train.metrics_log import read_metrics as read_metrics
 
 PyTree = Any
 
@@ -69,218 +82,7 @@ def count_compilations() -> Iterator[list[str]]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Checkpoints.
-
-
-@dataclass
-class Checkpoints:
-    """Two orbax managers in one workdir: `checkpoints/` keeps the last k steps, `best/` the
-    single best step by a validation metric (lower is better)."""
-
-    workdir: pathlib.Path
-    keep: int = 3
-    # the workdir's lock while a run trains here: `open_run` sets it, `close` releases it
-    lock: WorkdirLock | None = dataclasses.field(default=None, init=False, repr=False)
-
-    def __post_init__(self):
-        self.workdir = pathlib.Path(self.workdir).absolute()
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        # Synchronous saves: a run interrupted right after `save` must find the files there.
-        self.latest = ocp.CheckpointManager(
-            self.workdir / "checkpoints",
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=self.keep, enable_async_checkpointing=False
-            ),
-            item_names=("state", "meta"),
-        )
-        self.best = ocp.CheckpointManager(
-            self.workdir / "best",
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=1,
-                best_fn=lambda m: m["score"],
-                best_mode="min",
-                keep_checkpoints_without_metrics=False,
-                enable_async_checkpointing=False,
-            ),
-            item_names=("state", "meta"),
-        )
-
-    def save(self, step: int, state: PyTree, meta: dict, *, force: bool = False) -> None:
-        if step in self.latest.all_steps():
-            return
-        self.latest.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
-            ),
-            force=force,
-        )
-
-    def save_best(self, step: int, state: PyTree, meta: dict, score: float) -> None:
-        if step in self.best.all_steps():
-            return
-        self.best.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
-            ),
-            metrics={"score": float(score)},
-            force=True,
-        )
-
-    def latest_step(self) -> int | None:
-        return self.latest.latest_step()
-
-    def restore(
-        self, target: PyTree, *, which: str = "latest", step: int | None = None
-    ) -> tuple[PyTree, dict]:
-        """Restores into the structure of `target` (a state or its abstract shape tree)."""
-        mngr = self.latest if which == "latest" else self.best
-        if step is None:
-            step = mngr.latest_step() if which == "latest" else mngr.best_step()
-        if step is None:
-            raise FileNotFoundError(f"no {which} checkpoint in {self.workdir}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
-        out = mngr.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
-        return out["state"], dict(out["meta"])
-
-    def close(self) -> None:
-        """Closes both managers and releases the workdir lock that `open_run` took, if any."""
-        try:
-            self.latest.wait_until_finished()
-            self.best.wait_until_finished()
-            self.latest.close()
-            self.best.close()
-        finally:
-            lock, self.lock = self.lock, None
-            if lock is not None:
-                lock.release()
-
-
-def has_checkpoint(workdir: str | pathlib.Path) -> bool:
-    path = pathlib.Path(workdir) / "checkpoints"
-    return path.exists() and any(p.name.isdigit() for p in path.iterdir())
-
-
-def read_meta(workdir: str | pathlib.Path) -> dict:
-    """The `meta` dict saved with the latest checkpoint of `workdir` ({} when there is none)."""
-    workdir = pathlib.Path(workdir).absolute()
-    if not has_checkpoint(workdir):
-        return {}
-    with ocp.CheckpointManager(workdir / "checkpoints", item_names=("state", "meta")) as mngr:
-        step = mngr.latest_step()
-        out = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-    return dict(out["meta"] or {})
-
-
-def _restore_or_explain(
-    ckpts: Checkpoints, state: PyTree, which: str = "latest", what: str = ""
-) -> PyTree:
-    """Restores, or says in one line why the checkpoint does not fit: a run of another kind
-    (an ED run where a GAN run was expected) is named as what it is, never offered for deletion.
-    `what` (e.g. "an encoder-decoder run") marks a run being read, not trained into."""
-    try:
-        restored, _ = ckpts.restore(state, which=which)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # orbax raises several types for a tree of other shapes
-        try:
-            kind = read_meta(ckpts.workdir).get("kind")
-        except Exception:
-            kind = None
-        held = RUN_KINDS.get(kind, f"a {kind}") + " run" if kind else None
-        if what and held and held != what:
-            raise ValueError(f"{ckpts.workdir} holds {held}, not {what}; name {what}") from None
-        if held:
-            raise ValueError(
-                f"{ckpts.workdir} holds {held} whose checkpoint does not fit this config "
-                f"({type(e).__name__}); pick another workdir"
-            ) from None
-        raise ValueError(
-            f"{ckpts.workdir}: its checkpoint does not fit this config ({type(e).__name__}); "
-            "pick another workdir or delete this one"
-        ) from None
-    return restored
-
-
-# A checkpoint's meta "kind", as the loaders' `what` names it.
-RUN_KINDS = {"ed": "an encoder-decoder", "gan": "a GAN", "classifier": "a classifier"}
-
-
-def write_text_atomic(path: str | pathlib.Path, text: str) -> None:
-    """Writes `path` through a temporary file renamed over it: a symbolic link planted at
-    `path` is replaced, never followed, and a crash never leaves half a file."""
-    path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-# ---------------------------------------------------------------------------------------------
 # Opening and loading a run: one lock, one config check, then restore, then write.
-
-
-_HELD: dict[pathlib.Path, WorkdirLock] = {}  # the locks this process holds, by path
-
-
-class WorkdirLock:
-    """An exclusive `flock` on `<workdir>/.lock` while a process trains there.
-
-    The kernel drops the lock when its process ends, however it ends, so a crash never leaves
-    a stale lock behind; the second process of one workdir fails at once with one line. Within
-    one process a new lock takes over the old one (a notebook retrying a failed run).
-    """
-
-    def __init__(self, workdir: str | pathlib.Path):
-        # The processes of one multi-host job share a workdir: each takes its own lock file, so
-        # they never block each other, while a second job's process i still meets the first's.
-        pi = jax.process_index()
-        self.path = (pathlib.Path(workdir) / (".lock" if pi == 0 else f".lock-p{pi}")).absolute()
-        stale = _HELD.pop(self.path, None)
-        if stale is not None:  # this process left it behind (a run that failed before closing)
-            stale.release()
-        try:  # O_NOFOLLOW: a link planted at .lock must not truncate the file it points to
-            self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
-        except OSError as e:
-            raise ValueError(
-                f"{self.path} is not a plain lock file ({e.strerror}); a symbolic link there is "
-                "never followed: remove it"
-            ) from None
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(self._fd, 64).decode(errors="replace").strip() or "another process"
-            os.close(self._fd)
-            self._fd = None
-            raise WorkdirInUse(
-                f"{workdir} is in use by {holder} (one training per workdir); wait for it to end "
-                "or pick another workdir"
-            ) from None
-        os.ftruncate(self._fd, 0)
-        os.write(self._fd, f"pid {os.getpid()}".encode())
-        _HELD[self.path] = self
-
-    def release(self) -> None:
-        if _HELD.get(self.path) is self:
-            del _HELD[self.path]
-        if self._fd is not None:
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
-
-
-def lock_early(workdir: str | pathlib.Path) -> WorkdirLock:
-    """A command line's first act: the workdir's lock, taken before the seconds of building a
-    model, so that a busy workdir is reported at once. `open_run` in this process takes it over."""
-    pathlib.Path(workdir).mkdir(parents=True, exist_ok=True)
-    return WorkdirLock(workdir)
 
 
 def config_json(cfg: Any) -> str:
@@ -396,7 +198,7 @@ def open_run(
         start = 0
         if resuming:
             try:
-                state = _restore_or_explain(ckpts, state)
+                state = restore_or_explain(ckpts, state)
             except BaseException:
                 ckpts.close()
                 raise
@@ -439,9 +241,9 @@ def load_run(
     ckpts = Checkpoints(workdir, keep=cfg.keep)
     try:
         try:
-            state = _restore_or_explain(ckpts, make_state(cfg), which, what)
+            state = restore_or_explain(ckpts, make_state(cfg), which, what)
         except FileNotFoundError:
-            state = _restore_or_explain(ckpts, make_state(cfg), "latest", what)
+            state = restore_or_explain(ckpts, make_state(cfg), "latest", what)
     finally:
         ckpts.close()
     return state, cfg
@@ -493,98 +295,6 @@ def steps_per_epoch(n_items: int, per_step: int) -> int:
     if per_step < 1:
         raise ValueError(f"items per step must be positive, got {per_step}")
     return max(1, n_items // per_step)
-
-
-# ---------------------------------------------------------------------------------------------
-# Metrics log.
-
-
-class MetricsLog:
-    """Append-only JSONL of `{"step", "split", ...}` rows. On resume, rows past the restored step
-    are dropped, so an interrupted and resumed run logs each step once; a torn last line (a
-    crash in the middle of a write) is dropped with a warning."""
-
-    def __init__(self, path: pathlib.Path, resume_step: int = 0):
-        self.path = pathlib.Path(path)
-        rows = read_metrics(self.path, drop_torn=True) if self.path.exists() else []
-        kept = [r for r in rows if r.get("step", 0) <= resume_step]
-        # a crash here keeps the old log whole; a link planted there is replaced, not followed
-        write_text_atomic(self.path, "".join(json.dumps(r) + "\n" for r in kept))
-
-    def write(self, step: int, split: str, values: dict) -> None:
-        row = {"step": int(step), "split": split, "time": time.time()}
-        row.update({k: _to_py(v) for k, v in values.items()})
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-
-
-def _to_py(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {k: _to_py(x) for k, x in v.items()}
-    if isinstance(v, (np.ndarray, jax.Array)) and np.ndim(v) == 0:
-        return float(v)
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    return v
-
-
-def read_metrics(path: str | pathlib.Path, *, drop_torn: bool = False) -> list[dict]:
-    """The rows of a metrics JSONL file.
-
-    Raises:
-      ValueError: a line is not a JSON object (naming the file and line). With `drop_torn`, a
-        bad last line is dropped with a warning on stderr instead.
-    """
-    lines = pathlib.Path(path).read_text().splitlines()
-    last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
-    rows = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-            if not isinstance(row, dict):
-                raise ValueError("not an object")
-        except ValueError as e:
-            if drop_torn and i == last:
-                print(
-                    f"[metrics] {path}: dropped a torn last line {i + 1} (a write cut short)",
-                    file=sys.stderr,
-                )
-                break
-            raise ValueError(
-                f"{path}: line {i + 1} is not a JSON row ({e}); the metrics log is damaged"
-            ) from None
-        rows.append(row)
-    return rows
-
-
-def plot_curves(metrics_path: pathlib.Path, out: pathlib.Path, keys: dict[str, list[str]]) -> None:
-    """One panel per split: `keys = {"train": ["loss", ...], "val": ["emd_x10", ...]}`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = read_metrics(metrics_path)
-    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.5), squeeze=False)
-    for ax, (split, names) in zip(axes[0], keys.items()):
-        for name in names:
-            pts = [
-                (r["step"], r[name])
-                for r in rows
-                if r["split"] == split and isinstance(r.get(name), (int, float))
-            ]
-            if pts:
-                s, v = zip(*pts)
-                ax.plot(s, v, label=name)
-        ax.set_title(split)
-        ax.set_xlabel("step")
-        ax.set_yscale("log")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------------------------
