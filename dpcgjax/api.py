@@ -1,5 +1,5 @@
 """Completing a user's own scans: `Completer` and `load` (the shipped-weights format is
-`dpcgjax.weights_format`; its names import from here too).
+`dpcgjax.weights_format`, whose names import from here too; finished runs are `dpcgjax.runs`).
 
 The models are trained on PCN-normalised clouds (centred, inside [-0.5, 0.5]^3, +y up). A scan
 already in that frame is completed as it is; any other scan is centred at its bounding-box
@@ -9,19 +9,18 @@ view of a unit-sized object), and the completion is mapped back into the scan's 
 
 from __future__ import annotations
 
-import json
 import pathlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import jax
 import numpy as np
 
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, keep_observed, map_batches
 from dpcgjax.data.pipeline import resample
-from dpcgjax.weights_format import DEFAULT_WEIGHTS, load_weights, resolve_checkpoint
+from dpcgjax.weights_format import DEFAULT_WEIGHTS, resolve_checkpoint
 from dpcgjax.weights_format import WEIGHTS_DIR as WEIGHTS_DIR
+from dpcgjax.weights_format import load_weights as load_weights
 from dpcgjax.weights_format import save_weights as save_weights
 from dpcgjax.weights_format import weights_digest as weights_digest
 
@@ -120,24 +119,15 @@ class Completer:
     ) -> Completer:
         """Loads shipped weights by name (`"cpu"`), a weights `.npz`, a GAN run directory
         (its ED run is found through `ed.json`) or an ED run directory (`model="ned"`)."""
+        from dpcgjax.runs import load_models  # here: `import dpcgjax` need not import orbax
+
         path = resolve_checkpoint(path)
-        if path.suffix == ".npz":
-            ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
-            return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
-        from dpcgjax.train.ed import load_ed
-
-        if (path / "ed.json").exists():  # a GAN run
-            from dpcgjax.train.gan import load_gan
-
-            ed_params, ed_cfg = load_ed(json.loads((path / "ed.json").read_text())["ed_workdir"])
-            g_params, gan_cfg = load_gan(path, ed_cfg.model.gfv_dim)
-            return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
-        ed_params, ed_cfg = load_ed(path)
-        if model == "dpcg":
+        ed_params, ed_cfg, g_params, gan_cfg = load_models(path)
+        if model == "dpcg" and g_params is None and path.suffix != ".npz":
             raise ValueError(
                 f"{path} is an encoder-decoder run without a GAN; use model='ned' or a GAN run"
             )
-        return cls(ed_params, ed_cfg, model=model, batch_size=batch_size)
+        return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
 
     def _predict(self, batch: np.ndarray) -> np.ndarray:
         out = complete_batch(
@@ -201,67 +191,3 @@ def load(name_or_path: str | pathlib.Path = DEFAULT_WEIGHTS, **kw) -> Completer:
     """`dpcgjax.load()`: the shipped DPCG-Net trained longest (`DEFAULT_WEIGHTS`); `"cpu"` is
     the pair that the experiments' tables compare at the baselines' budget."""
     return Completer.from_checkpoint(name_or_path, **kw)
-
-
-def weights_to_runs(
-    path: str | pathlib.Path, ed_dir: str | pathlib.Path, gan_dir: str | pathlib.Path | None = None
-) -> dict:
-    """Writes a weights file back as finished training runs (the inverse of `save_weights`), so
-    that what reads runs (the experiments, a GAN on this encoder) can use the shipped models.
-
-    The runs hold the (float16-rounded) parameters with fresh optimiser moments, at the step
-    where the preset's training ends; `summary.json` says they were imported, not trained here.
-    """
-    from dpcgjax.train import loop
-    from dpcgjax.train.ed import create_train_state
-    from dpcgjax.train.gan import create_gan_state, pairs_per_step
-
-    path = resolve_checkpoint(path)
-    ed_params, ed_cfg, g_params, gan_cfg = load_weights(path)
-    note = {
-        "imported_from": str(path.absolute()),
-        "note": "parameters from a weights file (float16); not trained in this workdir",
-    }
-    written = {}
-
-    def write(workdir, state, cfg, meta):
-        workdir = pathlib.Path(workdir)
-        if loop.has_checkpoint(workdir):
-            raise FileExistsError(
-                f"{workdir} already holds a run; pick another folder or delete it"
-            )
-        ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
-        ckpts.save(int(state.step), state, meta, force=True)
-        ckpts.close()
-        (workdir / "config.json").write_text(C.dumps(cfg))
-        (workdir / "summary.json").write_text(
-            json.dumps({"step": int(state.step), **note}, indent=2)
-        )
-        written[meta["kind"]] = workdir
-
-    state = create_train_state(ed_cfg, jax.random.key(0))
-    state = state.replace(params=ed_params, step=ed_cfg.num_steps)  # load_weights gives float32
-    write(ed_dir, state, ed_cfg, {"kind": "ed", "config": C.to_dict(ed_cfg), **note})
-    if gan_dir is not None:
-        if g_params is None:
-            raise ValueError(f"{path} holds no generator; import it without a GAN folder")
-        gstate = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(gan_cfg.seed))
-        # The step where the preset ends: known when the pairs are capped (max_pairs), else 0.
-        steps = 0
-        if gan_cfg.max_pairs:
-            per_epoch = loop.steps_per_epoch(gan_cfg.max_pairs, pairs_per_step(gan_cfg))
-            steps = gan_cfg.epochs * per_epoch
-        gstate = gstate.replace(
-            g=gstate.g.replace(params=g_params, step=steps),
-            step=jax.numpy.asarray(steps, jax.numpy.int32),
-        )
-        write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
-        (pathlib.Path(gan_dir) / "ed.json").write_text(
-            json.dumps(
-                {
-                    "ed_workdir": str(pathlib.Path(ed_dir).absolute()),
-                    "data_root": ed_cfg.data.root or "embedded synthetic set",
-                }
-            )
-        )
-    return written

@@ -97,7 +97,8 @@ def import_shipped(runs: Runs) -> bool:
     """Where the preset has shipped weights and neither of its N-DPC / DPCG-Net runs exists (and
     the data is the embedded set they were trained on), writes them as those runs instead of
     training ~45 minutes. True when the runs now hold the shipped weights."""
-    from dpcgjax.api import WEIGHTS_DIR, weights_to_runs
+    from dpcgjax.runs import weights_to_runs
+    from dpcgjax.weights_format import WEIGHTS_DIR
 
     weights = WEIGHTS_DIR / f"{runs.preset}.npz"
     ed_dir, gan_dir = runs.ed_dir(), runs.gan_dir()

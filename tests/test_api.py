@@ -136,7 +136,7 @@ def test_weights_back_to_runs(tmp_path, tiny_weights):
     """A weights file written back as runs restores the same parameters and completes alike."""
     import jax
 
-    from dpcgjax.api import weights_to_runs
+    from dpcgjax.runs import weights_to_runs
     from dpcgjax.train.ed import load_ed
     from dpcgjax.train.gan import load_gan
 
