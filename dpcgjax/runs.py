@@ -61,7 +61,7 @@ def weights_to_runs(
         ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
         ckpts.save(int(state.step), state, meta, force=True)
         ckpts.close()
-        (workdir / "config.json").write_text(C.dumps(cfg))
+        (workdir / "config.json").write_text(loop.config_json(cfg))
         (workdir / "summary.json").write_text(
             json.dumps({"step": int(state.step), **note}, indent=2)
         )

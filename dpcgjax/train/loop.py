@@ -30,6 +30,7 @@ import optax
 from tqdm.auto import tqdm
 
 # The command-line wrapper and its errors (standard library only); importable from here too.
+from dpcgjax import config as C
 from dpcgjax.exits import KNOWN_ERRORS as KNOWN_ERRORS
 from dpcgjax.exits import Interrupted
 from dpcgjax.exits import WorkdirInUse as WorkdirInUse
@@ -86,8 +87,9 @@ def count_compilations() -> Iterator[list[str]]:
 
 
 def config_json(cfg: Any) -> str:
-    """The `config.json` text of a frozen config dataclass."""
-    return json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True)
+    """The `config.json` text of a frozen config dataclass (`config.dumps`, the one encoder of
+    every run's config, imported runs' included)."""
+    return C.dumps(cfg)
 
 
 def read_json(path: pathlib.Path) -> Any:
