@@ -57,3 +57,14 @@ demo:
 
 reproduce:
 	$(PY) -m experiments.reproduce --config $(CONFIG) $(DATA_ARG) $(REPRO_ARGS)
+
+# One call on a GPU machine (docs/gpu.md): every stage within BUDGET seconds, default 480
+# (ARGS=--dry-run: the tiny preset on this CPU). The GPU image has no .venv: python3 runs it.
+.PHONY: device-run wheelhouse
+DEVICE_PY ?= $(if $(wildcard .venv/bin/python),.venv/bin/python,python3)
+device-run:
+	$(DEVICE_PY) -m benchmarks.device_run $(if $(BUDGET),--budget $(BUDGET),) $(ARGS)
+
+# The wheels the GPU image lacks, into wheelhouse/ (git ignores it; the call carries it).
+wheelhouse:
+	$(PY) -m benchmarks.device_run --make-wheelhouse $(if $(WHEELS),--wheels $(WHEELS),)
