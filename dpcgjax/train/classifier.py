@@ -372,7 +372,7 @@ def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
         "wall_s": wall,
         "train_models": int(len(models)),
     }
-    summary_path.write_text(json.dumps(metrics, indent=2))
+    loop.write_text_atomic(summary_path, json.dumps(metrics, indent=2))
     return state.params, dict(metrics, reloaded=False)
 
 
@@ -407,19 +407,29 @@ def main(argv=None) -> None:
         help="dataset root in PCN layout (default: the embedded synthetic set)",
     )
     p.add_argument("--workdir", default=None, help="default: runs/classifier-<config>")
-    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument(
+        "--steps",
+        type=loop.positive_int,
+        default=None,
+        help="override the preset's number of steps (may only grow on resume)",
+    )
     args = p.parse_args(argv)
     cfg = preset(args.config)
-    if args.steps:
+    if args.steps is not None:
         cfg = dataclasses.replace(cfg, steps=args.steps)
-    if args.data is None:
-        from dpcgjax.data.build import ensure_dataset
-
-        root = ensure_dataset()
-    else:
-        root = pathlib.Path(args.data)
     workdir = args.workdir or f"runs/classifier-{args.config}"
-    _, metrics = loop.cli(lambda: train_classifier(cfg, root, workdir), workdir, "train-classifier")
+
+    def body():
+        loop.lock_early(workdir)  # a busy workdir is reported before data or model is built
+        if args.data is None:
+            from dpcgjax.data.build import ensure_dataset
+
+            root = ensure_dataset()
+        else:
+            root = pathlib.Path(args.data).absolute()
+        return train_classifier(cfg, root, workdir)
+
+    _, metrics = loop.cli(body, workdir, "train-classifier")
     print(json.dumps(metrics, indent=2))
 
 

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
+import os
 import pathlib
+import sys
 import time
 from collections.abc import Iterator
 from functools import partial
@@ -237,9 +240,13 @@ def train_and_evaluate(
     """Trains (or resumes) G and D on the frozen encoder of `ed_workdir`."""
     workdir = pathlib.Path(workdir)
     ed_params, ed_cfg = load_ed(ed_workdir)
-    root = pathlib.Path(data) if data else _ed_data_root(ed_workdir, ed_cfg)
+    root = pathlib.Path(data).absolute() if data else _ed_data_root(ed_workdir, ed_cfg)
     dim = ed_cfg.model.gfv_dim
-    ed_json = {"ed_workdir": str(pathlib.Path(ed_workdir).absolute()), "data_root": str(root)}
+    ed_json = {
+        "ed_workdir": _same_path(workdir, ed_workdir),
+        "data_root": str(root),
+        "ed_params_sha256": params_digest(ed_params),
+    }
     state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
     run = loop.open_run(
         workdir,
@@ -355,16 +362,45 @@ def train_and_evaluate(
             "mask80",
         ),
     }
-    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    loop.write_text_atomic(workdir / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+def params_digest(params) -> str:
+    """SHA-256 of a parameter tree (paths, dtypes, shapes and bytes): the frozen encoder-decoder
+    a GAN run trains on, recorded in its `ed.json` so a resume on other weights is refused."""
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _same_path(workdir: pathlib.Path, ed_workdir) -> str:
+    """`ed_workdir` made absolute and normalised (`../g6/E` and `E` are one folder); where the
+    run's `ed.json` names the same folder in another spelling, that spelling is kept."""
+    new = os.path.abspath(ed_workdir)
+    try:
+        held = json.loads((workdir / "ed.json").read_text())["ed_workdir"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return new
+    return held if isinstance(held, str) and os.path.abspath(held) == new else new
 
 
 def _ed_data_root(ed_workdir, ed_cfg: C.EDConfig) -> pathlib.Path:
     """The data the ED run of `ed_workdir` trained on, as its checkpoint records it; where that
-    is gone (or an imported run records none), its config's data."""
+    is gone (or an imported run records none), its config's data. A relative record (older
+    runs) that is not found from here is refused: building the data anew would put it in the
+    working directory, outside every folder named."""
     saved = loop.read_meta(ed_workdir).get("data_root")
     if saved and pathlib.Path(saved).exists():
-        return pathlib.Path(saved)
+        return pathlib.Path(saved).absolute()
+    if saved and not pathlib.Path(saved).is_absolute():
+        raise FileNotFoundError(
+            f"{ed_workdir} records its data as {saved!r}, relative to the folder it was trained "
+            "in and not found from here; run from that folder or pass --data"
+        )
     return resolve_data(ed_cfg)
 
 
@@ -385,6 +421,46 @@ def load_gan(workdir: str | pathlib.Path, dim: int, which: str = "best"):
     return state.g.params, cfg
 
 
+def ed_finished(ed_workdir: pathlib.Path) -> bool:
+    """Whether the ED run of `ed_workdir` has its last step's checkpoint (an interrupted or
+    time-limited run has not)."""
+    from dpcgjax.train import ed as ed_mod
+
+    if not loop.has_checkpoint(ed_workdir):
+        return False
+    path = ed_workdir / "config.json"
+    if not path.exists():  # an imported run: its checkpoint is all there is
+        return True
+    cfg = ed_mod.read_config(loop.read_json(path))
+    steps = [int(q.name) for q in (ed_workdir / "checkpoints").iterdir() if q.name.isdigit()]
+    return max(steps) >= cfg.num_steps
+
+
+def ensure_ed_run(ed_workdir: pathlib.Path, ed_cfg: C.EDConfig, data: str | None) -> None:
+    """Trains the GAN's missing encoder-decoder first (the preset's, on `data`), or finishes an
+    interrupted one (with its own saved config); an interrupt says the ED's folder holds it."""
+    from dpcgjax.train import ed as ed_mod
+
+    if ed_finished(ed_workdir):
+        return
+    if loop.has_checkpoint(ed_workdir):
+        print(f"[train-gan] the encoder-decoder run in {ed_workdir} is unfinished: finishing it")
+        ed_cfg = ed_mod.read_config(loop.read_json(ed_workdir / "config.json"))
+    else:
+        print(f"[train-gan] no encoder-decoder checkpoint in {ed_workdir}: training it first")
+        if data is not None:
+            ed_cfg = dataclasses.replace(ed_cfg, data=dataclasses.replace(ed_cfg.data, root=data))
+    try:
+        ed_mod.train_and_evaluate(ed_cfg, ed_workdir)
+    except loop.Interrupted as e:
+        print(
+            f"\ntrain-gan: interrupted while training its encoder-decoder: the checkpoint of "
+            f"step {e.step} is saved in {ed_workdir}; re-run the same command to resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + int(e.signum)) from None
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(
         description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder."
@@ -400,8 +476,15 @@ def main(argv=None) -> None:
         "--data", default=None, help="dataset root in PCN layout (default: the ED run's data)"
     )
     p.add_argument("--feature-loss", default=None, choices=C.FEATURE_LOSSES)
-    p.add_argument("--chunk", type=int, default=None, help="discriminator chunk size d")
-    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument(
+        "--chunk", type=loop.positive_int, default=None, help="discriminator chunk size d"
+    )
+    p.add_argument(
+        "--epochs",
+        type=loop.positive_int,
+        default=None,
+        help="override the preset's epochs (may only grow on resume)",
+    )
     p.add_argument(
         "--distributed",
         action="store_true",
@@ -422,19 +505,12 @@ def main(argv=None) -> None:
     cfg = dataclasses.replace(cfg, **overrides)
     ed_workdir = pathlib.Path(args.ed_workdir or f"runs/ed-{args.config}")
     workdir = args.workdir or f"runs/gan-{args.config}"
+    data = None if args.data is None else str(pathlib.Path(args.data).absolute())
 
     def body():
-        nonlocal ed_cfg
-        if not loop.has_checkpoint(ed_workdir):
-            print(f"[train-gan] no encoder-decoder checkpoint in {ed_workdir}: training it first")
-            from dpcgjax.train import ed as ed_mod
-
-            if args.data:
-                ed_cfg = dataclasses.replace(
-                    ed_cfg, data=dataclasses.replace(ed_cfg.data, root=args.data)
-                )
-            ed_mod.train_and_evaluate(ed_cfg, ed_workdir)
-        return train_and_evaluate(cfg, workdir, ed_workdir, args.data)
+        loop.lock_early(workdir)
+        ensure_ed_run(ed_workdir, ed_cfg, data)
+        return train_and_evaluate(cfg, workdir, ed_workdir, data)
 
     s = loop.cli(body, workdir, "train-gan")
     for name in ("depth", "mask80"):

@@ -409,3 +409,234 @@ def test_each_process_of_a_multi_host_job_takes_its_own_lock(tmp_path):
         assert other.path.name == ".lock-p1" and first.path.name == ".lock"
     other.release()
     first.release()
+
+
+# ---------------------------------------------------------------------------------------------
+# Counts, resumes and the files of a run (second audit).
+
+
+def test_a_damaged_log_is_refused_before_config_json_is_rewritten(tmp_path):
+    _finished(tmp_path)
+    before = (tmp_path / "config.json").read_bytes()
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    lines[0] = lines[0][:9]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match="metrics.jsonl: line 1"):
+        _open(tmp_path, _Cfg(steps=9))
+    assert (tmp_path / "config.json").read_bytes() == before
+
+
+def test_a_shorter_count_is_refused_and_the_run_is_left_alone(tmp_path):
+    _finished(tmp_path)
+    before = (tmp_path / "config.json").read_bytes()
+    with pytest.raises(ValueError, match="steps 3 would shorten it") as e:
+        _open(tmp_path, _Cfg(steps=3))
+    assert "\n" not in str(e.value)
+    assert (tmp_path / "config.json").read_bytes() == before
+    _open(tmp_path).ckpts.close()  # the same count still resumes
+
+
+def test_an_empty_config_json_is_one_line_naming_it(tmp_path):
+    _finished(tmp_path)
+    (tmp_path / "config.json").write_text("")
+    with pytest.raises(ValueError, match=r"config.json: not a readable JSON file"):
+        _open(tmp_path)
+
+
+def test_a_link_planted_as_the_lock_is_refused_and_its_target_kept(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / ".lock").symlink_to(victim)
+    with pytest.raises(ValueError, match="not a plain lock file"):
+        _open(tmp_path / "w")
+    assert victim.read_text() == "precious"
+
+
+def test_a_linked_config_json_is_replaced_not_written_through(tmp_path):
+    _finished(tmp_path)
+    victim = tmp_path.parent / f"{tmp_path.name}-victim.json"
+    victim.write_text((tmp_path / "config.json").read_text())
+    before = victim.read_bytes()
+    (tmp_path / "config.json").unlink()
+    (tmp_path / "config.json").symlink_to(victim)
+    (tmp_path / "metrics.jsonl.tmp").symlink_to(victim)  # the log's old temporary name
+    run = _open(tmp_path, _Cfg(steps=9))
+    run.ckpts.close()
+    assert victim.read_bytes() == before
+    assert not (tmp_path / "config.json").is_symlink()
+    assert json.loads((tmp_path / "config.json").read_text())["steps"] == 9
+
+
+def _main_fails(main, argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    return e.value.code, err[-1] if err else ""
+
+
+@pytest.mark.parametrize(
+    "module, argv",
+    [
+        ("ed", ["--steps", "0"]),
+        ("ed", ["--steps", "-5"]),
+        ("ed", ["--lr-decay-steps", "-3"]),
+        ("ed", ["--batch-size", "0"]),
+        ("gan", ["--epochs", "0"]),
+        ("gan", ["--epochs", "-1"]),
+        ("gan", ["--chunk", "0"]),
+        ("classifier", ["--steps", "0"]),
+        ("classifier", ["--steps", "-2"]),
+    ],
+)
+def test_counts_below_one_are_refused_in_one_line(module, argv, tmp_path, capsys):
+    from dpcgjax.train import classifier
+
+    main = {"ed": ed.main, "gan": gan.main, "classifier": classifier.main}[module]
+    trains = {"ed": "train_and_evaluate", "gan": "train_and_evaluate"}.get(
+        module, "train_classifier"
+    )
+    target = {"ed": ed, "gan": gan, "classifier": classifier}[module]
+    with mock.patch.object(target, trains, side_effect=AssertionError("trained")):
+        code, line = _main_fails(
+            main, ["--config", "tiny", "--workdir", str(tmp_path), *argv], capsys
+        )
+    assert code == 2 and argv[0] in line and "at least 1" in line
+
+
+def test_an_ed_data_flag_is_recorded_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = ed.config_from_args(ed.parse_args(["--config", "tiny", "--data", "pcn"]))
+    assert cfg.data.root == str(tmp_path / "pcn")
+
+
+def test_ensure_dataset_returns_an_absolute_root(tiny_root, monkeypatch):
+    from dpcgjax.data.build import ensure_dataset
+
+    monkeypatch.chdir(tiny_root.parent)
+    with mock.patch("dpcgjax.data.build.is_built", return_value=True):
+        root = ensure_dataset(tiny_root.name)
+    assert root.is_absolute() and root == tiny_root.absolute()
+
+
+def test_a_relative_data_record_not_found_here_is_refused_not_rebuilt(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg, _ = C.preset("tiny")
+    with (
+        mock.patch.object(loop, "read_meta", return_value={"data_root": "data/synthetic-n4-s0"}),
+        mock.patch("dpcgjax.data.build.ensure_dataset", side_effect=AssertionError("built data")),
+        pytest.raises(FileNotFoundError, match="relative to the folder it was trained in"),
+    ):
+        gan._ed_data_root(tmp_path / "E", cfg)
+    assert not (tmp_path / "data").exists()
+
+
+class _Reached(Exception):
+    pass
+
+
+def test_the_gan_command_finishes_an_interrupted_ed_first(tmp_path, tiny_ed_cfg, tiny_root):
+    ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
+    short = dataclasses.replace(tiny_ed_cfg, num_steps=4, eval_every=4, ckpt_every=2)
+    ed.train_and_evaluate(short, ed_dir, time_limit_s=0)  # one step, then stopped
+    assert not gan.ed_finished(ed_dir)
+
+    def reached(cfg, workdir, ed_workdir, data):
+        assert gan.ed_finished(ed_dir) and ed_workdir == ed_dir
+        raise _Reached
+
+    argv = ["--config", "tiny", "--ed-workdir", str(ed_dir), "--workdir", str(gan_dir)]
+    with mock.patch.object(gan, "train_and_evaluate", side_effect=reached):
+        with pytest.raises(_Reached):
+            gan.main([*argv, "--data", str(tiny_root)])
+    steps = loop.Checkpoints(ed_dir)
+    assert steps.latest_step() == short.num_steps
+    steps.close()
+
+
+def test_an_interrupt_while_the_gan_command_trains_its_ed_names_the_ed_folder(tmp_path, capsys):
+    ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
+    argv = ["--config", "tiny", "--ed-workdir", str(ed_dir), "--workdir", str(gan_dir)]
+    stop = loop.Interrupted(10, signal.SIGTERM)
+    with mock.patch.object(ed, "train_and_evaluate", side_effect=stop):
+        with pytest.raises(SystemExit) as e:
+            gan.main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 128 + signal.SIGTERM
+    assert f"step 10 is saved in {ed_dir};" in err and str(gan_dir) not in err
+
+
+def test_gan_refuses_to_resume_on_changed_encoder_weights(tiny_gan_run, tiny_ed_cfg, tmp_path):
+    workdir, _, _ = tiny_gan_run
+    ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
+    shutil.copytree(json.loads((workdir / "ed.json").read_text())["ed_workdir"], ed_dir)
+    shutil.copytree(workdir, gan_dir)
+    side = json.loads((gan_dir / "ed.json").read_text())
+    (gan_dir / "ed.json").write_text(json.dumps(dict(side, ed_workdir=str(ed_dir))))
+    other = dataclasses.replace(tiny_ed_cfg, num_steps=2, eval_every=2, ckpt_every=2, seed=5)
+    ed.train_and_evaluate(other, tmp_path / "E2")
+    shutil.rmtree(ed_dir)
+    shutil.copytree(tmp_path / "E2", ed_dir)  # same folder, other weights
+    before = (gan_dir / "ed.json").read_bytes()
+    _, cfg = C.preset("tiny")
+    with pytest.raises(ValueError, match="ed_params_sha256") as e:
+        gan.train_and_evaluate(dataclasses.replace(cfg, epochs=2), gan_dir, ed_dir)
+    assert "\n" not in str(e.value) and (gan_dir / "ed.json").read_bytes() == before
+
+
+def test_gan_accepts_its_ed_folder_in_another_spelling(tiny_gan_run, monkeypatch):
+    workdir, _, _ = tiny_gan_run
+    ed_dir = json.loads((workdir / "ed.json").read_text())["ed_workdir"]
+    monkeypatch.chdir(ed_dir)
+    spelled = os.path.join("..", os.path.basename(ed_dir))
+    _, cfg = C.preset("tiny")
+    with mock.patch.object(gan, "load_packed", side_effect=_Reached):  # open_run passed
+        with pytest.raises(_Reached):
+            gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), workdir, spelled)
+
+
+def test_a_run_of_another_kind_is_named_not_offered_for_deletion(tiny_gan_run, tiny_ed_run):
+    workdir, _, _ = tiny_gan_run
+    with pytest.raises(ValueError, match="holds a GAN run, not an encoder-decoder run") as e:
+        ed.init_params(str(workdir), None)  # --init-from GANRUN
+    assert "delete" not in str(e.value)
+    with pytest.raises(ValueError, match="holds an encoder-decoder run, not a GAN run"):
+        gan.load_gan(tiny_ed_run, 128)
+
+
+_HOLD_PLAIN = (
+    "import fcntl, os, sys, time\n"
+    "fd = os.open(os.path.join(sys.argv[1], '.lock'), os.O_RDWR | os.O_CREAT)\n"
+    "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid %d' % os.getpid())\n"
+    "print('locked', flush=True); time.sleep(120)\n"
+)
+
+
+@pytest.mark.parametrize("module", ["ed", "gan", "classifier"])
+def test_a_busy_workdir_is_reported_before_anything_is_built(module, tmp_path, capsys):
+    from dpcgjax.train import classifier
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD_PLAIN, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
+    built = AssertionError("built before the lock")
+    patches = {
+        "ed": (ed, "create_train_state"),
+        "gan": (gan, "ensure_ed_run"),
+        "classifier": ("dpcgjax.data.build", "ensure_dataset"),
+    }[module]
+    main = {"ed": ed.main, "gan": gan.main, "classifier": classifier.main}[module]
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        target = patches[0]
+        patch = (
+            mock.patch(f"{target}.{patches[1]}", side_effect=built)
+            if isinstance(target, str)
+            else mock.patch.object(target, patches[1], side_effect=built)
+        )
+        with patch:
+            code, line = _main_fails(main, ["--config", "tiny", "--workdir", str(tmp_path)], capsys)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert code == 2 and f"in use by pid {holder.pid}" in line
