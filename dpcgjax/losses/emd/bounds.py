@@ -3,11 +3,27 @@ bound of eq. 7."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
+import numpy as np
 
 from dpcgjax.losses.emd.kernels import _bilinear_cost, _plan_cost, hardmin, softmin
 
 # ----------------------------------------------------------------------------- readouts
+
+
+class Bracket(NamedTuple):
+    """A certified bracket of one pair: lower <= EMD <= upper, the permutation whose mean
+    cost is upper (perm[i] is the y matched to x_i), column prices p whose dual
+    mean_i min_j (C_ij + p_j) - mean_j p_j is at least lower (p = -g of the double
+    c-transform, or the auction's own prices), and the rounds of column generation."""
+
+    lower: float
+    upper: float
+    perm: np.ndarray
+    price: np.ndarray
+    rounds: int
 
 
 def c_transform_bound(x, y, g, tiles) -> jnp.ndarray:

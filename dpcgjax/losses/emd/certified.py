@@ -29,6 +29,7 @@ The loop stops when the bracket (upper - lower) / upper is at most `gap` or afte
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -42,7 +43,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from dpcgjax.losses.checks import blocks
+from dpcgjax.losses.emd.bounds import Bracket
 from dpcgjax.losses.emd.kernels import blockwise
+from dpcgjax.losses.emd.merged import merge, merged_bracket, worth_merging
 from dpcgjax.losses.emd.options import EMDOptions
 from dpcgjax.losses.emd.sparse import (
     _padded_view,
@@ -51,19 +54,6 @@ from dpcgjax.losses.emd.sparse import (
     coarse_guide,
     unique_edges,
 )
-
-
-class Bracket(NamedTuple):
-    """A certified bracket of one pair: lower <= EMD <= upper, the permutation whose mean
-    cost is upper (perm[i] is the y matched to x_i), column prices p whose dual
-    mean_i min_j (C_ij + p_j) - mean_j p_j is at least lower (p = -g of the double
-    c-transform, or the auction's own prices), and the rounds of column generation."""
-
-    lower: float
-    upper: float
-    perm: np.ndarray
-    price: np.ndarray
-    rounds: int
 
 
 @functools.partial(jax.jit, static_argnames=("tiles", "group"))
@@ -613,8 +603,14 @@ def certified_pair(
     """The certified bracket of one pair of centred clouds x, y: [N, 3] (see the module).
 
     With a list as `trace`, one dict per round is appended to it (eps, bounds, edges added,
-    rows left to the exact repair): the benchmarks read it."""
+    rows left to the exact repair): the benchmarks read it. Clouds that repeat points are
+    solved exactly through their merged points (`merged`) where that problem is small."""
     n = x.shape[0]
+    mx, my = merge(x), merge(y)
+    if worth_merging(mx, my, n):
+        out = merged_bracket(x, y, mx, my)
+        if out is not None:
+            return out
     x64, y64 = np.asarray(x, np.float64), np.asarray(y, np.float64)
     xj, yj = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[: min(opts.coarse, n)], jnp.int32)
@@ -772,6 +768,24 @@ def certified_batch(x, y, opts: EMDOptions):
         out = certified_pair(x[b] - c, y[b] - c, opts)
         lower.append(out.lower)
         upper.append(out.upper)
+    warn_if_wide(np.asarray(lower), np.asarray(upper), opts.gap, opts.rounds)
     lower = jnp.asarray(np.nextafter(np.float32(lower), np.float32(-np.inf)))
     upper = jnp.asarray(np.nextafter(np.float32(upper), np.float32(np.inf)))
     return upper, lower, upper
+
+
+def warn_if_wide(lower: np.ndarray, upper: np.ndarray, gap: float, rounds: int) -> None:
+    """A one-line RuntimeWarning when a pair's bracket (upper - lower) / upper [B] is wider
+    than `gap`: its value, a real matching's cost, may then lie that far above the EMD."""
+    wide = (upper - lower) > gap * upper * (1 + 1e-9)
+    if wide.any():
+        rel = (upper - lower) / np.maximum(upper, 1e-30)
+        worst = int(np.argmax(rel))
+        warnings.warn(
+            f"emd: the certified bracket of {int(wide.sum())} of {len(wide)} pairs is wider "
+            f"than gap={gap:g} after {rounds} rounds (worst: pair {worst}, "
+            f"[{lower[worst]:.6g}, {upper[worst]:.6g}], {100 * rel[worst]:.2f} %); its value "
+            "may be that much above the EMD: raise rounds= or read return_bounds=True",
+            RuntimeWarning,
+            stacklevel=4,
+        )
