@@ -45,6 +45,8 @@ def test_no_file_reads_outside_the_repository():
     assert any(p.name == "conftest.py" for p in files)  # the listing is the repository's
     hits = []
     for path in files:
+        if path.relative_to(REPO).parts[0] == "results":
+            continue  # outputs: they may record where they were made, and read nothing
         text = _text(path)
         if text is None:
             continue
