@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dpcgjax import hostcall
-from dpcgjax.losses.checks import blocks, check_batches, check_cloud, is_concrete
+from dpcgjax.losses.checks import blocks, check_batches, check_cloud, check_finite, is_concrete
 
 VARIANTS = ("paper", "l1", "l2")
 BACKENDS = ("auto", "kdtree", "brute")
@@ -65,11 +65,15 @@ def validate_pair(x, y, x_mask=None, y_mask=None):
 
     Raises:
       ValueError: wrong rank, last dim not 3, batch sizes differ, an empty cloud, a mask of the
-        wrong shape or one that masks out a whole cloud, NaN or inf coordinates.
+        wrong shape or one that masks out a whole cloud, NaN or inf coordinates of a valid
+        point (padding may hold anything).
     """
-    x, y = check_cloud("x", x), check_cloud("y", y)
+    x, y = check_cloud("x", x, finite=False), check_cloud("y", y, finite=False)
     check_batches(x, y)
-    return x, y, _check_mask("x_mask", x_mask, x), _check_mask("y_mask", y_mask, y)
+    x_mask, y_mask = _check_mask("x_mask", x_mask, x), _check_mask("y_mask", y_mask, y)
+    check_finite("x", x, x_mask)
+    check_finite("y", y, y_mask)
+    return x, y, x_mask, y_mask
 
 
 def _resolve_backend(backend: str) -> str:
@@ -280,6 +284,10 @@ def masked_mean(v, mask):
 
 @functools.partial(jax.jit, static_argnames=("variant", "backend"))
 def _chamfer(x, y, x_mask, y_mask, variant, backend):
+    # Padding counts for nothing, whatever it holds: zeroed, NaN padding cannot reach the
+    # value or (through 0 * NaN) the gradient of the points it was gathered with.
+    x = x if x_mask is None else jnp.where(x_mask[..., None], x, 0.0)
+    y = y if y_mask is None else jnp.where(y_mask[..., None], y, 0.0)
     d1, d2 = _nearest_sq_dists(x, y, x_mask, y_mask, backend)
     if variant == "l2":
         return masked_mean(d1, x_mask) + masked_mean(d2, y_mask)

@@ -16,11 +16,13 @@ def is_concrete(a) -> bool:
     return not isinstance(a, jax.core.Tracer)
 
 
-def check_cloud(name: str, a, prefix: str = "") -> jnp.ndarray:
+def check_cloud(name: str, a, prefix: str = "", finite: bool = True) -> jnp.ndarray:
     """Checks one batch of clouds a: [B, N, 3]; returns it as a float jnp array.
 
     Args:
       name: the argument's name in messages; prefix: e.g. "emd: ", put before each message.
+      finite: also check for NaN/inf (False: the caller checks the valid points,
+        `check_finite`).
     Raises:
       ValueError: rank other than 3, last dim not 3, B or N zero, NaN/inf (concrete only).
     """
@@ -40,9 +42,21 @@ def check_cloud(name: str, a, prefix: str = "") -> jnp.ndarray:
         )
     if not jnp.issubdtype(a.dtype, jnp.floating):
         a = a.astype(jnp.float32)
-    if concrete and not bool(np.isfinite(a).all()):
-        raise ValueError(f"{prefix}{name} contains NaN or inf coordinates; clean the clouds first")
+    if finite:
+        check_finite(name, a, None, prefix)
     return jnp.asarray(a)
+
+
+def check_finite(name: str, a, mask=None, prefix: str = "") -> None:
+    """Raises ValueError if the points of a: [B, N, 3] that mask: [B, N] (None: all) keeps
+    hold NaN or inf; padding (mask False) may hold anything. Concrete inputs only."""
+    if not (is_concrete(a) and (mask is None or is_concrete(mask))):
+        return
+    bad = ~np.isfinite(np.asarray(a)).all(axis=-1)
+    if mask is not None:
+        bad &= np.asarray(mask, bool)
+    if bad.any():
+        raise ValueError(f"{prefix}{name} contains NaN or inf coordinates; clean the clouds first")
 
 
 def check_batches(x: jnp.ndarray, y: jnp.ndarray, prefix: str = "") -> None:

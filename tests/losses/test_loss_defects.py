@@ -79,3 +79,20 @@ def test_masked_nan_padding_does_not_poison_chamfer():
             _with_nan(x, 0), y, xm
         )
         np.testing.assert_allclose(np.asarray(got), np.asarray(clean), rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["brute", "kdtree"])
+def test_masked_nan_padding_of_concrete_inputs_is_no_error(backend):
+    """Outside jit the NaN check reads the valid points only: padding counts for nothing in
+    the value or the gradient; NaN in a valid point is still refused."""
+    x, y = _pair(b=1)
+    xm = np.ones((1, 64), bool)
+    xm[0, 5] = False
+    clean = np.asarray(chamfer(np.delete(x, 5, axis=1), y, backend="brute"))
+    got = chamfer(_with_nan(x, 0), y, x_mask=xm, backend=backend)
+    np.testing.assert_allclose(np.asarray(got), clean, rtol=1e-5)
+    grad = jax.grad(lambda b: chamfer(_with_nan(x, 0), b, x_mask=xm, backend=backend).sum())(y)
+    assert np.isfinite(np.asarray(grad)).all()
+    ym = np.ones((1, 64), bool)
+    with pytest.raises(ValueError, match="y contains NaN"):
+        chamfer(x, _with_nan(y, 0), y_mask=ym, backend=backend)
