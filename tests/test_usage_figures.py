@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from dpcgjax.api import normalize
 from dpcgjax.io import read_points
 from tests.conftest import EXAMPLE_SCANS, REPO
 
@@ -21,19 +22,38 @@ def usage_figures():
     return module
 
 
-def test_figure_command_draws_each_case(usage_figures, tmp_path, monkeypatch):
+def test_figure_command_draws_its_cases(usage_figures, tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)  # the docs run it from the repository root, with relative paths
     argv = ["--scan", "examples/scans/airplane.pcd", "--weights", "cpu", "--model", "ned"]
-    report = usage_figures.main(argv + ["--out", str(tmp_path)])
-    assert list(report) == list(usage_figures.CASES)
+    report = usage_figures.main(argv + ["--cases", "bbox,keep-input", "--out", str(tmp_path)])
+    assert list(report) == ["bbox", "keep-input"]
     for name, row in report.items():
         assert row["figure"] == str(tmp_path / f"usage-{name}.png")
         assert (tmp_path / f"usage-{name}.png").stat().st_size > 5_000, name
-    # A PCN-normalised scan is completed as it is, a scan in metres through its bounding box,
-    # a turned one as it is (no rotation is ever applied).
-    assert [report[c]["mode"] for c in usage_figures.CASES] == ["none", "bbox", "none", "none"]
-    # keep-input: every scan point is in the output.
-    assert report["keep-input"]["p95"] < 1e-6 < report["normalised"]["median"]
+    # A scan in metres goes through its bounding box; a PCN-normalised one is kept as it is.
+    assert report["bbox"]["mode"] == "bbox" and report["keep-input"]["mode"] == "none"
+    # The completion overlays the scan in the frame the model saw; kept points are exact.
+    assert 1e-6 < report["bbox"]["median"] < 0.05
+    assert report["keep-input"]["p95"] < 1e-6
+
+
+def test_unknown_case_is_one_line_error(usage_figures, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        usage_figures.main(["--cases", "bbox,upside-down"])
+    assert exit_.value.code == 2
+    assert "unknown case(s) upside-down" in capsys.readouterr().err
+
+
+def test_each_case_gets_the_normalisation_it_illustrates(usage_figures):
+    scan = read_points(EXAMPLE_SCANS / "car.pcd")
+    modes = {n: normalize(c)[1].mode for n, (c, _) in usage_figures.cases(scan).items()}
+    # a turned scan still fits the box, so nothing warns that it is on its side
+    assert modes == {
+        "normalised": "none",
+        "bbox": "bbox",
+        "wrong-orientation": "none",
+        "keep-input": "none",
+    }
 
 
 def test_bbox_case_is_the_scan_moved_into_a_sensor_frame(usage_figures):
