@@ -145,6 +145,18 @@ BASE_DIGESTS = {
 }
 
 
+def test_registry_has_one_generator_module_per_category():
+    """Each category is one module of the package with `sample`, `build` and `subtype`, and
+    the package's entry points dispatch to it."""
+    assert sorted(syn.GENERATORS) == sorted(syn.CATEGORIES)
+    for name, module in syn.GENERATORS.items():
+        assert module.__name__ == f"dpcgjax.data.synthetic.{name}"
+        params = module.sample(np.random.default_rng([5, 1]), "wide")
+        assert params == syn.sample_params(name, np.random.default_rng([5, 1]), "wide")
+        assert module.subtype(params) == syn.subtype(name, params)
+        assert len(module.build(params)) >= 1
+
+
 @pytest.mark.parametrize("category", syn.CATEGORIES)
 def test_base_variety_is_unchanged(category):
     import hashlib
