@@ -225,16 +225,40 @@ def stage_deadline(plan: dict, name: str, start: float) -> float:
 
 
 def run_cmd(cmd: list[str], timeout: float, **kw) -> tuple[int, str]:
-    """(exit status, output) of a command; 127 when it is missing, 124 when it timed out."""
+    """(exit status, output) of a command in a process group of its own, all of which is
+    killed past `timeout` (then 124); 127 when the command is missing."""
     try:
-        done = subprocess.run(
-            cmd, capture_output=True, text=True, timeout=max(timeout, 1), check=False, **kw
-        )
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            start_new_session=True, **kw,
+        )  # fmt: skip
     except FileNotFoundError:
         return 127, f"{cmd[0]}: not found"
+    CHILDREN.add(proc.pid)
+    try:
+        out, _ = proc.communicate(timeout=max(timeout, 1))
     except subprocess.TimeoutExpired:
-        return 124, f"{' '.join(cmd[:3])}: timed out after {timeout:.0f} s"
-    return done.returncode, (done.stdout + done.stderr).strip()
+        end_group(proc.pid)
+        out, _ = proc.communicate()
+        return 124, f"{' '.join(cmd[:4])}: timed out after {timeout:.0f} s\n{out[-300:]}"
+    finally:
+        CHILDREN.discard(proc.pid)
+    return proc.returncode, out.strip()
+
+
+CHILDREN: set[int] = set()  # the process groups of the commands running now
+
+
+def end_group(pid: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pid, signal.SIGKILL)
+
+
+def end_children_and_exit(signum, frame) -> None:
+    """A worker told to stop (SIGTERM) ends its commands' process groups first."""
+    for pid in list(CHILDREN):
+        end_group(pid)
+    os._exit(128 + signum)
 
 
 def gpu_info() -> dict:
@@ -301,15 +325,16 @@ def install_wheels(wheelhouse: pathlib.Path, site: pathlib.Path, everything: boo
         )  # fmt: skip
         if rc != 0:
             rec["pip"] = out[-600:]
-        mods = [wheel_fits(w)[0] for w in todo]
+        names = [wheel_fits(w)[0] for w in todo]
+        mods = [n.replace("-", "_") for n in names]  # the module of each (WHEELS: its name)
         path = os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p)
         _, found = run_cmd(
             [sys.executable, "-c", IMPORT_PROBE, *mods], 60, env=dict(os.environ, PYTHONPATH=path)
         )
         where = dict(line.split(" ", 1) for line in found.splitlines() if " " in line)
-        for mod in mods:
+        for name, mod in zip(names, mods):
             ok = str(where.get(mod, "")).startswith(str(site))
-            rec["packages"][mod].update(
+            rec["packages"][name].update(
                 action="installed" if ok else "failed", imports_from=where.get(mod)
             )
     failed = [
@@ -550,11 +575,12 @@ def correctness(st: Stage, s: dict) -> None:
         st.rec["note"] = "both sides on the CPU: this checks the plumbing, not an accelerator"
     st.rec.setdefault("ed", {})
     st.rec.setdefault("gan", {})
-    refs = {}
+    refs, need = {}, 10.0  # a pass at another precision costs about what the first one did
     for precision in s["precisions"]:
         label, tol = precision or "default", TOL if precision == "highest" else TOL_DEFAULT
-        if label in st.rec["ed"] or not st.afford(f"ED step at {label} precision", 10):
+        if label in st.rec["ed"] or not st.afford(f"the steps at {label} precision", need):
             continue
+        t_pass = time.perf_counter()
 
         def ed(precision=precision):
             return check_ed_step(ed_cfg, device, ref_device, precision, refs.get("ed"))
@@ -575,6 +601,7 @@ def correctness(st: Stage, s: dict) -> None:
             rec["passed"] = step_verdict(rec, ("loss_d", "loss_g"), tol)
             st.rec["gan"][label] = rec
             st.save()
+        need = 1.2 * (time.perf_counter() - t_pass)
         if precision == "highest" and "chamfer" not in st.rec:
             ch = st.attempt("chamfer", lambda: check_chamfer(s["chamfer_points"]))
             if ch:
@@ -626,16 +653,19 @@ def fit_batch(mem: dict | None, state_bytes: int, batch: int, limit: int | None,
     return max(min(fit, cap), batch), note
 
 
-def time_step(st: Stage, s: dict, label: str, cfg, batch: int, peaks: dict) -> dict:
-    """Compile the ED step at `batch`, time it (steps until the count or the deadline), and
-    return its record with MFU against its own precision's matmul peak and the bf16 peak."""
+def time_step(st: Stage, s: dict, label: str, cfg, batch: int, peaks: dict, max_s=60.0) -> dict:
+    """Compile the ED step at `batch`, time it (steps until the count, `max_s` of steps or the
+    deadline), and return its record with MFU against its own precision's matmul peak and
+    against the bf16 peak."""
     from benchmarks.bench_train import JaxStep, make_batch, step_record
 
     cfg = dataclasses.replace(cfg, batch_size=batch)
     step = JaxStep(cfg, make_batch(batch, cfg.data.n_input, cfg.n_gt or 16384, seed=8))
     times = []
     t_end = st.deadline - 2
-    while len(times) < s["timed_steps"] and (not times or time.time() + times[-1] < t_end):
+    while len(times) < s["timed_steps"] and (
+        not times or (time.time() + times[-1] < t_end and sum(times) < max_s)
+    ):
         t0 = time.perf_counter()
         step()
         times.append(time.perf_counter() - t0)
@@ -705,33 +735,6 @@ def speed(st: Stage, s: dict) -> None:
             compile_s = max(compile_s, r["compile_s"])
             st.rec["steps"].append(r)
             st.save()
-    limit = device_limit()
-    st.rec["device_bytes_limit"] = limit
-    for label, cfg in variants:
-        if label not in s["largest_for"]:
-            continue
-        base = next((r for r in st.rec["steps"] if r["precision"] == label), None)
-        if base is None:
-            continue
-        batch, note = fit_batch(base["memory"], base["state_bytes"], base["batch"], limit,
-                                s["max_batch_cap"])  # fmt: skip
-        tries = []
-        while batch > base["batch"] and st.afford(f"{label} step at batch {batch}", 2 * compile_s):
-            try:
-                r = time_step(st, s, label, cfg, batch, st.rec["peaks"])
-            except Exception as e:
-                tries.append({"batch": batch, "error": error_text(e)})
-                if not is_oom(e):
-                    break
-                batch = int(batch * 0.7) // 8 * 8
-                continue
-            r.update(largest_batch=True, fit_note=note, tries=tries)
-            st.rec["steps"].append(r)
-            break
-        else:
-            if tries:
-                st.rec["errors"].append(f"{label} largest batch: {tries}")
-        st.save()
     st.rec.setdefault("inference", [])
     for with_g in s["infer_with_g"]:
         if st.afford(f"inference (with G: {with_g})", compile_s):
@@ -744,13 +747,43 @@ def speed(st: Stage, s: dict) -> None:
             if r:
                 st.rec["inference"].append(r)
                 st.save()
+    limit = device_limit()
+    st.rec["device_bytes_limit"] = limit
+    for label, cfg in variants:
+        base = next((r for r in st.rec["steps"] if r["precision"] == label), None)
+        if label in s["largest_for"] and base is not None:
+            largest_batch(st, s, label, cfg, base, limit, compile_s)
     if not s["emd_points"]:
         st.rec["skipped"].append("certified EMD: left out of the dry run (compile-bound)")
-    elif st.afford(f"certified EMD at {s['emd_points']}", 3 * compile_s):
+    elif st.afford(f"certified EMD at {s['emd_points']}", max(3 * compile_s, 40)):
         r = st.attempt("certified EMD", lambda: certified_emd(s["emd_points"]))
         if r:
             st.rec["emd"] = r
     st.rec["status"] = "ok" if st.rec["steps"] else "failed"
+
+
+def largest_batch(st: Stage, s: dict, label: str, cfg, base: dict, limit, compile_s: float):
+    """The step at the largest batch that fits (`fit_batch`), 0.7 x smaller after each
+    out-of-memory error, into the stage's record."""
+    batch, note = fit_batch(base["memory"], base["state_bytes"], base["batch"], limit,
+                            s["max_batch_cap"])  # fmt: skip
+    tries = []
+    while batch > base["batch"] and st.afford(f"{label} step at batch {batch}", 2 * compile_s):
+        try:
+            r = time_step(st, s, label, cfg, batch, st.rec["peaks"], max_s=15)
+        except Exception as e:
+            tries.append({"batch": batch, "error": error_text(e)})
+            if not is_oom(e):
+                break
+            batch = int(batch * 0.7) // 8 * 8
+            continue
+        r.update(largest_batch=True, fit_note=note, tries=tries)
+        st.rec["steps"].append(r)
+        st.save()
+        return
+    if tries:
+        st.rec["errors"].append(f"{label} largest batch: {tries}")
+        st.save()
 
 
 def certified_emd(n: int) -> dict:
@@ -795,8 +828,9 @@ def data(st: Stage, s: dict, work: pathlib.Path) -> None:
     per_model = time.perf_counter() - t0
     st.rec["train_model_s"] = round(per_model, 3)
     st.rec["ray_intersector"] = type(ray_intersector(trimesh.creation.box())).__module__
-    # train models cost per_model, val/test ones (1 view) about a third; packing ~ 25 % more
-    per_category_s = per_model * (0.8 + 0.2 / 3) * 1.25 / (0.7 * workers)
+    # train models cost per_model, val/test ones (1 view) about a third, packing ~ 25 % more;
+    # half the workers' time is counted (a build cut short leaves nothing to train on)
+    per_category_s = per_model * (0.8 + 0.2 / 3) * 1.25 / (0.5 * workers)
     budget = st.left() - 5 - (8 if workers > 1 else 0)  # 8 s: the pool's workers start
     n = min(d["per_category"], int(budget / (per_category_s * len(categories))))
     st.rec.update(wanted_per_category=d["per_category"], per_category=n)
@@ -844,7 +878,8 @@ def train(st: Stage, s: dict, work: pathlib.Path, out: pathlib.Path, parts: path
         n_val=s["n_val"],
         eval_points=s["eval_points"],
     )
-    reserve = 12 + 0.2 * (s["n_val"] + 2 * s["n_test"]) if s["compare_shipped"] else 6
+    # after the time limit: validation, saving, the weights, the test split and its figure
+    reserve = 20 + 0.3 * (s["n_val"] + 2 * s["n_test"]) if s["compare_shipped"] else 6
     limit = st.left() - reserve - 10  # 10 s: loading the data and opening the run
     if limit < 5:
         st.rec["status"] = "skipped"
@@ -942,6 +977,7 @@ def worker(plan_path: pathlib.Path) -> None:
     work, out = pathlib.Path(plan["work"]), pathlib.Path(plan["out"])
     parts = work / "parts"
     fault = os.environ.get(FAULT_ENV, "")
+    signal.signal(signal.SIGTERM, end_children_and_exit)
     import jax
 
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):  # a restarted worker reuses compiles
@@ -1085,7 +1121,7 @@ class Watcher:
 
     def write_summary(self) -> dict:
         summary = collect(self.plan, self.parts)
-        dest = self.out / "device"
+        dest = self.out
         write_json(dest / "summary.json", summary)
         (dest / "table.md").write_text(format_table(summary))
         return summary
