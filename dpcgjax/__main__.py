@@ -13,6 +13,7 @@ from dpcgjax.api import DEFAULT_WEIGHTS
 from dpcgjax.exits import cli
 
 OUT_FORMATS = (".pcd", ".ply", ".npy", ".xyz")
+FIGURE_FORMATS = (".png", ".pdf", ".svg", ".jpg")
 
 
 def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path]:
@@ -27,11 +28,16 @@ def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path
     elif out.suffix:
         raise ValueError(f"{len(inputs)} inputs need an output directory, got the file name {out}")
     else:
-        # Inputs of one stem from different folders (a/scan.pcd, b/scan.pcd) get -2, -3, ...
-        outputs, seen = [], {}
+        # Inputs of one stem from different folders (a/scan.pcd, b/scan.pcd) get -2, -3, ...,
+        # skipping a name another input already takes (a third input scan-2.pcd).
+        outputs, taken = [], set()
         for p in inputs:
-            n = seen[p.stem] = seen.get(p.stem, 0) + 1
-            outputs.append(out / f"{p.stem}{'' if n == 1 else f'-{n}'}_completed.ply")
+            n, name = 1, f"{p.stem}_completed.ply"
+            while name in taken:
+                n += 1
+                name = f"{p.stem}-{n}_completed.ply"
+            taken.add(name)
+            outputs.append(out / name)
     sources = {p.resolve() for p in inputs}
     for dst in outputs:
         if dst.resolve() in sources:
@@ -39,21 +45,58 @@ def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path
                 f"output {dst} is one of the inputs; writing it would replace the scan. "
                 "Pick another -o"
             )
+    if len({dst.resolve() for dst in outputs}) < len(outputs):
+        raise ValueError("two inputs would be written to one output; pick another -o")
+    for dst in outputs:
+        _check_writable(dst, "output")
     return outputs
+
+
+def _check_writable(path: pathlib.Path, what: str) -> None:
+    """Makes the folder of `path` and probes it, so that a path that cannot be written is
+    refused (one line) before any work."""
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as e:
+        raise ValueError(
+            f"{what} {path}: cannot write there ({e.strerror or e}); pick another path"
+        ) from None
+
+
+def _figure_path(render: str | None) -> pathlib.Path | None:
+    """The `--render` file, checked before any scan is completed (no suffix: .png)."""
+    if render is None:
+        return None
+    path = pathlib.Path(render)
+    if not path.suffix:
+        path = path.with_name(path.name + ".png")
+    if path.suffix.lower() not in FIGURE_FORMATS:
+        raise ValueError(
+            f"--render {render}: unsupported figure format {path.suffix!r}; use one of "
+            f"{', '.join(FIGURE_FORMATS)}"
+        )
+    _check_writable(path, "--render")
+    return path
 
 
 def cmd_complete(args) -> None:
     from tqdm.auto import tqdm
 
-    from dpcgjax.api import load
+    from dpcgjax.api import check_cloud, load
     from dpcgjax.io import is_mesh_file, read_points, write_points
 
     inputs = [pathlib.Path(p) for p in args.inputs]
     outputs = _outputs(inputs, pathlib.Path(args.output))
+    figure = _figure_path(args.render)
     # Point files are read as they are (the completer resamples them), so the 32-point minimum
-    # and the reported count see the scan's own points; only meshes are sampled.
+    # and the reported count see the scan's own points; only meshes are sampled. Each cloud is
+    # checked under its file's name.
     clouds = [
-        read_points(p, n=args.mesh_points if is_mesh_file(p) else None)
+        check_cloud(read_points(p, n=args.mesh_points if is_mesh_file(p) else None), name=str(p))
         for p in tqdm(inputs, desc="read", disable=len(inputs) < 4)
     ]
     completer = load(args.weights, model=args.model)
@@ -70,15 +113,15 @@ def cmd_complete(args) -> None:
             f"{src} ({len(cloud)} points) -> {dst} ({len(result)} points; normalisation: "
             f"{frame.mode})"
         )
-    if args.render:
+    if figure is not None:
         from dpcgjax.viz import plot_clouds
 
         plot_clouds(
             [[c, r] for c, r in zip(clouds, results)],
             [["input", f"completion ({args.model})"]] * len(clouds),
-            args.render,
+            figure,
         )
-        print(f"figure: {args.render}")
+        print(f"figure: {figure}")
 
 
 def cmd_demo(args) -> None:
@@ -92,9 +135,13 @@ def cmd_export(args) -> None:
     from dpcgjax.train.gan import load_gan
     from dpcgjax.weights_format import save_weights
 
+    out = pathlib.Path(args.out)
+    if out.suffix != ".npz":  # numpy adds it; the message must name the file written
+        out = out.with_name(out.name + ".npz")
+    _check_writable(out, "--out")
     ed_params, ed_cfg = load_ed(args.ed)
     g_params, gan_cfg = load_gan(args.gan, ed_cfg.model.gfv_dim) if args.gan else (None, None)
-    path = save_weights(args.out, ed_params, ed_cfg, g_params, gan_cfg)
+    path = pathlib.Path(save_weights(out, ed_params, ed_cfg, g_params, gan_cfg))
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB)")
 
 

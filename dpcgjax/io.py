@@ -369,7 +369,10 @@ def _pcd_decompress(path: Path, body: bytes, dtype: np.dtype, n: int) -> np.ndar
             f"(compressed {csize} of {len(body) - 8} bytes present, uncompressed "
             f"{usize}, expected {n * dtype.itemsize}); truncated or corrupt"
         )
-    buf = lzf.decompress(body[8 : 8 + int(csize)], int(usize)) if n else b""
+    try:
+        buf = lzf.decompress(body[8 : 8 + int(csize)], int(usize)) if n else b""
+    except ValueError:  # lzf's own message ("error in compressed data") names no file
+        buf = None
     if buf is None or len(buf) != usize:
         raise ValueError(f"{path}: PCD binary_compressed body does not decompress (corrupt)")
     rec = np.empty(n, dtype=dtype)

@@ -640,3 +640,21 @@ def test_a_busy_workdir_is_reported_before_anything_is_built(module, tmp_path, c
         holder.kill()
         holder.wait()
     assert code == 2 and f"in use by pid {holder.pid}" in line
+
+
+def test_export_weights_without_the_suffix_names_the_file_it_wrote(tiny_ed_run, tmp_path, capsys):
+    from dpcgjax.__main__ import main
+
+    main(["export-weights", "--ed", str(tiny_ed_run), "--out", str(tmp_path / "w")])
+    assert f"wrote {tmp_path / 'w.npz'} (" in capsys.readouterr().out
+
+
+def test_export_weights_of_a_gan_run_as_the_ed_is_one_line(tiny_gan_run, tmp_path, capsys):
+    from dpcgjax.__main__ import main
+
+    workdir, _, _ = tiny_gan_run
+    code, line = _main_fails(
+        main, ["export-weights", "--ed", str(workdir), "--out", str(tmp_path / "w.npz")], capsys
+    )
+    assert code == 2 and "holds a GAN run, not an encoder-decoder run" in line
+    assert "delete" not in line and not (tmp_path / "w.npz").exists()
