@@ -61,6 +61,8 @@ def check_chunks(chunks, gfv_dim: int, option: str = "--chunks") -> None:
 
 
 def run(args) -> dict:
+    settings = registry.settings(args)
+    out = output.out_dir("ablation", args.out, settings)  # refused here, before any work
     runs = registry.runs_from(args)
     ed_cfg, gan_cfg = C.preset(args.config)
     losses = _split(args.losses, str)
@@ -99,7 +101,6 @@ def run(args) -> dict:
             else f"{epochs} epochs each; (L1, d={gan_cfg.chunk}) is the default DPCG-Net run."
         ),
     ]
-    out = output.out_dir("ablation", args.out)
     data = {
         "losses": losses,
         "chunks": chunks,
@@ -109,7 +110,12 @@ def run(args) -> dict:
         "emd": emd_protocol(args.eval_points),
     }
     output.write_results(
-        out, "Ablation of the feature loss and of d (paper Tables V and VI)", tables, data, notes
+        out,
+        "Ablation of the feature loss and of d (paper Tables V and VI)",
+        tables,
+        data,
+        notes,
+        settings=settings,
     )
     print((out / "table.md").read_text())
     return data

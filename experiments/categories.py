@@ -23,6 +23,8 @@ COLUMN = {"watercraft": "vessel"}
 
 
 def run(args) -> dict:
+    settings = registry.settings(args)
+    out = output.out_dir("categories", args.out, settings)  # refused here, before any work
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     partials, completes, labels = registry.test_items(runs.data_root(), args.per_category)
@@ -37,7 +39,6 @@ def run(args) -> dict:
             predict, partials, completes, labels, ecfg, progress=True, desc=f"{model} depth"
         )
         firsts[model] = registry.first_per_category(predict, partials, labels, n_input)
-    out = output.out_dir("categories", args.out)
     cats = present_categories(results[models[0]])
     table = output.markdown_table(
         ["Category"] + [COLUMN.get(c, c) for c in cats] + ["mean"],
@@ -63,6 +64,7 @@ def run(args) -> dict:
         {"Table I: EMD x10 per category (depth partials)": table},
         {"categories": cats, "results": results, "emd": emd_protocol(args.eval_points)},
         notes,
+        settings=settings,
     )
     _figure(out / "depth_grid.png", partials, completes, labels, firsts, models)
     print((out / "table.md").read_text())

@@ -49,6 +49,8 @@ def classifier_for(
 
 
 def run(args) -> dict:
+    settings = registry.settings(args)
+    out = output.out_dir("classification", args.out, settings)  # refused here, before any work
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     ratios = registry.parse_ratios(args.ratios)
@@ -77,7 +79,6 @@ def run(args) -> dict:
         row: {k: float(np.mean(p == labels)) for k, p in by_ratio.items()}
         for row, by_ratio in predicted.items()
     }
-    out = output.out_dir("classification", args.out)
     rows = [["Input"] + [100 * accuracy["input"][str(r)] for r in ratios]]
     rows += [[registry.LABELS[m]] + [100 * accuracy[m][str(r)] for r in ratios] for m in models]
     table = output.markdown_table(
@@ -111,6 +112,7 @@ def run(args) -> dict:
         {"Table VII: classification accuracy (%)": table},
         data,
         notes,
+        settings=settings,
     )
     print((out / "table.md").read_text())
     return data

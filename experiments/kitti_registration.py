@@ -110,6 +110,8 @@ def load_tracklets(root: pathlib.Path) -> list[dict]:
 
 
 def run(args) -> dict:
+    settings = registry.settings(args)
+    out = output.out_dir("kitti_registration", args.out, settings)  # refused here, before any work
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     synthetic = args.kitti is None
@@ -134,7 +136,6 @@ def run(args) -> dict:
     for name, clouds in tqdm(frames.items(), desc="register"):
         pairs[name] = _register(tracklets, clouds, args.icp_iters)
         rows[name] = reg.mean_errors(pairs[name])
-    out = output.out_dir("kitti_registration", args.out)
     tables = {
         "Table IV: mean registration error on KITTI cars": output.markdown_table(
             ["Registration", "Rotation error (deg)", "Translation error (m)", "pairs"],
@@ -189,7 +190,12 @@ def run(args) -> dict:
         },
     }
     output.write_results(
-        out, "Registration on KITTI cars (paper Table IV, Fig. 7)", tables, data, notes
+        out,
+        "Registration on KITTI cars (paper Table IV, Fig. 7)",
+        tables,
+        data,
+        notes,
+        settings=settings,
     )
     _figures(out, tracklets, normed, completed_n, frames, pairs, models)
     print((out / "table.md").read_text())

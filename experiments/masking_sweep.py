@@ -19,6 +19,8 @@ from experiments import output, registry
 
 
 def run(args) -> dict:
+    settings = registry.settings(args)
+    out = output.out_dir("masking_sweep", args.out, settings)  # refused here, before any work
     runs = registry.runs_from(args)
     models = registry.parse_models(args.models)
     ratios = registry.parse_ratios(args.ratios)
@@ -45,7 +47,6 @@ def run(args) -> dict:
         figure_rows[model] = registry.first_per_category(
             predict, inputs[max(ratios)], labels, n_input
         )
-    out = output.out_dir("masking_sweep", args.out)
     tables = _tables(results, models, ratios)
     notes = [
         f"Test split of the {'embedded synthetic benchmark' if args.data is None else args.data}, "
@@ -60,6 +61,7 @@ def run(args) -> dict:
         tables,
         {"ratios": ratios, "results": results, "emd": emd_protocol(args.eval_points)},
         notes,
+        settings=settings,
     )
     _figure(
         out / "fig5_grid.png",

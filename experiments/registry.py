@@ -156,12 +156,21 @@ def ensure_gan(
         return workdir
     if not (workdir / "summary.json").exists():
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
+        _, cfg = C.preset(runs.preset)
         if not train_missing:
             raise FileNotFoundError(
-                f"no finished GAN run in {workdir}; train it with `make train-gan "
-                f"CONFIG={runs.preset}`"
+                f"no finished GAN run in {workdir}; "
+                + gan_command(
+                    runs,
+                    workdir,
+                    ed_dir,
+                    cfg,
+                    feature_loss=feature_loss,
+                    chunk=chunk,
+                    epochs=epochs,
+                    seed=seed,
+                )
             )
-        _, cfg = C.preset(runs.preset)
         cfg = dataclasses.replace(
             cfg,
             feature_loss=feature_loss,
@@ -175,6 +184,25 @@ def ensure_gan(
         )
         gan.train_and_evaluate(cfg, workdir, ed_dir, runs.data)
     return workdir
+
+
+def gan_command(runs: Runs, workdir, ed_dir, preset_cfg, **want) -> str:
+    """How to train the GAN run of `workdir` by hand (the command that writes that folder)."""
+    feature_loss, chunk, epochs, seed = (
+        want.get(k) for k in ("feature_loss", "chunk", "epochs", "seed")
+    )
+    if seed not in (None, preset_cfg.seed):
+        return "run the experiment without --no-train to train it (the GAN command has no --seed)"
+    cmd = f"python -m dpcgjax.train.gan --config {runs.preset}"
+    if feature_loss not in (None, preset_cfg.feature_loss):
+        cmd += f" --feature-loss {feature_loss}"
+    if chunk not in (None, preset_cfg.chunk):
+        cmd += f" --chunk {chunk}"
+    if epochs not in (None, preset_cfg.epochs):
+        cmd += f" --epochs {epochs}"
+    if runs.data:
+        cmd += f" --data {runs.data}"
+    return f"train it with `{cmd} --ed-workdir {ed_dir} --workdir {workdir}`"
 
 
 def predictor(
@@ -274,13 +302,34 @@ def base_parser(description: str) -> argparse.ArgumentParser:
         "--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(LABELS)
     )
     p.add_argument(
-        "--per-category", type=int, default=None, help="test shapes per category (default: all)"
+        "--per-category",
+        type=loop.positive_int,
+        default=None,
+        help="test shapes per category (default: all)",
     )
     p.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
     p.add_argument(
-        "--baseline-steps", type=int, default=None, help="ED steps for the baseline decoders"
+        "--baseline-steps",
+        type=loop.positive_int,
+        default=None,
+        help="ED steps for the baseline decoders",
     )
     return p
+
+
+NOT_SETTINGS = ("out", "no_train")  # options that do not change an experiment's numbers
+
+
+def settings(args: argparse.Namespace) -> dict:
+    """What an experiment's results depend on: its parsed command line, less `NOT_SETTINGS`,
+    with the model list and ratios normalised (`experiments.output.check_settings` compares
+    them with the results already in its folder)."""
+    found = {k: v for k, v in sorted(vars(args).items()) if k not in NOT_SETTINGS}
+    if isinstance(found.get("models"), str):
+        found["models"] = parse_models(found["models"])
+    if isinstance(found.get("ratios"), str):
+        found["ratios"] = parse_ratios(found["ratios"])
+    return found
 
 
 def add_scoring_args(
@@ -290,7 +339,10 @@ def add_scoring_args(
     the experiments."""
     if eval_points:
         p.add_argument(
-            "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
+            "--eval-points",
+            type=loop.positive_int,
+            default=2048,
+            help="EMD on random subsets of this size",
         )
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the input resampling, EMD subsets and masks"

@@ -23,6 +23,8 @@ def spread(values: list[float]) -> float:
 
 
 def run(args) -> dict:
+    settings = registry.settings(args)
+    out = output.out_dir("retrain_spread", args.out, settings)  # refused here, before any work
     runs = registry.runs_from(args)
     _, gan_cfg = C.preset(args.config)
     seeds = list(dict.fromkeys([gan_cfg.seed] + args.gan_seeds))
@@ -47,10 +49,14 @@ def run(args) -> dict:
         f"Test split, {len(labels)} shapes, scored as the ablation scores its variants "
         f"(input seed {args.seed}).",
     ]
-    out = output.out_dir("retrain_spread", args.out)
     data = {"seeds": seeds, "results": results, "emd": emd_protocol(args.eval_points)}
     output.write_results(
-        out, "DPCG-Net retrained with other seeds", {"EMD x10 per seed": table}, data, notes
+        out,
+        "DPCG-Net retrained with other seeds",
+        {"EMD x10 per seed": table},
+        data,
+        notes,
+        settings=settings,
     )
     print((out / "table.md").read_text())
     return data

@@ -268,8 +268,8 @@ def test_retrain_spread_retrains_the_default_gan_with_another_seed(env):
     assert json.loads((seeded / "config.json").read_text())["seed"] == 1
     assert res["1"]["depth"] != res["0"]["depth"]  # another init and data order
     # scored as the ablation scores its (L1, default d) cell
-    abl = ablation.run(
-        ablation.build_args(env.argv("results") + ["--losses", "l1", "--chunks", "32"])
+    abl = ablation.run(  # its own folder: results/ holds the ablation of other settings
+        ablation.build_args(env.argv("spread") + ["--losses", "l1", "--chunks", "32"])
     )
     assert res["0"]["depth"] == abl["results"]["l1-d32"]["depth"]
     assert res["0"]["mask80"] == abl["results"]["l1-d32"]["mask80"]
@@ -279,9 +279,9 @@ def test_retrain_spread_retrains_the_default_gan_with_another_seed(env):
 
 def test_ablation_checks_inputs(env):
     with pytest.raises(ValueError, match="divide the GFV size 128"):
-        ablation.run(ablation.build_args(env.argv("results") + ["--chunks", "48"]))
+        ablation.run(ablation.build_args(env.argv("checks") + ["--chunks", "48"]))
     with pytest.raises(ValueError, match="--losses"):
-        ablation.run(ablation.build_args(env.argv("results") + ["--losses", "l3"]))
+        ablation.run(ablation.build_args(env.argv("checks") + ["--losses", "l3"]))
     assert (
         env.runs.gan_dir("l1", None, epochs=1) != env.runs.gan_dir()
     )  # a shortened retrain never reuses the full run
