@@ -30,7 +30,7 @@ had not written yet; a new worker goes on with the stages left. After every stag
 `runs/`). Every stage's deadline comes from the budget (`SHARE`, `KEEP`).
 
 `--dry-run` runs every stage on the `tiny` preset on the CPU (both sides of the correctness
-check then run on the CPU: it tests the plumbing, not a GPU) in under 60 s.
+check then run on the CPU: it tests the plumbing, not a GPU), in about a minute of CPU time.
 """
 
 from __future__ import annotations
@@ -70,7 +70,9 @@ KEEP = {
 GRACE_S = 10.0  # a stage still running this long after its deadline is killed with its worker
 END_S = 4.0  # kept back at the very end to write the summary and the log
 DEFAULT_BUDGET_S = 480.0
-DRY_BUDGET_S = 55.0
+# A cap, not a target: the dry run ends when its work is done (about a minute of CPU time),
+# and a busy machine still gets the time that work needs.
+DRY_BUDGET_S = 300.0
 # What `make wheelhouse` fetches: what the GPU image lacks (its packages: docs/gpu.md). None:
 # a wheel for any Python; a version: the binary wheel for that CPython (the image's python3).
 WHEELS = {"trimesh": None, "rtree": None, "embreex": "3.12"}

@@ -65,15 +65,14 @@ def run_device(tmp_path: pathlib.Path, *args: str, env: dict | None = None, time
 @pytest.mark.slow
 def test_dry_run_runs_every_stage_and_writes_what_comes_back(tmp_path):
     make_wheel(tmp_path / "wheels", "dpcgjax_probe_wheel")
-    # A generous budget: the test checks every code path, not this machine's speed (the 60 s
-    # of the default dry-run budget are for an idle machine).
+    # the default dry-run budget (300 s: a cap for a busy machine, not what it takes)
     summary, dest, done = run_device(
-        tmp_path, "--dry-run", "--budget", "300", "--wheelhouse", str(tmp_path / "wheels")
+        tmp_path, "--dry-run", "--wheelhouse", str(tmp_path / "wheels")
     )
     stages = summary["stages"]
     assert list(stages) == list(D.STAGES)
     assert {k: v["status"] for k, v in stages.items()} == dict.fromkeys(D.STAGES, "ok"), stages
-    assert summary["wall_s"] < 300 and summary["commit"] == "test" and summary["dry_run"]
+    assert summary["wall_s"] < D.DRY_BUDGET_S and summary["commit"] == "test" and summary["dry_run"]
 
     probe = stages["setup"]["install"]["packages"]["dpcgjax-probe-wheel"]
     assert probe["action"] == "installed"
