@@ -351,7 +351,7 @@ def run_certified(kinds, n: int = 16384, root: str = "/tmp/emd_pairs") -> list[d
 
 
 def run_ott(quick: bool) -> list[dict]:
-    """ott-jax Sinkhorn rows: fixed eps 3e-3 x diameter (where the eval `EMDOptions` schedule
+    """ott-jax Sinkhorn rows: fixed eps 3e-3 x diameter (where the eval `SinkhornOptions` schedule
     ends), at most 6000 iterations, on 2 pairs (1 with quick). 16384 is skipped (N^2 per iteration
     and thousands of iterations: far beyond a few minutes)."""
     rows = []

@@ -23,17 +23,17 @@ import numpy as np
 
 from benchmarks.emd_pairs import load_pair
 from dpcgjax.losses.emd import certified as C
-from dpcgjax.losses.emd.options import EMDOptions, options_for
+from dpcgjax.losses.emd.options import CertifiedOptions, options_for
 
 STAGES = (
     "coarse_guide",
-    "candidate_sets",
+    "guide_candidates",
     "matched_candidates",
     "auction",
     "complete_permutation",
     "best_columns",
 )
-STAGES += ("_graph", "add_edges", "slack", "chain_rows", "shortest_path_completion")
+STAGES += ("padded_graph", "add_edges", "slack", "chain_rows", "shortest_path_completion")
 
 
 def timed(name, fn, log):
@@ -61,14 +61,15 @@ def _value(default, text: str):
         raise SystemExit(f"an option of type {type(default).__name__} got {text!r}") from None
 
 
-def parse_options(args: list[str]) -> EMDOptions:
-    """The eval preset with the `name=value` items of `args` as overrides."""
-    base = options_for("eval")
+def parse_options(args: list[str]) -> CertifiedOptions:
+    """The certified preset with the `name=value` items of `args` as overrides."""
+    base = options_for("certified")
     over = dict(a.split("=", 1) for a in args if "=" in a)
     unknown = sorted(k for k in over if not hasattr(base, k))
     if unknown:
         raise SystemExit(f"unknown EMD option(s) {unknown}")
-    return options_for("eval", **{k: _value(getattr(base, k), v) for k, v in over.items()})
+    over = {k: _value(getattr(base, k), v) for k, v in over.items()}
+    return options_for("certified", **over)
 
 
 def main(argv=None) -> None:

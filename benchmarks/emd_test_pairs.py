@@ -2,7 +2,7 @@
 
     PYTHONPATH=. python -m benchmarks.emd_test_pairs [KIND ...] [option=value ...]
 
-With no KIND, every kind once; `option=value` overrides an `EMDOptions` field (e.g. k_grow=64).
+With no KIND, every kind once; `option=value` overrides a `CertifiedOptions` field (e.g. k_grow=64).
 
 Kinds are those of `tests.losses.test_emd_certified.completion_pair` (good, blob, wrong,
 partial, surface), solved in the order given in one process, so a kind named twice shows its
@@ -19,11 +19,11 @@ import numpy as np
 
 from benchmarks.emd_stages import parse_options
 from dpcgjax.losses.emd import certified
-from dpcgjax.losses.emd.options import EMDOptions
+from dpcgjax.losses.emd.options import CertifiedOptions
 from tests.losses.test_emd_certified import KINDS, completion_pair
 
 
-def solve(kind: str, n: int, opts: EMDOptions) -> dict:
+def solve(kind: str, n: int, opts: CertifiedOptions) -> dict:
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
     t0, p0 = time.perf_counter(), time.process_time()

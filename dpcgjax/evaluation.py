@@ -17,7 +17,7 @@ from dpcgjax.completion import map_batches
 from dpcgjax.data.partials import mask_partial, viewpoint_crop
 from dpcgjax.data.pipeline import resample
 from dpcgjax.data.synthetic import CATEGORIES
-from dpcgjax.losses.emd.options import EVAL
+from dpcgjax.losses.emd.options import EXACT_MAX
 
 # What `evaluate` reports per item and per category, as `dpcgjax.metrics` names them.
 SCORES = ("emd_x10", "cd_paper_x1e3", "cd_l1_x1e3")
@@ -49,7 +49,7 @@ def emd_protocol(eval_points: int | None) -> dict:
     """How `evaluate` scores EMD at `eval_points`, recorded beside each table:
     {"points": the subset size (None: the full clouds), "solver": "exact" (scipy LSA, up to
     the default `exact_max` points) or "sparse" (the multiscale Sinkhorn's lower bound)}."""
-    exact = eval_points is not None and eval_points <= EVAL.exact_max
+    exact = eval_points is not None and eval_points <= EXACT_MAX
     return {"points": eval_points, "solver": "exact" if exact else "sparse"}
 
 

@@ -254,11 +254,55 @@ def test_bad_options_raise():
         emd(x, x, method="certified", k_match=0)
     with pytest.raises(ValueError, match="concrete"):
         jax.jit(lambda a: emd(a, a, method="sparse"))(x)
+    # options are per method: a certified option means nothing to the exact solver or the
+    # Sinkhorn, but "auto" in eval may run either, so it takes both
+    with pytest.raises(ValueError, match="for method='exact'"):
+        emd(x, x, method="exact", gap=0.01)
+    with pytest.raises(ValueError, match="unknown EMD option"):
+        emd(x, x, method="sinkhorn", rounds=3)
+    with pytest.raises(ValueError, match="method must be one of"):
+        emd(x, x, method="lsa")
+    np.testing.assert_allclose(np.asarray(emd(x, x, gap=0.005, eps_end=1e-3)), 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["exact", "sinkhorn", "sparse", "certified"])
+def test_every_method_returns_an_emd_result(method):
+    x, y = batch(256, kinds=("far", "near"), shapes=("torus",))
+    ref = exact(x, y)
+    out = emd(x, y, method=method, return_bounds=True)
+    assert isinstance(out, E.EMDResult) and out.method == method
+    lower, upper = np.asarray(out.lower), np.asarray(out.upper)
+    assert np.all(lower <= ref * (1 + 1e-5)) and np.all(upper >= ref * (1 - 1e-5))
+    np.testing.assert_array_equal(np.asarray(emd(x, y, method=method)), np.asarray(out.value))
+    if method == "certified":
+        assert [b.rounds for b in out.brackets] == np.asarray(out.rounds).tolist()
+        assert np.asarray(out.converged).all() and np.all(np.asarray(out.gap) <= 0.01)
+        for i, b in enumerate(out.brackets):  # the Bracket's permutation gives the upper bound
+            cost = np.linalg.norm(np.float64(x[i]) - np.float64(y[i][b.perm]), axis=1).mean()
+            assert cost == pytest.approx(b.upper, rel=1e-12)
+    if method == "sinkhorn":
+        assert np.asarray(out.rounds).tolist() == [len(E.eps_schedule(E.SinkhornOptions()))] * 2
+    if method == "exact":
+        assert np.asarray(out.converged).all() and out.rounds is None
+
+
+def test_emd_result_passes_through_jit():
+    x, y = batch(128, kinds=("far",), shapes=("torus",))
+    out = jax.jit(lambda a, b: emd(a, b, method="sinkhorn", return_bounds=True))(x, y)
+    assert isinstance(out, E.EMDResult) and out.method == "sinkhorn"
+    np.testing.assert_allclose(np.asarray(out.value), np.asarray(emd(x, y, method="sinkhorn")))
 
 
 def test_options_presets():
-    assert E.options_for("eval") == E.EVAL and E.options_for("train") == E.TRAIN
-    assert E.options_for("train", eps_end=0.02).eps_end == 0.02
+    assert E.options_for("sinkhorn", "train") == E.TRAIN and E.TRAIN.readout == "entropic"
+    assert E.options_for("sinkhorn") == E.SinkhornOptions()
+    assert E.SinkhornOptions().readout == "lower"
+    assert E.options_for("sinkhorn", "train", eps_end=0.02).eps_end == 0.02
+    assert E.options_for("certified", gap=0.005) == E.CertifiedOptions(gap=0.005)
+    with pytest.raises(ValueError, match="for method 'sparse'"):
+        E.options_for("sparse", gap=0.005)  # a certified option
+    with pytest.raises(ValueError, match="options are per method"):
+        E.options_for("exact")
     sched = E.eps_schedule(E.TRAIN)
     assert sched[0] == pytest.approx(E.TRAIN.eps_start) and sched[-1] == pytest.approx(
         E.TRAIN.eps_end

@@ -12,6 +12,7 @@ from scipy.spatial.distance import cdist
 
 from dpcgjax.losses import emd
 from dpcgjax.losses.emd import certified as C
+from dpcgjax.losses.emd import repair as R
 from dpcgjax.losses.emd.options import options_for
 from dpcgjax.losses.emd.sparse import coarse_guide, unique_edges
 from tests.helpers import lsa_emd, surface_pair
@@ -59,13 +60,15 @@ def check_certificate(x, y, out, ref=None):
     np.testing.assert_allclose(out.upper, cost, rtol=1e-12)
     assert out.lower <= dual_lower_bound(x, y, out.price) + 1e-5
     if ref is not None:
-        assert out.lower <= ref * (1 + 1e-6) and out.upper >= ref * (1 - 1e-9)
+        # 1e-8: an exact bracket (repeated points, `merged`) meets ref up to the rounding of
+        # the centring
+        assert out.lower <= ref * (1 + 1e-6) and out.upper >= ref * (1 - 1e-8)
 
 
 def test_auction_assignment_is_a_permutation_and_the_bracket_holds():
     x, y = surface_pair("torus", 128, "far", seed=0)
     x, y = x - x.mean(0), y - x.mean(0)
-    out = C.certified_pair(x, y, options_for("eval"))
+    out = C.certified_pair(x, y, options_for("certified"))
     check_certificate(x, y, out, lsa_emd(x, y))
 
 
@@ -81,7 +84,7 @@ def test_certified_brackets_lsa_on_completion_pairs(kind, n):
     # The certificate holds on every kind, and the bracket meets the 1 % target of issue 12.
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
-    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
+    out = C.certified_pair(x - c, y - c, options_for("certified", gap=0.01))
     check_certificate(x - c, y - c, out, lsa_emd(x, y))
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
 
@@ -91,7 +94,7 @@ def test_certified_with_the_guide_candidates_still_brackets_lsa():
     # the matched candidates) is kept for comparison; it stays certified and within 1 %.
     x, y = completion_pair("wrong", 512)
     c = np.concatenate([x, y]).mean(0)
-    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01, candidates="guide"))
+    out = C.certified_pair(x - c, y - c, options_for("certified", gap=0.01, candidates="guide"))
     check_certificate(x - c, y - c, out, lsa_emd(x, y))
     assert (out.upper - out.lower) / out.upper <= 0.01
 
@@ -125,7 +128,7 @@ def test_matched_candidates_hold_a_near_optimal_matching_of_a_far_pair():
     near = np.argsort(cdist(x, y), axis=1)[:, :16]  # every row keeps its nearest points
     assert np.isin(np.repeat(np.arange(n), 16) * n + near.ravel(), key).all()
     matched = graph_optimum(x, y, rows, cols) / exact
-    opts = options_for("eval", coarse=m)  # k_near 16, k_moved 32, k_cap 64
+    opts = options_for("certified", coarse=m)  # k_near 16, k_moved 32, k_cap 64
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[:m], jnp.int32)
     guide = coarse_guide(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), sub, opts)
     guided = graph_optimum(x, y, *C.guide_candidates(x, y, guide, opts)) / exact
@@ -181,7 +184,7 @@ def test_16384_points_certificate_on_completion_pairs(kind):
     # permutation's cost above, a float64 dual over all N^2 pairs below, within 1 %.
     x, y = completion_pair(kind, 16384)
     c = np.concatenate([x, y]).mean(0)
-    out = C.certified_pair(x - c, y - c, options_for("eval", gap=0.01))
+    out = C.certified_pair(x - c, y - c, options_for("certified", gap=0.01))
     check_certificate(x - c, y - c, out)
     assert (out.upper - out.lower) / out.upper <= 0.01, (kind, out.lower, out.upper)
 
@@ -221,7 +224,7 @@ def test_add_edges_appends_new_edges_into_padding_and_widens_when_full():
     x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     rows = rng.integers(n, size=200)
     cols = rng.integers(n, size=200)
-    idx, cost = C._graph(x, y, rows, cols, n)
+    idx, cost = C.padded_graph(x, y, rows, cols, n)
     idx, cost = np.asarray(idx), np.asarray(cost)
     # Row 0 gets more new edges than its padding holds; some new edges are already present.
     new_r = np.concatenate([np.zeros(n, int), rows[:20], rng.integers(n, size=30)])
@@ -249,7 +252,7 @@ def displacement_chain(n: int = 60):
     x[:, 0] = np.arange(n)
     y = x + 0.01 * rng.normal(size=(n, 3))
     nb = np.clip(np.arange(n)[:, None] + np.array([-1, 0, 1]), 0, n - 1)
-    idx, cost = C._graph(x, y, np.repeat(np.arange(n), 3), nb.ravel(), n)
+    idx, cost = C.padded_graph(x, y, np.repeat(np.arange(n), 3), nb.ravel(), n)
     return x, y, np.asarray(idx), np.asarray(cost, np.float64), np.arange(-1, n - 1)
 
 
@@ -326,16 +329,16 @@ def full_auction(graph, eps: float, width: int):
 
 def test_shortest_path_completion_keeps_an_auctions_eps_slack_rows(monkeypatch):
     # A float32 auction leaves its last bidders exactly eps-slack, which float32 rounding
-    # reads a few ulps above eps: they are eps-optimal and must stay (session 13 found 2,500
-    # of 16,384 rows of a table pair re-solved for nothing).
+    # reads a few ulps above eps: they are eps-optimal and must stay (2,500 of 16,384 rows
+    # of a table pair were once re-solved for nothing).
     rng = np.random.default_rng(0)
     n, eps = 128, 1e-2
     x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     idx = np.tile(np.arange(n, dtype=np.int32), (n, 1))
     cost = cdist(x, y).astype(np.float32)
     person, price = full_auction(C.tiers(idx, cost, 128), eps, width=n)
-    searches, search = [], C.dijkstra
-    monkeypatch.setattr(C, "dijkstra", lambda *a, **k: searches.append(1) or search(*a, **k))
+    searches, search = [], R.dijkstra
+    monkeypatch.setattr(R, "dijkstra", lambda *a, **k: searches.append(1) or search(*a, **k))
     perm, _ = C.shortest_path_completion(idx, cost, np.asarray(price, np.float64), person, tol=eps)
     assert np.array_equal(perm, person) and not searches
 
@@ -351,7 +354,7 @@ def test_auction_on_either_table_is_eps_optimal_and_slack_reads_both(split):
     order = np.argsort(cost, axis=1)
     rows = np.concatenate([np.repeat(np.arange(n), degree), np.arange(n)])
     cols = np.concatenate([order[r, :d] for r, d in enumerate(degree)] + [rng.permutation(n)])
-    idx, val = C._graph(x, y, rows, cols, n)
+    idx, val = C.padded_graph(x, y, rows, cols, n)
     graph = C.tiers(idx, val, split)
     assert int(graph.heavy.sum()) == (np.isfinite(val).sum(1) > split).sum()
     person, price = full_auction(graph, eps, width=64)

@@ -48,7 +48,7 @@ def test_repeated_points_are_exact_against_lsa_of_the_expanded_clouds(shape):
     assert lower <= ref * (1 + 1e-6) and upper >= ref * (1 - 1e-6)
     assert value == pytest.approx(ref, rel=1e-6), (value, ref)
     c = np.concatenate([x, y]).mean(0)
-    check_certificate(x - c, y - c, C.certified_pair(x - c, y - c, options_for("eval")), ref)
+    check_certificate(x - c, y - c, C.certified_pair(x - c, y - c, options_for("certified")), ref)
 
 
 def test_expand_turns_an_integral_plan_into_its_permutation():
@@ -91,7 +91,7 @@ def test_the_16384_point_duplicate_pairs_are_exact_and_fast():
     y = r.random((16384, 3)).astype(np.float32)
     c = np.concatenate([x, y]).mean(0)
     t0 = time.perf_counter()
-    out = C.certified_pair(x - c, y - c, options_for("eval"))
+    out = C.certified_pair(x - c, y - c, options_for("certified"))
     assert time.perf_counter() - t0 < 30
     check_certificate(x - c, y - c, out)  # a permutation above, a float64 dual over all pairs
     assert out.upper - out.lower <= 1e-6 * out.upper

@@ -17,14 +17,33 @@ def _pair(n=64, b=2, seed=0):
 
 
 @pytest.mark.parametrize(
-    "options", [{}, {"method": "sinkhorn"}, {"exact_max": 16}]
-)  # 16: the sparse path
+    "options",
+    [
+        {},
+        {"method": "sinkhorn"},
+        {"exact_max": 16},  # "auto" above exact_max: the Sinkhorn's lower bound under tracing
+        {"method": "sparse"},  # the host methods cannot see a tracer: a refusal naming train
+        {"method": "certified"},
+    ],
+)
 @pytest.mark.parametrize("jit", [False, True])
 def test_grad_of_eval_emd_raises_instead_of_zeros(options, jit):
     x, y = _pair()
     fn = jax.grad(lambda a: emd(a, y, **options).sum())
     with pytest.raises(ValueError, match="mode='train'"):
         (jax.jit(fn) if jit else fn)(x)
+
+
+@pytest.mark.parametrize("method", ["sparse", "certified"])
+def test_concrete_inputs_reach_the_host_methods(method):
+    """Outside a trace the same options run the host solver they name (the refusal above is
+    about tracers, not about the method)."""
+    x, y = _pair()
+    out = emd(x, y, method=method, return_bounds=True)
+    ref = np.asarray(emd(x, y, method="exact"))
+    assert out.method == method
+    assert np.all(np.asarray(out.lower) <= ref * (1 + 1e-5))
+    assert np.all(np.asarray(out.upper) >= ref * (1 - 1e-5))
 
 
 def test_eval_emd_as_a_metric_beside_a_gradient_still_works():

@@ -8,7 +8,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from dpcgjax.losses.emd.kernels import _bilinear_cost, _plan_cost, hardmin, softmin
+from dpcgjax.losses.emd.kernels import bilinear_cost, hardmin, softmin
+from dpcgjax.losses.emd.kernels import plan_cost as full_plan_cost
 
 # ----------------------------------------------------------------------------- readouts
 
@@ -61,7 +62,7 @@ def rounded_plan_bound(
     n = x.shape[0]
     row_lse = row_lse or (lambda g_, e: softmin(x, y, g_, e, tiles))
     col_lse = col_lse or (lambda f_, e: softmin(y, x, f_, e, tiles))
-    plan_cost = plan_cost or (lambda f_, g_, e: _plan_cost(x, y, f_, g_, e, tiles))
+    plan_cost = plan_cost or (lambda f_, g_, e: full_plan_cost(x, y, f_, g_, e, tiles))
     # Row sums of the plan are exp((f - softmin(g)) / eps) / N.
     f1 = f + jnp.minimum(0.0, row_lse(g, eps) - f)
     g_star = col_lse(f1, eps)
@@ -69,5 +70,5 @@ def rounded_plan_bound(
     err_r = (1.0 - jnp.exp((f1 - row_lse(g1, eps)) / eps)) / n
     err_c = (1.0 - jnp.exp((g1 - g_star) / eps)) / n
     err_r, err_c = jnp.maximum(err_r, 0.0), jnp.maximum(err_c, 0.0)
-    spread = _bilinear_cost(x, y, err_r, err_c, tiles) / jnp.maximum(err_r.sum(), 1e-30)
+    spread = bilinear_cost(x, y, err_r, err_c, tiles) / jnp.maximum(err_r.sum(), 1e-30)
     return plan_cost(f1, g1, eps) + spread

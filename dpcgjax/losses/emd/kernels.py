@@ -21,7 +21,7 @@ def pairwise_dist(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     return jnp.sqrt(jnp.sum(d * d, axis=-1))
 
 
-def _dist_block(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+def dist_block(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     """Distances of a block by |a|^2 + |b|^2 - 2ab: a [T, 3], b [Tc, 3] -> [T, Tc].
 
     A matmul rather than differences (it runs at matmul speed); the caller centres the clouds,
@@ -68,7 +68,7 @@ def blockwise(a, b, rows, cols, step, init, tiles: tuple[int, int]):
 
         def body(carry, xs):
             b_c, c_c, v_c = xs
-            return step(carry, _dist_block(a_blk, b_c), a_blk, b_c, r_blk, c_c, v_c), None
+            return step(carry, dist_block(a_blk, b_c), a_blk, b_c, r_blk, c_c, v_c), None
 
         return lax.scan(body, init(a_blk.shape[0]), col_blocks)[0]
 
@@ -83,7 +83,7 @@ def blockwise(a, b, rows, cols, step, init, tiles: tuple[int, int]):
 # columns; the transposed reduction is the same call with the clouds swapped.
 
 
-def _lse_rows(z: jnp.ndarray) -> jnp.ndarray:
+def lse_rows(z: jnp.ndarray) -> jnp.ndarray:
     """Stable log-sum-exp over axis 1 of z: [M, K] -> [M]."""
     m = lax.stop_gradient(z.max(axis=1))
     m = jnp.where(jnp.isfinite(m), m, 0.0)
@@ -98,7 +98,7 @@ def softmin_dense(cost: jnp.ndarray, pot_b: jnp.ndarray, eps) -> jnp.ndarray:
     Returns:
       [M] row potential (uniform weights 1/K on the columns).
     """
-    return -eps * _lse_rows((pot_b[None, :] - cost) / eps) + eps * math.log(cost.shape[1])
+    return -eps * lse_rows((pot_b[None, :] - cost) / eps) + eps * math.log(cost.shape[1])
 
 
 def softmin(a, b, pot_b, eps, tiles) -> jnp.ndarray:
@@ -153,7 +153,7 @@ def plan_grad(a, b, pot_a, pot_b, eps, tiles) -> jnp.ndarray:
     return blockwise(a, b, pot_a, pot_b, step, lambda t: jnp.zeros((t, 3), a.dtype), tiles)
 
 
-def _plan_cost(a, b, pot_a, pot_b, eps, tiles) -> jnp.ndarray:
+def plan_cost(a, b, pot_a, pot_b, eps, tiles) -> jnp.ndarray:
     """sum_ij P_ij C_ij for the plan of (pot_a, pot_b) -> scalar."""
     scale = 1.0 / (a.shape[0] * b.shape[0])
 
@@ -164,7 +164,7 @@ def _plan_cost(a, b, pot_a, pot_b, eps, tiles) -> jnp.ndarray:
     return blockwise(a, b, pot_a, pot_b, step, lambda t: jnp.zeros((t,), a.dtype), tiles).sum()
 
 
-def _bilinear_cost(a, b, u, v, tiles) -> jnp.ndarray:
+def bilinear_cost(a, b, u, v, tiles) -> jnp.ndarray:
     """u^T C v for C = dist(a, b), u: [M], v: [K] -> scalar."""
 
     def step(acc, cost, a_blk, b_blk, r, c, valid):

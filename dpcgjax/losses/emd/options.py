@@ -1,4 +1,10 @@
-"""EMD solver options: the frozen `EMDOptions`, the eval and train presets, epsilon schedules."""
+"""EMD solver options, one frozen dataclass per solver, their presets and epsilon schedules.
+
+Epsilons are fractions of the pair's diameter (scale-free). `SinkhornOptions` drive the dense
+or tiled Sinkhorn (the training loss, and the eval fallback under jit); `SparseOptions` the
+multiscale kernel-truncated Sinkhorn; `CertifiedOptions` the auction with column generation.
+The last two share the coarse Sinkhorn on subsamples and its candidate sets (`GuideOptions`).
+"""
 
 from __future__ import annotations
 
@@ -12,103 +18,172 @@ MODES = ("eval", "train")
 METHODS = ("auto", "sinkhorn", "sparse", "certified", "exact")
 READOUTS = ("lower", "entropic", "debiased")
 CANDIDATES = ("matched", "guide")
+EXACT_MAX = 2048  # eval with method "auto": N up to which scipy's exact LSA is used
 
 
-# ----------------------------------------------------------------------------- options
+def _check_positive(opts, names) -> None:
+    for name in names:
+        if int(getattr(opts, name)) < 1:
+            raise ValueError(f"{name} must be a positive integer, got {getattr(opts, name)!r}")
+
+
+def _check_order(opts, pairs) -> None:
+    for lo, hi in pairs:
+        if not 0.0 < getattr(opts, lo) <= getattr(opts, hi):
+            raise ValueError(
+                f"need 0 < {lo} <= {hi}, got {lo}={getattr(opts, lo)}, {hi}={getattr(opts, hi)}"
+            )
+
+
+def _check_schedule(opts) -> None:
+    if not 0.0 < opts.eps_factor < 1.0:
+        raise ValueError(f"eps_factor must lie in (0, 1), got {opts.eps_factor}")
+    if not 0.0 < opts.omega < 2.0:
+        raise ValueError(f"omega must lie in (0, 2) for Sinkhorn to converge, got {opts.omega}")
 
 
 @dataclass(frozen=True)
-class EMDOptions:
-    """Knobs of the EMD solver. Epsilons are fractions of the pair's diameter (scale-free).
+class Schedule:
+    """The Sinkhorn schedule both Sinkhorns share (the dense one, the host solvers' coarse one).
 
     Attributes:
-      method: "auto" (eval: exact up to `exact_max` points, certified above; train:
-        sinkhorn), "sinkhorn" (dense or tiled JAX Sinkhorn), "sparse" (multiscale kNN
-        Sinkhorn, eval only: its value is a certified lower bound, which can be loose),
-        "certified" (auction + column generation: a bracket within `gap`, eval only) or
-        "exact" (scipy's LSA on the host, eval only).
-      eps_start, eps_end, eps_factor: the Sinkhorn schedule eps_k = max(eps_end,
-        eps_start * eps_factor**k), times the diameter.
-      sweeps: Sinkhorn sweeps (an f and a g update each) per epsilon level.
-      final_sweeps: extra sweeps at eps_end.
+      eps_start, eps_factor: the schedule eps_k = eps_start * eps_factor**k (times the
+        diameter) down to the solver's last epsilon.
+      sweeps: sweeps (an f and a g update each) per epsilon level.
       omega: over-relaxation factor (1 = plain Sinkhorn; anything in (0, 2) converges).
-      scale: the length the relative epsilons multiply; None: each pair's diameter. Either
-        way it is a constant for the gradient (a loss that could lower its entropic bias by
-        shrinking the cloud's extent would pull its extreme points inward).
-      readout: value of the sinkhorn method: "lower" (the certified c-transform bound),
-        "entropic" (the differentiable entropic dual: the training loss) or "debiased" (the
-        Sinkhorn divergence S(x, y) - S(x, x) / 2 - S(y, y) / 2, differentiable; it is 0 at
-        x = y, where the entropic value is not, at three Sinkhorn solves' cost).
       tile_rows, tile_cols: block shape of the tiled kernels (about 8 MB at 256 x 8192).
-      tile_threshold: N above which the tiled kernels replace the dense N x N cost.
-      exact_max: eval with method "auto": N up to which scipy's exact LSA is used.
-      k_near, k_moved: sparse: each point's candidates are its k_near nearest points of the
-        other cloud and the k_moved nearest to its predicted destination.
-      k_cap: sparse: most candidates kept per point (hubs beyond it lose their costliest).
-      coarse, coarse_eps: sparse: subsample size and final epsilon of the coarse solve.
-      refine_mid, refine_end, refine_sweeps, refine_final: sparse: the first sparse stage
-        anneals coarse_eps -> refine_mid, candidates are rebuilt from its plan, the second
-        anneals 2 refine_mid -> refine_end, with refine_sweeps per level (the sparse sweep is
-        cheap, so many) and refine_final at the end.
-      candidates: certified: the first candidate edges: "matched" (`matched_candidates`:
-        each point's k_near nearest points and the k_match nearest to the partners, in an
-        exact LSA matching of `coarse` subsampled points, of its match_points nearest
-        subsampled points) or "guide" (`candidate_sets` on the coarse Sinkhorn's
-        destinations, as the sparse method).
-      match_points, k_match: certified, "matched": see candidates.
-      auction_eps_start, auction_eps_end: certified: the auction's first and smallest bid
-        increments, fractions of the pair's diameter; eps decreases by 4 per phase and stops
-        once it is at most gap / 2 times the assignment's mean cost.
-      auction_iters: certified: most bidding rounds per phase.
-      auction_width: certified: most rows bidding in one auction round.
-      auction_split: certified: rows with more candidate edges than this bid from a second
-        table (width / 8 of them a round), so that the hubs do not set every round's work.
-      auction_final_iters: certified: most rounds of the last phase (up to 64 rows bid from a
-        queue, `auction_queue`) before the rows still unassigned go to the exact repair.
-      auction_tail: certified: a phase ends once at most this fraction of the rows is
-        unassigned; the last phase's leftover rows are matched exactly (scipy LSA).
-      k_grow: certified: a row whose best column over all pairs is no candidate gets it and
-        its k_grow nearest columns as edges.
-      tight_columns: certified: with column generation, also add each column's tight row
-        under the double c-transform (f, g) as an edge.
-      reprice: certified: after each full pass, the auction goes on from the prices -g of the
-        double c-transform instead of its own.
-      chain_repair: certified: the exact repair of the rows left unassigned also re-solves
-        the rows on the cheapest alternating paths from them to the free columns.
-      path_repair: certified: complete the assignment by successive shortest paths on the
-        candidate graph (the Hungarian method's augmentations, `shortest_path_completion`)
-        instead of the exact repair of a neighbourhood, and go on from the prices it leaves.
-      second_pass: certified: the columns' side of the dual (a second full pass) is computed
-        once the one-sided bracket is at most second_pass * gap (and in the last round).
-      rounds: certified: most rounds of column generation (full N^2 passes).
-      gap: certified: the relative bracket (upper - lower) / upper at which to stop.
-      progress: a tqdm bar over the pairs of the sparse and exact methods (None: when N is
-        at least 8192).
     """
 
-    method: str = "auto"
     eps_start: float = 1.0
-    eps_end: float = 3e-3
     eps_factor: float = 0.5
     sweeps: int = 10
-    final_sweeps: int = 100
     omega: float = 1.5
-    scale: float | None = None
-    readout: str = "lower"
     tile_rows: int = 256
     tile_cols: int = 8192
+
+    def __post_init__(self):
+        _check_schedule(self)
+        _check_positive(self, ("sweeps", "tile_rows", "tile_cols"))
+
+
+@dataclass(frozen=True)
+class SinkhornOptions(Schedule):
+    """The dense or tiled log-domain Sinkhorn (`sinkhorn.sinkhorn_emd`).
+
+    Attributes (besides `Schedule`'s):
+      eps_end: the last epsilon (a fraction of the diameter); final_sweeps: sweeps at it.
+      scale: the length the relative epsilons multiply; None: each pair's diameter. Either
+        way a constant for the gradient (a loss that could lower its entropic bias by
+        shrinking the cloud's extent would pull its extreme points inward).
+      readout: "lower" (the certified c-transform bound), "entropic" (the differentiable
+        entropic dual: the training loss) or "debiased" (the Sinkhorn divergence S(x, y) -
+        S(x, x) / 2 - S(y, y) / 2, differentiable, 0 at x = y, at three solves' cost).
+      tile_threshold: N above which the tiled kernels replace the dense N x N cost.
+    """
+
+    eps_end: float = 3e-3
+    final_sweeps: int = 100
+    scale: float | None = None
+    readout: str = "lower"
     tile_threshold: int = 4096
-    exact_max: int = 2048
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.readout not in READOUTS:
+            raise ValueError(f"readout must be one of {READOUTS}, got {self.readout!r}")
+        _check_order(self, [("eps_end", "eps_start")])
+        if self.scale is not None and not self.scale > 0:
+            raise ValueError(
+                f"scale must be > 0 (a length) or None (the diameter), got {self.scale}"
+            )
+        _check_positive(self, ("final_sweeps", "tile_threshold"))
+
+
+@dataclass(frozen=True)
+class GuideOptions(Schedule):
+    """The coarse Sinkhorn on subsamples (`sparse.coarse_guide`) and the candidate sets on
+    its predicted destinations (`sparse.candidate_sets`), shared by the host solvers.
+
+    Attributes (besides `Schedule`'s, the coarse schedule down to coarse_eps):
+      coarse: subsample size of the coarse solve; coarse_eps: its last epsilon.
+      k_near, k_moved: each point's candidates are its k_near nearest points of the other
+        cloud and the k_moved nearest to its predicted destination.
+      k_cap: most candidates kept per point (hubs beyond it lose their costliest).
+      progress: a tqdm bar over the pairs (None: when N is at least 8192).
+    """
+
+    coarse: int = 1024
+    coarse_eps: float = 0.02
     k_near: int = 16
     k_moved: int = 32
     k_cap: int = 64
-    coarse: int = 1024
-    coarse_eps: float = 0.02
+    progress: bool | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_order(self, [("coarse_eps", "eps_start")])
+        _check_positive(self, ("coarse", "k_near", "k_cap"))
+        if self.k_moved < 0:
+            raise ValueError(f"k_moved must be >= 0, got {self.k_moved}")
+
+
+@dataclass(frozen=True)
+class SparseOptions(GuideOptions):
+    """The multiscale sparse Sinkhorn (`sparse.sparse_emd_pair`; its value is a certified
+    lower bound, which can be loose).
+
+    Attributes (besides `GuideOptions`'):
+      refine_mid, refine_end, refine_sweeps, refine_final: the first sparse stage anneals
+        coarse_eps -> refine_mid, candidates are rebuilt from its plan, the second anneals
+        2 refine_mid -> refine_end, with refine_sweeps per level and refine_final at the end.
+    """
+
     refine_mid: float = 2e-3
     refine_end: float = 1.25e-4
     refine_sweeps: int = 40
     refine_final: int = 200
-    progress: bool | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_order(self, [("refine_end", "refine_mid"), ("refine_mid", "coarse_eps")])
+        _check_positive(self, ("refine_sweeps", "refine_final"))
+
+
+@dataclass(frozen=True)
+class CertifiedOptions(GuideOptions):
+    """The certified solver (`certified.certified_pair`): an auction on candidate edges with
+    column generation, bracketed by a feasible dual and a permutation.
+
+    Attributes (besides `GuideOptions`'):
+      candidates: the first candidate edges: "matched" (`candidates.matched_candidates`:
+        each point's k_near nearest points and the k_match nearest to the partners, in an
+        exact matching of `coarse` subsampled points, of its match_points nearest subsampled
+        points) or "guide" (`sparse.candidate_sets` on the coarse Sinkhorn's destinations).
+      match_points, k_match: see candidates.
+      auction_eps_start, auction_eps_end: the auction's first and smallest bid increments,
+        fractions of the diameter; eps falls by 4 per phase and stops once it is at most
+        gap / 2 times the assignment's mean cost.
+      auction_iters: most bidding rounds per phase; auction_width: most rows bidding in one
+        round; auction_split: rows with more candidate edges than this bid from a second
+        table (width / 8 of them a round), so that the hubs do not set every round's work.
+      auction_final_iters: most rounds of the last phase (up to 64 rows bid from a queue)
+        before the rows still unassigned go to the repair.
+      auction_tail: a phase ends once at most this fraction of the rows is unassigned.
+      k_grow: a row whose best column over all pairs is no candidate gets it and its k_grow
+        nearest columns as edges.
+      path_repair: complete the assignment by successive shortest paths on the candidate
+        graph (`repair.shortest_path_completion`) and go on from the prices it leaves;
+        False: exactly on a neighbourhood of the rows left unassigned (scipy LSA), with
+        chain_repair the rows on the cheapest alternating paths to the free columns too.
+      second_pass: the columns' side of the dual (a second full pass) is computed once the
+        one-sided bracket is at most second_pass * gap (and in the last round).
+      rounds: most rounds of column generation (full N^2 passes).
+      gap: the relative bracket (upper - lower) / upper at which to stop; a bracket still
+        wider after `rounds` is a RuntimeWarning.
+      merged_max: clouds that repeat points are solved exactly through their merged points
+        (`merged`) when those have at most this many pairs (0: never).
+    """
+
     candidates: str = "matched"
     match_points: int = 3
     k_match: int = 16
@@ -120,86 +195,66 @@ class EMDOptions:
     auction_final_iters: int = 1000
     auction_tail: float = 0.004
     k_grow: int = 32
-    tight_columns: bool = False
-    reprice: bool = False
     chain_repair: bool = True
     path_repair: bool = True
     second_pass: float = 8.0
     rounds: int = 16
     gap: float = 0.01
+    merged_max: int = 1 << 22
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        super().__post_init__()
         if self.candidates not in CANDIDATES:
             raise ValueError(f"candidates must be one of {CANDIDATES}, got {self.candidates!r}")
-        if self.readout not in READOUTS:
-            raise ValueError(f"readout must be one of {READOUTS}, got {self.readout!r}")
-        for lo, hi in (
-            ("eps_end", "eps_start"),
-            ("refine_end", "refine_mid"),
-            ("refine_mid", "coarse_eps"),
-        ):
-            if not 0.0 < getattr(self, lo) <= getattr(self, hi):
-                raise ValueError(
-                    f"need 0 < {lo} <= {hi}, got {lo}={getattr(self, lo)}, {hi}={getattr(self, hi)}"
-                )
-        if not 0.0 < self.eps_factor < 1.0:
-            raise ValueError(f"eps_factor must lie in (0, 1), got {self.eps_factor}")
-        if self.scale is not None and not self.scale > 0:
+        _check_positive(self, ("match_points", "k_match", "auction_split", "rounds"))
+        if self.k_grow < 0 or self.merged_max < 0:
             raise ValueError(
-                f"scale must be > 0 (a length) or None (the diameter), got {self.scale}"
-            )
-        if not 0.0 < self.omega < 2.0:
-            raise ValueError(f"omega must lie in (0, 2) for Sinkhorn to converge, got {self.omega}")
-        positive = (
-            "sweeps",
-            "final_sweeps",
-            "tile_rows",
-            "tile_cols",
-            "tile_threshold",
-            "k_near",
-            "coarse",
-        )
-        positive += ("refine_sweeps", "refine_final", "k_cap", "match_points", "k_match")
-        positive += ("auction_split",)
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if self.exact_max < 0 or self.k_moved < 0 or self.k_grow < 0:
-            raise ValueError(
-                f"exact_max, k_moved and k_grow must be >= 0, got {self.exact_max}, "
-                f"{self.k_moved}, {self.k_grow}"
+                f"k_grow and merged_max must be >= 0, got {self.k_grow}, {self.merged_max}"
             )
 
 
-# The metric: accurate. The loss: a short schedule that stops near the point spacing of a
-# 1024-point cloud, cheap enough for batch 32 every training step.
-EVAL = EMDOptions()
-TRAIN = EMDOptions(
-    method="sinkhorn", eps_start=0.25, eps_end=0.01, sweeps=2, final_sweeps=6, readout="entropic"
-)
-PRESETS = {"eval": EVAL, "train": TRAIN}
+OPTIONS = {"sinkhorn": SinkhornOptions, "sparse": SparseOptions, "certified": CertifiedOptions}
+# The metric's Sinkhorn is accurate; the loss's a short schedule that stops near the point
+# spacing of a 1024-point cloud, cheap enough for batch 32 every training step.
+TRAIN = SinkhornOptions(eps_start=0.25, eps_end=0.01, sweeps=2, final_sweeps=6, readout="entropic")
+PRESETS = {"eval": SinkhornOptions(), "train": TRAIN}
 
 
-def options_for(mode: str = "eval", **overrides) -> EMDOptions:
-    """The preset of `mode` ("eval" or "train") with field overrides, e.g. `eps_end=1e-3`."""
-    if mode not in PRESETS:
+def option_names(method: str) -> set[str]:
+    """The option names of a method ("exact": none)."""
+    cls = OPTIONS.get(method)
+    return {f.name for f in dataclasses.fields(cls)} if cls else set()
+
+
+def options_for(method: str = "certified", mode: str = "eval", **overrides):
+    """The options of `method` ("sinkhorn", "sparse" or "certified") with field overrides,
+    from the preset of `mode` ("eval" or "train"; only the Sinkhorn's differ), e.g.
+    `options_for("certified", gap=0.005)`."""
+    if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    fields = {f.name for f in dataclasses.fields(EMDOptions)}
-    unknown = sorted(set(overrides) - fields)
+    if method not in OPTIONS:
+        raise ValueError(f"options are per method, one of {sorted(OPTIONS)}, got {method!r}")
+    unknown = sorted(set(overrides) - option_names(method))
     if unknown:
-        raise ValueError(f"unknown EMD option(s) {unknown}; valid options are {sorted(fields)}")
-    return dataclasses.replace(PRESETS[mode], **overrides)
+        raise ValueError(
+            f"unknown EMD option(s) {unknown} for method {method!r}; its options are "
+            f"{sorted(option_names(method))}"
+        )
+    base = PRESETS[mode] if method == "sinkhorn" else OPTIONS[method]()
+    return dataclasses.replace(base, **overrides)
 
 
-def eps_schedule(opts: EMDOptions) -> np.ndarray:
+def eps_schedule(opts: SinkhornOptions) -> np.ndarray:
     """Relative epsilons, one per sweep: `sweeps` per level of the geometric decay, then
     `final_sweeps` at eps_end. -> [T] float32 (times the diameter at run time)."""
-    return _schedule(opts.eps_start, opts.eps_end, opts.eps_factor, opts.sweeps, opts.final_sweeps)
+    return geometric_schedule(
+        opts.eps_start, opts.eps_end, opts.eps_factor, opts.sweeps, opts.final_sweeps
+    )
 
 
-def _schedule(start: float, end: float, factor: float, sweeps: int, final: int) -> np.ndarray:
+def geometric_schedule(start: float, end: float, factor: float, sweeps: int, final: int):
+    """`sweeps` epsilons per level of start * factor**k down to end, then `final` at end
+    -> [T] float32."""
     levels = max(0, math.ceil(math.log(end / start) / math.log(factor)))
     decay = [max(end, start * factor**k) for k in range(levels)]
     return np.asarray(np.repeat(decay, sweeps).tolist() + [end] * final, np.float32)

@@ -13,7 +13,7 @@ from jax import lax
 
 from dpcgjax.losses.emd.bounds import c_transform_bound, rounded_plan_bound
 from dpcgjax.losses.emd.kernels import diameter, pairwise_dist, plan_grad, softmin, softmin_dense
-from dpcgjax.losses.emd.options import EVAL, EMDOptions, eps_schedule
+from dpcgjax.losses.emd.options import PRESETS, SinkhornOptions, eps_schedule
 
 # ----------------------------------------------------------------------------- Sinkhorn
 
@@ -102,7 +102,7 @@ def _centre(x, y):
     return x - c, y - c
 
 
-def _potentials(x, y, opts: EMDOptions, tiles, scale) -> Potentials:
+def _potentials(x, y, opts: SinkhornOptions, tiles, scale) -> Potentials:
     """Stopped Sinkhorn potentials of one centred pair (`tiles` None: the dense cost)."""
     pot = sinkhorn_potentials(
         lax.stop_gradient(x),
@@ -115,7 +115,7 @@ def _potentials(x, y, opts: EMDOptions, tiles, scale) -> Potentials:
     return Potentials(*lax.stop_gradient(tuple(pot)))
 
 
-def _entropic_pair(x, y, opts: EMDOptions, tiles, scale):
+def _entropic_pair(x, y, opts: SinkhornOptions, tiles, scale):
     """OT_eps(x, y), differentiable in both clouds (x and y may be one array: the gradients of
     both slots add up)."""
     f, g, eps = _potentials(x, y, opts, tiles, scale)
@@ -123,7 +123,7 @@ def _entropic_pair(x, y, opts: EMDOptions, tiles, scale):
     return entropic_value(x, y, f, g, eps, (n, n) if tiles is None else tiles)
 
 
-def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
+def _sinkhorn_pair(x, y, opts: SinkhornOptions, with_bounds: bool):
     """Dense or tiled Sinkhorn on one pair -> (value, lower, upper) scalars."""
     n = x.shape[0]
     x, y = _centre(x, y)
@@ -154,13 +154,15 @@ def _sinkhorn_pair(x, y, opts: EMDOptions, with_bounds: bool):
 
 
 @functools.partial(jax.jit, static_argnames=("opts", "with_bounds"))
-def sinkhorn_emd(x, y, opts: EMDOptions = EVAL, with_bounds: bool = False):
+def sinkhorn_emd(x, y, opts: SinkhornOptions | None = None, with_bounds: bool = False):
     """Batched Sinkhorn EMD, pairs looped with `lax.map` so that each pair's cost stays in
     cache (a vmap over the pairs is slower per pair; docs/benchmarks.md).
 
     Args:
-      x, y: [B, N, 3]; opts: the schedule and readout; with_bounds: also return bounds.
+      x, y: [B, N, 3]; opts: the schedule and readout (None: the eval preset).
+      with_bounds: also return bounds.
     Returns:
       value [B], lower [B], upper [B] (nan where not computed).
     """
+    opts = PRESETS["eval"] if opts is None else opts
     return lax.map(lambda p: _sinkhorn_pair(p[0], p[1], opts, with_bounds), (x, y))

@@ -13,8 +13,8 @@ from scipy.spatial import cKDTree
 
 from dpcgjax.losses.checks import blocks
 from dpcgjax.losses.emd.bounds import c_transform_bound, rounded_plan_bound
-from dpcgjax.losses.emd.kernels import _dist_block, _lse_rows, diameter
-from dpcgjax.losses.emd.options import EMDOptions, _schedule
+from dpcgjax.losses.emd.kernels import diameter, dist_block, lse_rows
+from dpcgjax.losses.emd.options import GuideOptions, SparseOptions, geometric_schedule
 from dpcgjax.losses.emd.sinkhorn import sinkhorn_potentials
 
 # ----------------------------------------------------------------------------- sparse (multiscale)
@@ -34,8 +34,8 @@ def _extend(a, b, pot_b, eps, tiles):
     b [m, 3] with potential pot_b [m] -> ([N], [N, 3])."""
 
     def block(a_blk):
-        z = (pot_b[None, :] - _dist_block(a_blk, b)) / eps
-        pot = -eps * _lse_rows(z) + eps * math.log(b.shape[0])
+        z = (pot_b[None, :] - dist_block(a_blk, b)) / eps
+        pot = -eps * lse_rows(z) + eps * math.log(b.shape[0])
         return pot, jax.nn.softmax(z, axis=1) @ b
 
     pot, dest = lax.map(block, blocks(a, tiles[0], 0.0))
@@ -43,7 +43,7 @@ def _extend(a, b, pot_b, eps, tiles):
 
 
 @functools.partial(jax.jit, static_argnames=("opts",))
-def coarse_guide(x, y, sub, opts: EMDOptions):
+def coarse_guide(x, y, sub, opts: GuideOptions):
     """Coarse dense Sinkhorn on subsamples, extended to every point of one pair.
 
     Args:
@@ -54,7 +54,9 @@ def coarse_guide(x, y, sub, opts: EMDOptions):
       coarse plan); ty [N, 3]: that of each y_j in x.
     """
     xs, ys = x[sub], y[sub]
-    sched = _schedule(opts.eps_start, opts.coarse_eps, opts.eps_factor, opts.sweeps, opts.sweeps)
+    sched = geometric_schedule(
+        opts.eps_start, opts.coarse_eps, opts.eps_factor, opts.sweeps, opts.sweeps
+    )
     fs, gs, eps_c = sinkhorn_potentials(xs, ys, sched, omega=opts.omega)
     tiles = (opts.tile_rows, opts.tile_cols)
     f0, tx = _extend(x, ys, gs, eps_c, tiles)
@@ -102,11 +104,11 @@ def candidate_sets(x, y, tx, ty, k_near: int, k_moved: int, cap: int | None = No
         # column's cheapest edge.
         order = np.argsort(cost, kind="stable")
         r, c, cost = r[order], c[order], cost[order]
-        rank_r, rank_c = _rank_within(r, n), _rank_within(c, n)
+        rank_r, rank_c = rank_within(r, n), rank_within(c, n)
         keep = ((rank_r < cap) & (rank_c < cap)) | (rank_r == 0) | (rank_c == 0)
         r, c, cost = r[keep], c[keep], cost[keep]
     width = 8 * -(-max(np.bincount(r, minlength=n).max(), np.bincount(c, minlength=n).max()) // 8)
-    return _padded_view(r, c, cost, n, width) + _padded_view(c, r, cost, n, width)
+    return padded_view(r, c, cost, n, width) + padded_view(c, r, cost, n, width)
 
 
 def unique_edges(rows: np.ndarray, cols: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -117,7 +119,7 @@ def unique_edges(rows: np.ndarray, cols: np.ndarray, n: int) -> tuple[np.ndarray
     return key // n, key % n
 
 
-def _rank_within(group: np.ndarray, n: int) -> np.ndarray:
+def rank_within(group: np.ndarray, n: int) -> np.ndarray:
     """Position of each element among those of its group, in the current order."""
     order = np.argsort(group, kind="stable")
     sorted_group = group[order]
@@ -126,7 +128,7 @@ def _rank_within(group: np.ndarray, n: int) -> np.ndarray:
     return rank
 
 
-def _padded_view(owner: np.ndarray, other: np.ndarray, cost: np.ndarray, n: int, width: int):
+def padded_view(owner: np.ndarray, other: np.ndarray, cost: np.ndarray, n: int, width: int):
     """Edges grouped by owner into [n, width] arrays (index 0 and cost inf on padding)."""
     order = np.argsort(owner, kind="stable")
     owner, other, cost = owner[order], other[order], cost[order]
@@ -147,7 +149,7 @@ def softmin_sparse(cost, idx, pot_b, eps) -> jnp.ndarray:
     Returns:
       [N] row potential (weights 1/N on the columns).
     """
-    return -eps * _lse_rows((pot_b[idx] - cost) / eps) + eps * math.log(pot_b.shape[0])
+    return -eps * lse_rows((pot_b[idx] - cost) / eps) + eps * math.log(pot_b.shape[0])
 
 
 def sparse_sinkhorn(sets, f, g, eps_abs, omega: float):
@@ -211,7 +213,7 @@ def _sparse_readout(x, y, sets, f, g, eps, tiles, with_upper: bool):
     return lower, upper
 
 
-def sparse_emd_pair(x, y, opts: EMDOptions, with_upper: bool = False):
+def sparse_emd_pair(x, y, opts: SparseOptions, with_upper: bool = False):
     """The multiscale sparse solver on one pair (host orchestration of jitted stages).
 
     Args:
@@ -225,10 +227,10 @@ def sparse_emd_pair(x, y, opts: EMDOptions, with_upper: bool = False):
     # A fixed permutation: deterministic, and a subsample that ignores any input order.
     sub = jnp.asarray(np.random.default_rng(0).permutation(n)[: min(opts.coarse, n)], jnp.int32)
     f, g, tx, ty = coarse_guide(x, y, sub, opts)
-    stage1 = _schedule(
+    stage1 = geometric_schedule(
         opts.coarse_eps, opts.refine_mid, opts.eps_factor, opts.refine_sweeps, opts.refine_sweeps
     )
-    stage2 = _schedule(
+    stage2 = geometric_schedule(
         2 * opts.refine_mid, opts.refine_end, opts.eps_factor, opts.refine_sweeps, opts.refine_final
     )
     for sched in (stage1, stage2):
@@ -242,18 +244,18 @@ def sparse_emd_pair(x, y, opts: EMDOptions, with_upper: bool = False):
     return float(lower), float(upper)
 
 
-def _show_progress(opts: EMDOptions, n: int) -> bool:
+def show_progress(opts: SparseOptions, n: int) -> bool:
     return opts.progress if opts.progress is not None else n >= 8192
 
 
-def _sparse_batch(x, y, opts: EMDOptions, with_upper: bool):
+def sparse_batch(x, y, opts: SparseOptions, with_upper: bool):
     """Sparse solver over the pairs of a batch, with a progress bar on long work."""
     from tqdm.auto import tqdm
 
     x, y = np.asarray(x, np.float32), np.asarray(y, np.float32)
     lower, upper = [], []
     for b in tqdm(
-        range(x.shape[0]), desc="emd", disable=not _show_progress(opts, x.shape[1]), leave=False
+        range(x.shape[0]), desc="emd", disable=not show_progress(opts, x.shape[1]), leave=False
     ):
         c = np.concatenate([x[b], y[b]]).mean(axis=0)
         lo, up = sparse_emd_pair(x[b] - c, y[b] - c, opts, with_upper)
