@@ -241,3 +241,18 @@ def test_bad_arguments_give_one_line(args, message):
         timeout=60,
     )
     assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
+
+
+def test_mixed_precision_config_where_the_model_config_has_it():
+    paper, _ = C.preset("paper")
+    if not hasattr(paper.model, "matmul_dtype"):
+        pytest.skip("ModelConfig has no matmul_dtype at this commit")
+    mixed = D.mixed_config(paper)
+    assert mixed.model.matmul_dtype == "bfloat16" and paper.model.matmul_dtype == "float32"
+    assert dataclasses.replace(mixed.model, matmul_dtype="float32") == paper.model
+
+    @dataclasses.dataclass(frozen=True)
+    class Older:  # a config from before the field
+        model: object
+
+    assert D.mixed_config(Older(model=object())) is None
