@@ -52,6 +52,7 @@ import subprocess
 import sys
 import time
 import traceback
+import zipfile
 from collections.abc import Callable
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -279,9 +280,11 @@ def gpu_info() -> dict:
 def wheel_fits(path: pathlib.Path) -> tuple[str, bool]:
     """(the distribution a wheel holds, as pip normalises it; whether this Python can install
     it, by its tags)."""
-    from packaging.tags import sys_tags
-    from packaging.utils import parse_wheel_filename
-
+    try:
+        from packaging.tags import sys_tags
+        from packaging.utils import parse_wheel_filename
+    except ImportError:  # no `packaging`: pip decides
+        return re.sub(r"[-_.]+", "-", path.name.split("-")[0]).lower(), True
     name, _, _, tags = parse_wheel_filename(path.name)
     return str(name), not tags.isdisjoint(set(sys_tags()))
 
@@ -327,6 +330,11 @@ def install_wheels(wheelhouse: pathlib.Path, site: pathlib.Path, everything: boo
         )  # fmt: skip
         if rc != 0:
             rec["pip"] = out[-600:]
+        if rc != 0 and "No module named pip" in out:  # a wheel is a zip of site-packages
+            rec["pip"] += "\nno pip: unzipped the wheels instead"
+            for wheel in todo:
+                with zipfile.ZipFile(wheel) as z:
+                    z.extractall(site)
         names = [wheel_fits(w)[0] for w in todo]
         mods = [n.replace("-", "_") for n in names]  # the module of each (WHEELS: its name)
         path = os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p)
