@@ -256,3 +256,10 @@ def test_mixed_precision_config_where_the_model_config_has_it():
         model: object
 
     assert D.mixed_config(Older(model=object())) is None
+
+
+def test_certified_emd_record():
+    """The GPU run's EMD measurement (the dry run leaves it out) against its own bounds."""
+    r = D.certified_emd(256)
+    assert r["lower"] <= r["value"] == r["upper"] and 0 <= r["gap"] < 0.01
+    assert r["first_call_s"] > 0 and r["second_call_s"] > 0
