@@ -114,7 +114,9 @@ def _mlp_flops(rows: int, widths) -> int:
     return 2 * rows * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
 
 
-def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
+def forward_matmul_flops(
+    cfg: C.ModelConfig, batch: int, n_input: int, grid_points: int | None = None
+) -> int:
     """Matmul FLOPs of one AutoEncoder forward as dpcgjax computes it (ndpc decoder).
 
     Encoder: mlp1, self-attention (q, k projections of f per point and of g per cloud, q k^T,
@@ -122,8 +124,10 @@ def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
     coarse FC head, the kNN distance einsum, the local MLP on M * k neighbours, the folding
     MLP with its first layer factorised (W_L L and W_C C per coarse point, W_G G per cloud,
     W_grid grid once), then the rest per dense point. Elementwise work is not counted.
+    `grid_points` folds that many of the g^2 grid offsets (`EDConfig.train_grid`).
     """
-    n, m, gg, k = n_input, cfg.n_coarse, cfg.grid_size**2, cfg.local_k
+    n, m, k = n_input, cfg.n_coarse, cfg.local_k
+    gg = cfg.grid_size**2 if grid_points is None else grid_points
     c = 2 * cfg.enc_mlp1[-1]
     enc = _mlp_flops(n, (3, *cfg.enc_mlp1)) + _mlp_flops(n, (c, *cfg.enc_mlp2))
     if cfg.attention:
@@ -139,10 +143,11 @@ def forward_matmul_flops(cfg: C.ModelConfig, batch: int, n_input: int) -> int:
 
 
 def matmul_peak(n: int = 2048, reps: int = 8, dtype=jnp.float32) -> float:
-    """Best FLOP/s of a jitted [n, n] @ [n, n] of `dtype` (float32) over `reps` timings."""
+    """Best FLOP/s of a jitted [n, n] @ [n, n] of `dtype` (float32) over `reps` timings,
+    accumulated and returned in float32 (as the model's bfloat16 matmuls are)."""
     a = jax.random.normal(jax.random.key(0), (n, n), dtype)
     b = jax.random.normal(jax.random.key(1), (n, n), dtype)
-    dot = jax.jit(jnp.dot)
+    dot = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
     dot(a, b).block_until_ready()
     best = min(_timed(lambda: dot(a, b).block_until_ready()) for _ in range(reps))
     return 2.0 * n**3 / best

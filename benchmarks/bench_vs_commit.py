@@ -19,6 +19,7 @@ results/bench_vs_commit.{json,md}.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -26,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -103,22 +105,49 @@ def run_case(tree: pathlib.Path, spec: dict, batches: pathlib.Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def cases(commit: str) -> list[tuple[pathlib.Path, dict]]:
+def cases(commit: str, presets: Sequence[str] = ()) -> list[tuple[pathlib.Path, dict]]:
+    """The cases: the commit's `cpu` step, today's, today's with train_grid=4, and today's
+    step of each preset in `presets` (its compute settings, on the same batches)."""
     old = {"label": commit, "preset": "cpu", "overrides": {}, "weights": "cpu"}
     head = {"label": "HEAD", "preset": "cpu", "overrides": {}, "weights": "cpu"}
     grid = {**head, "label": "HEAD, train_grid=4", "overrides": {"train_grid": 4}}
-    return [(worktree(commit), old), (REPO, head), (REPO, grid)]
+    extra = [(REPO, {**head, "label": f"HEAD, {name}", "preset": name}) for name in presets]
+    return [(worktree(commit), old), (REPO, head), (REPO, grid), *extra]
 
 
-def run(commit: str, rounds: int, steps: int) -> dict:
-    todo = cases(commit)
+def step_flops(spec: dict, batch_size: int, n_input: int) -> int:
+    """Model matmul FLOPs of one train step (forward + backward = 3x the forward) of a case."""
+    from benchmarks.bench_train import forward_matmul_flops
+    from dpcgjax import config as C
+
+    cfg = dataclasses.replace(C.preset(spec["preset"])[0], **spec["overrides"])
+    return 3 * forward_matmul_flops(cfg.model, batch_size, n_input, cfg.train_grid)
+
+
+def peaks() -> dict[str, float]:
+    """The float32 and bfloat16 matmul peaks (FLOP/s), measured here between the cases."""
+    import jax.numpy as jnp
+
+    from benchmarks.bench_train import matmul_peak
+
+    return {
+        "float32": matmul_peak(2048, reps=4, dtype=jnp.float32),
+        "bfloat16": matmul_peak(2048, reps=4, dtype=jnp.bfloat16),
+    }
+
+
+def run(commit: str, rounds: int, steps: int, presets: Sequence[str] = ()) -> dict:
+    todo = cases(commit, presets)
     with tempfile.TemporaryDirectory() as tmp:
         path = pathlib.Path(tmp) / "batches.npz"
         shape = save_batches(path, steps)
         times: dict[str, list[float]] = {spec["label"]: [] for _, spec in todo}
         loads: dict[str, list[float]] = {spec["label"]: [] for _, spec in todo}
+        peak: dict[str, float] = {"float32": 0.0, "bfloat16": 0.0}
         with tqdm(total=rounds * len(todo), desc="bench_vs_commit") as bar:
             for _ in range(rounds):
+                for kind, value in peaks().items():  # the best of the rounds is the peak
+                    peak[kind] = max(peak[kind], value)
                 for tree, spec in todo:
                     loads[spec["label"]].append(round(os.getloadavg()[0], 2))
                     times[spec["label"]] += run_case(tree, spec, path)["times"]
@@ -127,16 +156,28 @@ def run(commit: str, rounds: int, steps: int) -> dict:
     rows = []
     for _, spec in todo:
         med = statistics.median(times[spec["label"]])
+        flops = step_flops(spec, shape["batch_size"], shape["n_input"])
         rows.append(
             {
                 "case": spec["label"],
                 "step_s": round(med, 3),
                 "samples_per_s": round(shape["batch_size"] / med, 3),
                 "speedup": round(ref / med, 3),
+                "model_gflop": round(flops / 1e9, 2),
+                "mfu_float32": round(flops / med / peak["float32"], 4),
+                "mfu_bfloat16": round(flops / med / peak["bfloat16"], 4),
                 "load_avg": loads[spec["label"]],
             }
         )
-    return {"commit": commit, "rounds": rounds, "steps": steps, **shape, "rows": rows}
+    peak_gflops = {k: round(v / 1e9, 1) for k, v in peak.items()}
+    return {
+        "commit": commit,
+        "rounds": rounds,
+        "steps": steps,
+        **shape,
+        "peak_gflops": peak_gflops,
+        "rows": rows,
+    }
 
 
 def format_report(res: dict) -> str:
@@ -145,16 +186,22 @@ def format_report(res: dict) -> str:
         "",
         f"Batch {res['batch_size']}, {res['n_input']} input points, the shipped `cpu` weights, "
         f"the same {res['steps']} timed batches per round ({res['rounds']} rounds, the cases "
-        "alternating, each in its own interpreter); the median step.",
+        "alternating, each in its own interpreter); the median step. MFU: the model's matmul "
+        "FLOPs (3x the forward's, the folding subset counted as folded) over the step time, "
+        "against the float32 and the bfloat16 matmul peak (a 2048^2 matmul, float32 "
+        f"accumulation) measured in the same run: {res['peak_gflops']['float32']:.0f} and "
+        f"{res['peak_gflops']['bfloat16']:.0f} GFLOP/s.",
         "",
-        "| case | step (s) | samples/s | speed-up | load average at each start |",
-        "|---|---|---|---|---|",
+        "| case | step (s) | samples/s | speed-up | MFU (f32 peak) | MFU (bf16 peak) | "
+        "load average at each start |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         load = ", ".join(f"{x:.1f}" for x in r["load_avg"])
         lines.append(
             f"| {r['case']} | {r['step_s']:.2f} | {r['samples_per_s']:.2f} | "
-            f"{r['speedup']:.2f}x | {load} |"
+            f"{r['speedup']:.2f}x | {100 * r['mfu_float32']:.1f} % | "
+            f"{100 * r['mfu_bfloat16']:.1f} % | {load} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -164,9 +211,21 @@ def main(argv=None) -> None:
     p.add_argument("--commit", default=BASELINE)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--steps", type=int, default=6, help="timed steps per case and round")
+    p.add_argument(
+        "--preset",
+        action="append",
+        default=[],
+        help="also time today's step of this preset (its matmul dtype and folding subset); "
+        "repeatable, e.g. --preset cpu-fast",
+    )
     p.add_argument("--out", default=str(REPO / "results"))
     args = p.parse_args(argv)
-    res = run(args.commit, args.rounds, args.steps)
+    for name in args.preset:
+        from dpcgjax import config as C
+
+        if name not in C.PRESETS:
+            p.error(f"--preset {name!r}: choose one of {sorted(C.PRESETS)}")
+    res = run(args.commit, args.rounds, args.steps, args.preset)
     out = pathlib.Path(args.out)
     (out / "bench_vs_commit.json").write_text(json.dumps(res, indent=2) + "\n")
     (out / "bench_vs_commit.md").write_text(format_report(res))

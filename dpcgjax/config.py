@@ -16,6 +16,7 @@ from typing import Any
 DECODERS = ("ndpc", "pcn", "folding", "fc", "topnet")
 FEATURE_LOSSES = ("l1", "l2", "none")
 LR_KINDS = ("staircase", "cosine")
+MATMUL_DTYPES = ("float32", "bfloat16")
 TRAIN_EMDS = ("entropic", "debiased")  # readouts of the training EMD (`EMDOptions.readout`)
 
 
@@ -34,10 +35,18 @@ class ModelConfig:
     local_mlp: tuple[int, ...] = (64, 128, 256)  # PointNet++ local features
     local_k: int = 16  # neighbours per coarse point for local grouping
     fold_mlp: tuple[int, ...] = (512, 512)  # dense MLP hidden sizes; output 3
+    # "bfloat16": matmul inputs rounded to bfloat16, accumulated and returned in float32
+    # (parameters, activations and losses stay float32). A compute setting, not a size: the
+    # same weights run either way.
+    matmul_dtype: str = "float32"
 
     def __post_init__(self):
         if self.decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {DECODERS}, got {self.decoder!r}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(
+                f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
+            )
 
     @property
     def gfv_dim(self) -> int:
@@ -105,6 +114,12 @@ class EDConfig:
     eval_points: int | None = 2048  # validation EMD on subsets of this size (None: full)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     init_from: str | None = None  # start a new run from these weights (a name or a path)
+    # A new run from `init_from` that continues a planned run: its step (so the schedules,
+    # alpha and the batch order) starts here instead of at 0; the optimiser starts fresh.
+    start_step: int = 0
+    # An exponential moving average of the parameters, updated every step (None: off). Both
+    # the raw and the averaged parameters are validated; a finished run serves the better.
+    ema_decay: float | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -117,6 +132,14 @@ class EDConfig:
                 f"alpha_values needs one value more than alpha_boundaries, got "
                 f"{len(self.alpha_values)} values for {len(self.alpha_boundaries)} boundaries"
             )
+        if not 0 <= self.start_step < self.num_steps:
+            raise ValueError(
+                f"start_step must be in [0, num_steps={self.num_steps}), got {self.start_step}"
+            )
+        if self.start_step and not self.init_from:
+            raise ValueError("start_step continues a run from weights: it needs init_from")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
         if self.train_grid is not None:
             gg = self.model.grid_size**2
             if not 1 <= self.train_grid <= gg:
@@ -256,7 +279,38 @@ def _cpu_long() -> tuple[EDConfig, GANConfig]:
     return ed, dataclasses.replace(gan, name="cpu-long")
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "cpu-long": _cpu_long, "tiny": _tiny}
+def _cpu_fast() -> tuple[EDConfig, GANConfig]:
+    # The cpu widths with every cheaper-sample change that held up: bfloat16 matmul inputs
+    # (float32 accumulation, parameters and losses) and a random 4 of the 16 folding offsets
+    # per training step. Continued from the shipped cpu-long weights on one long cosine plan
+    # (resume it, or continue it elsewhere with --init-from and --start-step), with a
+    # parameter EMA validated beside the raw parameters.
+    ed, gan = _cpu_long()
+    ed = dataclasses.replace(
+        ed,
+        name="cpu-fast",
+        model=dataclasses.replace(ed.model, matmul_dtype="bfloat16"),
+        train_grid=4,
+        num_steps=6_000,
+        lr=5e-5,
+        warmup_steps=50,
+        lr_decay_steps=6_000,
+        lr_min=5e-6,
+        eval_every=200,
+        ckpt_every=25,
+        init_from="cpu-long",
+        ema_decay=0.998,
+    )
+    return ed, dataclasses.replace(gan, name="cpu-fast")
+
+
+PRESETS = {
+    "paper": _paper,
+    "cpu": _cpu,
+    "cpu-long": _cpu_long,
+    "cpu-fast": _cpu_fast,
+    "tiny": _tiny,
+}
 
 
 def preset(name: str) -> tuple[EDConfig, GANConfig]:

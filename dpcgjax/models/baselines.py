@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from dpcgjax.config import DECODERS, ModelConfig
 from dpcgjax.models.decoder import Decoder, FoldMLP, grid_2d
-from dpcgjax.models.layers import MLP, ConcatDense, check_vectors
+from dpcgjax.models.layers import MLP, ConcatDense, check_vectors, dot_general_for
 
 
 def strided_coarse(dense: jnp.ndarray, n_coarse: int) -> jnp.ndarray:
@@ -61,7 +61,8 @@ class FCDecoder(nn.Module):
         """gfv [B, D] -> (coarse [B, M, 3], dense [B, n_dense, 3])."""
         cfg = self.cfg
         gfv = check_vectors(gfv, cfg.gfv_dim, "FCDecoder", "gfv")
-        dense = MLP((*cfg.coarse_mlp, cfg.n_dense * 3), name="mlp")(gfv).reshape(
+        dot = dot_general_for(cfg.matmul_dtype)
+        dense = MLP((*cfg.coarse_mlp, cfg.n_dense * 3), dot_general=dot, name="mlp")(gfv).reshape(
             gfv.shape[0], cfg.n_dense, 3
         )
         return strided_coarse(dense, cfg.n_coarse), dense
@@ -89,8 +90,8 @@ class FoldingDecoder(nn.Module):
         gfv = check_vectors(gfv, cfg.gfv_dim, "FoldingDecoder", "gfv")
         grid = grid_2d(*grid_shape(cfg.n_dense), self.grid_scale)[None]
         g = gfv[:, None]
-        folded = FoldMLP(tuple(cfg.fold_mlp), name="fold1")(grid, g)
-        dense = FoldMLP(tuple(cfg.fold_mlp), name="fold2")(folded, g)
+        folded = FoldMLP(tuple(cfg.fold_mlp), cfg.matmul_dtype, name="fold1")(grid, g)
+        dense = FoldMLP(tuple(cfg.fold_mlp), cfg.matmul_dtype, name="fold2")(folded, g)
         chex.assert_shape(dense, (gfv.shape[0], cfg.n_dense, 3))
         return strided_coarse(dense, cfg.n_coarse), dense
 
@@ -122,15 +123,21 @@ class TopNetDecoder(nn.Module):
         gfv = check_vectors(gfv, cfg.gfv_dim, "TopNetDecoder", "gfv")
         b = gfv.shape[0]
         degrees = tree_degrees(cfg.n_dense, self.n_levels)
-        nodes = nn.tanh(MLP((*self.hidden, degrees[0] * self.node_dim), name="root")(gfv))
+        dot = dot_general_for(cfg.matmul_dtype)
+        root = MLP((*self.hidden, degrees[0] * self.node_dim), dot_general=dot, name="root")
+        nodes = nn.tanh(root(gfv))
         nodes = nodes.reshape(b, degrees[0], self.node_dim)
         for level, degree in enumerate(degrees[1:], start=1):
             last = level == len(degrees) - 1
             width = 3 if last else self.node_dim
             h = nn.relu(
-                ConcatDense(self.hidden[0], name=f"level{level}_first")(nodes, gfv[:, None])
+                ConcatDense(self.hidden[0], dot_general=dot, name=f"level{level}_first")(
+                    nodes, gfv[:, None]
+                )
             )
-            h = MLP((*self.hidden[1:], degree * width), name=f"level{level}_rest")(h)
+            h = MLP((*self.hidden[1:], degree * width), dot_general=dot, name=f"level{level}_rest")(
+                h
+            )
             nodes = (h if last else nn.tanh(h)).reshape(b, nodes.shape[1] * degree, width)
         chex.assert_shape(nodes, (b, cfg.n_dense, 3))
         return strided_coarse(nodes, cfg.n_coarse), nodes

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from dpcgjax.config import ModelConfig
-from dpcgjax.models.layers import MLP, ConcatDense, check_vectors
+from dpcgjax.models.layers import MLP, ConcatDense, check_vectors, dot_general_for
 
 
 def grid_2d(rows: int, cols: int, scale: float) -> jnp.ndarray:
@@ -60,7 +60,8 @@ class CoarseHead(nn.Module):
 
     @nn.compact
     def __call__(self, gfv: jnp.ndarray) -> jnp.ndarray:
-        flat = MLP((*self.cfg.coarse_mlp, self.cfg.n_coarse * 3), name="mlp")(gfv)
+        dot = dot_general_for(self.cfg.matmul_dtype)
+        flat = MLP((*self.cfg.coarse_mlp, self.cfg.n_coarse * 3), dot_general=dot, name="mlp")(gfv)
         return flat.reshape(gfv.shape[0], self.cfg.n_coarse, 3)
 
 
@@ -76,7 +77,10 @@ class LocalFeatures(nn.Module):
     @nn.compact
     def __call__(self, coarse: jnp.ndarray) -> jnp.ndarray:
         rel = group_relative(coarse, knn_indices(coarse, self.cfg.local_k))
-        return MLP(self.cfg.local_mlp, activate_last=True, name="mlp")(rel).max(axis=2)
+        dot = dot_general_for(self.cfg.matmul_dtype)
+        return MLP(self.cfg.local_mlp, activate_last=True, dot_general=dot, name="mlp")(rel).max(
+            axis=2
+        )
 
 
 class FoldMLP(nn.Module):
@@ -84,15 +88,18 @@ class FoldMLP(nn.Module):
 
     Attributes:
       hidden: hidden sizes (ReLU after each); the output has 3 channels, linear.
+      matmul_dtype: `ModelConfig.matmul_dtype`.
     """
 
     hidden: tuple[int, ...]
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, *terms: jnp.ndarray) -> jnp.ndarray:
         """terms: arrays [..., C_i] that broadcast together -> [broadcast shape, 3]."""
-        h = nn.relu(ConcatDense(self.hidden[0], name="first")(*terms))
-        return MLP((*self.hidden[1:], 3), name="rest")(h)
+        dot = dot_general_for(self.matmul_dtype)
+        h = nn.relu(ConcatDense(self.hidden[0], dot_general=dot, name="first")(*terms))
+        return MLP((*self.hidden[1:], 3), dot_general=dot, name="rest")(h)
 
 
 class Decoder(nn.Module):
@@ -136,7 +143,7 @@ class Decoder(nn.Module):
         if self.local_features:
             terms.append(LocalFeatures(cfg, name="local")(coarse)[:, :, None])
         terms += [coarse[:, :, None], gfv[:, None, None]]
-        offsets = FoldMLP(tuple(cfg.fold_mlp), name="fold")(*terms)
+        offsets = FoldMLP(tuple(cfg.fold_mlp), cfg.matmul_dtype, name="fold")(*terms)
         dense = (coarse[:, :, None] + offsets).reshape(b, m * gg, 3)
         chex.assert_shape([coarse, dense], [(b, m, 3), (b, m * gg, 3)])
         return coarse, dense

@@ -18,7 +18,14 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from dpcgjax.config import ModelConfig
-from dpcgjax.models.layers import MLP, ConcatDense, check_points, masked_max_pool
+from dpcgjax.models.layers import (
+    MLP,
+    ConcatDense,
+    batched_matmul,
+    check_points,
+    dot_general_for,
+    masked_max_pool,
+)
 
 
 def concat_shared(feats: jnp.ndarray, shared: jnp.ndarray) -> jnp.ndarray:
@@ -35,7 +42,12 @@ class SelfAttention(nn.Module):
     so the block starts as the identity. The 1/sqrt(C/8) scale is the Transformer's, not
     SAGAN's: without it the logits of 512-channel features are large enough to saturate the
     softmax at initialisation.
+
+    Attributes:
+      matmul_dtype: `ModelConfig.matmul_dtype`; the softmax stays float32 either way.
     """
+
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(
@@ -51,18 +63,19 @@ class SelfAttention(nn.Module):
         terms = (feats,) if shared is None else (feats, shared[:, None, :])
         c = sum(t.shape[-1] for t in terms)
         c_qk = max(c // 8, 1)
-        q = ConcatDense(c_qk, name="query")(*terms)
-        k = ConcatDense(c_qk, name="key")(*terms)
-        logits = jnp.einsum("bnc,bmc->bnm", q, k) / jnp.sqrt(float(c_qk))
+        dot = dot_general_for(self.matmul_dtype)
+        q = ConcatDense(c_qk, dot_general=dot, name="query")(*terms)
+        k = ConcatDense(c_qk, dot_general=dot, name="key")(*terms)
+        logits = batched_matmul(q, k, dot, transpose_b=True) / jnp.sqrt(float(c_qk))
         if mask is not None:
             # Padded keys get a finite minimum: exp() of it underflows to exactly 0, and a cloud
             # with no real point gets a uniform row instead of NaN.
             logits = jnp.where(mask[:, None, :], logits, jnp.finfo(logits.dtype).min)
         attn = nn.softmax(logits, axis=-1)
-        attended = (jnp.einsum("bnm,bmc->bnc", attn, feats),) + terms[1:]
+        attended = (batched_matmul(attn, feats, dot, transpose_b=False),) + terms[1:]
         gamma = self.param("gamma", nn.initializers.zeros_init(), ())
         full = feats if shared is None else concat_shared(feats, shared)
-        return gamma * ConcatDense(c, name="value")(*attended) + full
+        return gamma * ConcatDense(c, dot_general=dot, name="value")(*attended) + full
 
 
 class Encoder(nn.Module):
@@ -90,13 +103,14 @@ class Encoder(nn.Module):
         """
         points, mask = check_points(points, mask, "Encoder")
         b, n, _ = points.shape
-        f = MLP(self.cfg.enc_mlp1, activate_last=True, name="mlp1")(points)
+        dot = dot_general_for(self.cfg.matmul_dtype)
+        f = MLP(self.cfg.enc_mlp1, activate_last=True, dot_general=dot, name="mlp1")(points)
         g = masked_max_pool(f, mask)
         if self.cfg.attention:
-            feats = SelfAttention(name="attention")(f, mask, shared=g)
+            feats = SelfAttention(self.cfg.matmul_dtype, name="attention")(f, mask, shared=g)
         else:
             feats = concat_shared(f, g)
-        h = MLP(self.cfg.enc_mlp2, name="mlp2")(feats)
+        h = MLP(self.cfg.enc_mlp2, dot_general=dot, name="mlp2")(feats)
         gfv = masked_max_pool(h, mask)
         chex.assert_shape(gfv, (b, self.cfg.gfv_dim))
         return gfv

@@ -3,10 +3,103 @@ never built, masked max-pooling and the checks every public module runs on its i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
+
+from dpcgjax.config import MATMUL_DTYPES
+
+# Contractions shorter than this stay in float32: they cost little, and their inputs are
+# coordinates, which bfloat16's 8-bit mantissa would round to ~0.002 of the unit box.
+MIN_LOW_PRECISION_CONTRACTION = 16
+
+
+def _bf16(x: jnp.ndarray) -> jnp.ndarray:
+    return x.astype(jnp.bfloat16)
+
+
+def _dot32(a: jnp.ndarray, b: jnp.ndarray, dims) -> jnp.ndarray:
+    return jax.lax.dot_general(a, b, dims, preferred_element_type=jnp.float32)
+
+
+def _bf16_matmul(dims, da_dims, db_dims, *, db_cotangent_first: bool) -> Callable:
+    """A bfloat16-input matmul `dot_general(a, b, dims)` whose VJP computes its two transposed
+    matmuls on bfloat16 inputs too, with float32 results: da = g . b over `da_dims`, and db over
+    `db_dims` as g . a (`db_cotangent_first`) or a . g. Autodiff through the casts would round
+    the weight gradient to bfloat16 and run the backward matmuls on mixed inputs."""
+
+    @jax.custom_vjp
+    def mm(a, b):
+        return _dot32(_bf16(a), _bf16(b), dims)
+
+    def fwd(a, b):
+        ab, bb = _bf16(a), _bf16(b)
+        return _dot32(ab, bb, dims), (ab, bb)
+
+    def bwd(res, g):
+        ab, bb = res
+        gb = _bf16(g)
+        db = _dot32(gb, ab, db_dims) if db_cotangent_first else _dot32(ab, gb, db_dims)
+        return _dot32(gb, bb, da_dims), db
+
+    mm.defvjp(fwd, bwd)
+    return mm
+
+
+_MM = (((1,), (0,)), ((), ()))  # [R, C] @ [C, D]
+_BMM = (((2,), (1,)), ((0,), (0,)))  # [B, N, C] @ [B, C, M]
+_BMM_T = (((2,), (2,)), ((0,), (0,)))  # [B, N, C] @ [B, M, C]^T
+# da: [R, D] x [C, D] -> [R, C]; dw: [R, C] x [R, D] -> [C, D].
+_mm_bf16 = _bf16_matmul(
+    _MM, (((1,), (1,)), ((), ())), (((0,), (0,)), ((), ())), db_cotangent_first=False
+)
+# da: [B, N, M] x [B, C, M] -> [B, N, C]; db: [B, N, C] x [B, N, M] -> [B, C, M].
+_bmm_bf16 = _bf16_matmul(_BMM, _BMM_T, (((1,), (1,)), ((0,), (0,))), db_cotangent_first=False)
+# da: [B, N, M] x [B, M, C] -> [B, N, C]; db: [B, N, M] x [B, N, C] -> [B, M, C].
+_bmm_t_bf16 = _bf16_matmul(_BMM_T, _BMM, (((1,), (1,)), ((0,), (0,))), db_cotangent_first=True)
+
+_BF16_KERNELS = {(2, _MM): _mm_bf16, (3, _BMM): _bmm_bf16, (3, _BMM_T): _bmm_t_bf16}
+
+
+def bfloat16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """`lax.dot_general` on bfloat16 inputs with float32 accumulation and a float32 result.
+
+    Only the matmul's inputs are rounded: parameters, activations and everything outside the
+    matmul stay float32 (the CPU runs bfloat16 matmuls 1.7-1.9x faster, other bfloat16 ops
+    slower). The model's three matmul shapes (a 2-D matmul, a batched one and a batched one
+    against a transpose) carry a VJP whose two backward matmuls take bfloat16 inputs as well
+    and return float32 gradients; any other shape differentiates through the casts.
+    """
+    del preferred_element_type
+    (contract, _), _ = dimension_numbers
+    if math.prod(lhs.shape[d] for d in contract) < MIN_LOW_PRECISION_CONTRACTION:
+        return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision)
+    dims = tuple(tuple(tuple(d) for d in pair) for pair in dimension_numbers)
+    kernel = _BF16_KERNELS.get((lhs.ndim, dims)) if lhs.ndim == rhs.ndim else None
+    if kernel is not None:
+        return kernel(lhs, rhs)
+    return _dot32(_bf16(lhs), _bf16(rhs), dimension_numbers)
+
+
+def dot_general_for(matmul_dtype: str) -> Callable:
+    """The dot_general of a config's `matmul_dtype`: lax's own for float32."""
+    if matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
+    return bfloat16_dot_general if matmul_dtype == "bfloat16" else jax.lax.dot_general
+
+
+def matmul(x: jnp.ndarray, w: jnp.ndarray, dot_general: Callable = jax.lax.dot_general):
+    """x [..., C] @ w [C, C'] through `dot_general`."""
+    return dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())))
+
+
+def batched_matmul(a: jnp.ndarray, b: jnp.ndarray, dot_general: Callable, *, transpose_b: bool):
+    """a [B, N, C] @ b [B, C, M] (or b^T for b [B, M, C] with transpose_b) -> [B, N, M]."""
+    contract_b = 2 if transpose_b else 1
+    return dot_general(a, b, (((2,), (contract_b,)), ((0,), (0,))))
 
 
 class MLP(nn.Module):
@@ -19,11 +112,13 @@ class MLP(nn.Module):
       features: output size of each layer.
       activation: applied after every layer but the last.
       activate_last: also apply `activation` after the last layer.
+      dot_general: the layers' matmul (`dot_general_for(cfg.matmul_dtype)`).
     """
 
     features: Sequence[int]
     activation: Callable = nn.relu
     activate_last: bool = False
+    dot_general: Callable = jax.lax.dot_general
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -31,7 +126,7 @@ class MLP(nn.Module):
         lead = x.shape[:-1]
         h = x.reshape(-1, x.shape[-1])
         for i, width in enumerate(self.features):
-            h = nn.Dense(width, name=f"dense_{i}")(h)
+            h = nn.Dense(width, dot_general=self.dot_general, name=f"dense_{i}")(h)
             if i < len(self.features) - 1 or self.activate_last:
                 h = self.activation(h)
         return h.reshape(*lead, h.shape[-1])
@@ -47,9 +142,11 @@ class ConcatDense(nn.Module):
 
     Attributes:
       features: output size.
+      dot_general: the matmul, as in `MLP`.
     """
 
     features: int
+    dot_general: Callable = jax.lax.dot_general
 
     @nn.compact
     def __call__(self, *xs: jnp.ndarray) -> jnp.ndarray:
@@ -60,14 +157,14 @@ class ConcatDense(nn.Module):
         out = bias
         start = 0
         for x, width in zip(xs, widths):
-            out = out + _last_axis_matmul(x, kernel[start : start + width])
+            out = out + _last_axis_matmul(x, kernel[start : start + width], self.dot_general)
             start += width
         return out
 
 
-def _last_axis_matmul(x: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
+def _last_axis_matmul(x: jnp.ndarray, w: jnp.ndarray, dot_general: Callable) -> jnp.ndarray:
     """x [..., C] @ w [C, C'] as one [rows, C] matmul."""
-    return (x.reshape(-1, x.shape[-1]) @ w).reshape(*x.shape[:-1], w.shape[-1])
+    return matmul(x.reshape(-1, x.shape[-1]), w, dot_general).reshape(*x.shape[:-1], w.shape[-1])
 
 
 def masked_max_pool(x: jnp.ndarray, mask: jnp.ndarray | None) -> jnp.ndarray:

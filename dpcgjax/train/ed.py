@@ -13,6 +13,7 @@ import pathlib
 import time
 from collections.abc import Iterator
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +45,19 @@ def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
     return schedule
 
 
+class EMATrainState(train_state.TrainState):
+    """A TrainState that also carries an exponential moving average of its parameters."""
+
+    ema_params: Any = None
+
+
+def ema_update(ema, params, decay: float):
+    """ema <- decay * ema + (1 - decay) * params, leaf by leaf."""
+    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+
+
 def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainState:
+    """Adam on the schedule of `cfg`; an `EMATrainState` when `cfg.ema_decay` is set."""
     model = AutoEncoder(cfg.model)
     dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
     params = model.init(rng, dummy)["params"]
@@ -56,7 +69,16 @@ def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainStat
         warmup_steps=cfg.warmup_steps,
         lr_min=cfg.lr_min,
     )
-    return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
+    if cfg.ema_decay is None:
+        return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
+    return EMATrainState.create(
+        apply_fn=model.apply, params=params, tx=optax.adam(lr), ema_params=_copy(params)
+    )
+
+
+def _copy(tree):
+    # Separate buffers: the train step donates the state, and a buffer cannot be donated twice.
+    return jax.tree.map(jnp.copy, tree)
 
 
 def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
@@ -83,7 +105,10 @@ def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
             cfg.train_emd,
         )
         metrics["grad_norm"] = optax.tree.norm(grads)
-        return state.apply_gradients(grads=grads), metrics
+        new = state.apply_gradients(grads=grads)
+        if cfg.ema_decay is not None:
+            new = new.replace(ema_params=ema_update(state.ema_params, new.params, cfg.ema_decay))
+        return new, metrics
 
     return train_step
 
@@ -152,8 +177,15 @@ def train_and_evaluate(
     sharding.check_batch_size(cfg.batch_size, mesh)
     state = run.state
     if start == 0 and cfg.init_from:
-        state = state.replace(params=init_params(cfg.init_from, state.params))
-        print(f"[train-ed] new run from the parameters of {cfg.init_from} (fresh optimiser)")
+        state = with_params(state, init_params(cfg.init_from, state.params))
+        if cfg.start_step:
+            # Continues a planned run: the schedules and batches go on from start_step.
+            state, start = (
+                state.replace(step=jnp.asarray(cfg.start_step, jnp.int32)),
+                cfg.start_step,
+            )
+        at = f" at step {start} of {cfg.num_steps}" if start else ""
+        print(f"[train-ed] new run from the parameters of {cfg.init_from}{at} (fresh optimiser)")
     state = sharding.replicate(state, mesh)
     meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
 
@@ -163,9 +195,9 @@ def train_and_evaluate(
     last = {}  # the loop's evaluation of the final step is the run's final evaluation
 
     def do_eval(s, step):
-        m = evaluate(_predictor(s.params, cfg.model), *val_items, ecfg)
+        m = validate(s, cfg, val_items, ecfg)
         last.update(step=step, metrics=m)
-        return m, m["emd_x10"]
+        return m, selection_score(m)
 
     spec = loop.LoopSpec(
         num_steps=cfg.num_steps,
@@ -184,12 +216,15 @@ def train_and_evaluate(
     if last.get("step") == int(state.step):
         final = last["metrics"]
     else:  # a finished run, re-opened: the loop ran no step
-        final = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
+        final = validate(state, cfg, val_items, ecfg)
     ckpts.close()
     loop.plot_curves(
         workdir / "metrics.jsonl",
         workdir / "curves.png",
-        {"train": ["loss", "emd_coarse", "cd_dense"], "val": ["emd_x10", "cd_paper_x1e3"]},
+        {
+            "train": ["loss", "emd_coarse", "cd_dense"],
+            "val": ["emd_x10", "cd_paper_x1e3", "ema_emd_x10", "ema_cd_paper_x1e3"],
+        },
     )
     summary = {"step": int(state.step), "wall_s": wall, "val": final}
     if summary["step"] < cfg.num_steps:
@@ -215,6 +250,34 @@ def init_params(name_or_path: str, like):
     return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), params, like)
 
 
+def with_params(state, params):
+    """`state` with new parameters (and its EMA restarted at them)."""
+    state = state.replace(params=params)
+    return state.replace(ema_params=_copy(params)) if isinstance(state, EMATrainState) else state
+
+
+def validate(state, cfg: C.EDConfig, val_items, ecfg: EvalConfig) -> dict:
+    """Validation metrics of the raw parameters, and of the EMA's under `ema_` names."""
+    m = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
+    if isinstance(state, EMATrainState):
+        ema = evaluate(_predictor(state.ema_params, cfg.model), *val_items, ecfg)
+        m.update({f"ema_{k}": v for k, v in ema.items()})
+    return m
+
+
+def selection_score(metrics: dict) -> float:
+    """The validation EMD that picks the best checkpoint: the better of raw and EMA."""
+    return min(metrics["emd_x10"], metrics.get("ema_emd_x10", float("inf")))
+
+
+def served_params(state, metrics: dict | None):
+    """The parameters a run serves: the EMA's where its validation EMD was the lower."""
+    ema = getattr(state, "ema_params", None)
+    if ema is None or metrics is None or "ema_emd_x10" not in metrics:
+        return state.params
+    return ema if metrics["ema_emd_x10"] < metrics["emd_x10"] else state.params
+
+
 def _predictor(params, model_cfg: C.ModelConfig):
     return lambda points: complete_batch(params, None, points, model_cfg=model_cfg)["dense"]
 
@@ -236,9 +299,19 @@ def load_ed_state(workdir: str | pathlib.Path, which: str = "best"):
 
 
 def load_ed(workdir: str | pathlib.Path, which: str = "best"):
-    """(params, EDConfig) of a trained encoder-decoder run."""
+    """(params, EDConfig) of a trained encoder-decoder run: with an EMA, the better of the raw
+    and averaged parameters by that checkpoint's validation."""
     state, cfg = load_ed_state(workdir, which)
-    return state.params, cfg
+    return served_params(state, validation_at(workdir, int(state.step))), cfg
+
+
+def validation_at(workdir: str | pathlib.Path, step: int) -> dict | None:
+    """The validation row the run logged at `step` (None if there is none)."""
+    path = pathlib.Path(workdir) / "metrics.jsonl"
+    if not path.exists():
+        return None
+    rows = loop.read_metrics(path, drop_torn=True)
+    return next((r for r in rows if r.get("split") == "val" and r.get("step") == step), None)
 
 
 def parse_args(argv=None) -> argparse.Namespace:

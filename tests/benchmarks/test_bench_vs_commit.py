@@ -27,11 +27,23 @@ def test_child_times_the_steps_in_the_tree_it_is_given(tmp_path):
         bv.run_case(bv.REPO, bad, tmp_path / "b.npz")
 
 
-def test_report_gives_each_case_its_speed_up():
+def test_report_gives_each_case_its_speed_up_and_mfu():
     res = {"commit": "abc", "rounds": 1, "steps": 2, "batch_size": 8, "n_input": 1024}
+    res["peak_gflops"] = {"float32": 100.0, "bfloat16": 200.0}
+    common = {"model_gflop": 1.0, "mfu_float32": 0.05, "mfu_bfloat16": 0.025}
     res["rows"] = [
         {"case": "abc", "step_s": 4.0, "samples_per_s": 2.0, "speedup": 1.0, "load_avg": [0.1]},
         {"case": "HEAD", "step_s": 2.0, "samples_per_s": 4.0, "speedup": 2.0, "load_avg": [1.2]},
     ]
+    res["rows"] = [{**r, **common} for r in res["rows"]]
     text = bv.format_report(res)
-    assert "| HEAD | 2.00 | 4.00 | 2.00x | 1.2 |" in text and "against abc" in text
+    assert "| HEAD | 2.00 | 4.00 | 2.00x | 5.0 % | 2.5 % | 1.2 |" in text and "against abc" in text
+    assert "100 and 200 GFLOP/s" in text
+
+
+def test_a_preset_case_counts_the_folded_subset_only(monkeypatch):
+    monkeypatch.setattr(bv, "worktree", lambda commit: bv.REPO)  # no checkout of the commit
+    head, grid, fast = (spec for _, spec in bv.cases("abc", ["cpu-fast"])[1:])
+    assert fast["label"] == "HEAD, cpu-fast" and fast["preset"] == "cpu-fast"
+    full, sub = bv.step_flops(head, 8, 1024), bv.step_flops(grid, 8, 1024)
+    assert bv.step_flops(fast, 8, 1024) == sub < full
