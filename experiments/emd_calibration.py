@@ -1,4 +1,4 @@
-"""The tables' subset EMD against the paper's full-resolution EMD, per model (issue 12).
+"""The tables' subset EMD against the paper's full-resolution EMD, per model.
 
 Every table scores EMD exactly on random 1024- or 2048-point subsets of the output and the
 truth; the paper's metric is the EMD of the whole 16384-point clouds. For each shape of the
