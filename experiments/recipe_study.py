@@ -1,5 +1,5 @@
 """The recipe study: encoder-decoder variants trained for the same wall time, then scored on one
-validation set (issue 11: learning rate and warm-up, batch size, the alpha schedule, the widths,
+validation set (learning rate and warm-up, batch size, the alpha schedule, the widths,
 augmentation).
 
     python -m experiments.recipe_study [--config cpu-long] [--minutes 20] [--scratch]
