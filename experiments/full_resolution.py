@@ -1,5 +1,5 @@
 """N-DPC's and DPCG-Net's rows of Tables I-III, and DPCG-Net's retrained variants of Tables V-VI,
-on the paper's metric: EMD of the whole 16384-point clouds, certified (issue 12).
+on the paper's metric: EMD of the whole 16384-point clouds, certified.
 
     python -m experiments.full_resolution [--config cpu] [--models ned,dpcg]
         [--conditions depth,mask80,mask30,mask50,mask60,kitti] [--variants none-d128,...]
@@ -21,7 +21,7 @@ calibration of subset against full EMD as well.
 
 A pair takes tens of seconds on 2 cores, so each row is appended to
 OUT/full_resolution/rows/<condition>.jsonl as soon as it is done: an interrupted run, or a
-later sitting, goes on where it stopped, and two processes given different `--conditions`
+later one, goes on where it stopped, and two processes given different `--conditions`
 never write the same file. The baselines are scored on subsets only (their tables' rows).
 """
 
