@@ -4,7 +4,7 @@ encoder-decoder (where it started) scored on the same validation items.
     python -m experiments.learning_curve [--run runs/ed-cpu-long] [--start cpu]
         [--then runs/ed-cpu-wide [--then runs/ed-cpu-s3 ...]]
 
-Each `--then` adds a later sitting that started (`--init-from`) from the best checkpoint of the
+Each `--then` adds a later stage, a run that started (`--init-from`) from the best checkpoint of the
 run before it. Its own validation rows are on its own data's validation split; its best and
 latest checkpoints are also scored on the first run's validation items, so that the curve
 stays on one set.
@@ -50,7 +50,7 @@ def start_point(name: str, cfg: C.EDConfig) -> dict:
 
 def wall_seconds(rows: list[dict]) -> dict[int, float]:
     """Wall seconds of training at each step, from the metrics' timestamps; a gap of over ten
-    minutes between rows is a pause between sittings and is left out."""
+    minutes between rows is a pause between runs and is left out."""
     t, last, wall = {}, None, 0.0
     for r in rows:
         if r["split"] == "train":
@@ -132,7 +132,7 @@ def main(argv=None) -> None:
         "--then",
         action="append",
         default=[],
-        help="a later sitting, started from the best of the run before it (repeatable, in order)",
+        help="a later stage, started from the best of the run before it (repeatable, in order)",
     )
     p.add_argument("--out", default="results")
     args = p.parse_args(argv)
@@ -153,10 +153,10 @@ def main(argv=None) -> None:
         *(table_row(cfg.name, r) for r in rows),
     ]
     prev, prev_begin, prev_cfg = run, s["samples"], cfg
-    prev_best = None  # the previous sitting's best, scored on the first run's items
+    prev_best = None  # the previous stage's best, scored on the first run's items
     for then in (pathlib.Path(t) for t in args.then):
         then_cfg = run_config(then)
-        best_step = _best_step(prev)  # where --init-from started this sitting
+        best_step = _best_step(prev)  # where --init-from started this stage
         begin = prev_begin + best_step * prev_cfg.batch_size
         if prev_best is None:
             prev_best = [r for r in rows if r["step"] == best_step] or rows[-1:]
@@ -188,7 +188,7 @@ def main(argv=None) -> None:
 
 
 def _best_step(run: pathlib.Path) -> int:
-    """The step of the run's best checkpoint (where a later sitting's --init-from starts)."""
+    """The step of the run's best checkpoint (where a later stage's --init-from starts)."""
     from dpcgjax.train.ed import load_ed_state
 
     return int(load_ed_state(run, "best")[0].step)
