@@ -1,5 +1,5 @@
-"""Benchmark: today's encoder-decoder train step against the step at an older commit (issue 11's
-baseline is bd947a6), side by side in one run.
+"""Benchmark: today's encoder-decoder train step against the step at an older commit (by
+default bd947a6), side by side in one run.
 
 The older tree is a `git worktree` of that commit. Every case runs in its own interpreter (its
 own JAX state) on the same saved batches, from the same shipped `cpu` weights, and the cases
