@@ -1,4 +1,4 @@
-"""Completion-like EMD test pairs at the paper's 16384 points (issue 12), and their subsets.
+"""Completion-like EMD test pairs at the paper's 16384 points, and their subsets.
 
 Five kinds, each (x, y) with y a test shape's 16384-point ground truth from data/synthetic:
 
