@@ -1,5 +1,5 @@
 """The certified EMD solver (auction + column generation) against scipy's exact assignment,
-on completion-like pairs of the kinds of issue 12 (built from the synthetic meshes)."""
+on completion-like pairs of five kinds (built from the synthetic meshes)."""
 
 import json
 import pathlib
@@ -81,7 +81,7 @@ def test_complete_permutation_fills_unassigned_rows_exactly():
 
 @pytest.mark.parametrize("kind,n", [(k, 1024) for k in KINDS] + [("blob", 2048)])
 def test_certified_brackets_lsa_on_completion_pairs(kind, n):
-    # The certificate holds on every kind, and the bracket meets the 1 % target of issue 12.
+    # The certificate holds on every kind, and the bracket meets the 1 % target.
     x, y = completion_pair(kind, n)
     c = np.concatenate([x, y]).mean(0)
     out = C.certified_pair(x - c, y - c, options_for("certified", gap=0.01))
