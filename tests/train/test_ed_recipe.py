@@ -134,7 +134,7 @@ def test_command_line_overrides_reach_the_config():
     assert float(_schedule(cfg)(700)) == pytest.approx(cfg.lr_min)
 
 
-def test_time_limit_ends_a_sitting_that_the_next_one_continues(tmp_path, tiny_ed_cfg, tiny_ed_run):
+def test_time_limit_ends_a_run_that_the_same_call_continues(tmp_path, tiny_ed_cfg, tiny_ed_run):
     """A spent time limit stops after one step, evaluated and saved; the next call goes on to
     the same parameters as one straight run."""
     first = ed.train_and_evaluate(tiny_ed_cfg, tmp_path, time_limit_s=0.0)
