@@ -8,13 +8,13 @@ from dpcgjax import config as C
 from experiments.learning_curve import curve
 
 
-def test_curve_counts_samples_and_skips_pauses_between_sittings(tmp_path):
+def test_curve_counts_samples_and_skips_pauses_between_runs(tmp_path):
     cfg = C.preset("cpu-long")[0]
     rows = [
         {"step": 10, "split": "train", "time": 1000.0},
         {"step": 20, "split": "train", "time": 1100.0},
         {"step": 20, "split": "val", "time": 1150.0, "emd_x10": 0.7, "cd_l1_x1e3": 20.0},
-        {"step": 30, "split": "train", "time": 9000.0},  # a new sitting: the gap is not wall time
+        {"step": 30, "split": "train", "time": 9000.0},  # resumed later: the gap is not wall time
         {"step": 40, "split": "train", "time": 9200.0},
         {"step": 40, "split": "val", "time": 9250.0, "emd_x10": 0.6, "cd_l1_x1e3": 18.0},
     ]
