@@ -314,7 +314,7 @@ class LoopSpec:
     meta: dict  # saved with every checkpoint (the config, the preset name)
     postfix: Callable[[dict], dict]  # metrics -> what the progress bar shows
     desc: str = "train"
-    # A sitting's wall budget (seconds of the loop): once spent, the step is evaluated and
+    # A run's wall budget for this call (seconds of the loop): once spent, the step is evaluated and
     # saved and the loop returns; re-running the same command goes on from there.
     time_limit_s: float | None = None
 
