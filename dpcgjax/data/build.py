@@ -192,8 +192,17 @@ def _worker_init(parent: int) -> None:
     """A pool worker leaves Ctrl-C to its parent (which stops the pool) and ends, silently,
     once its parent is gone (a kill -9): no orphan goes on writing and printing tracebacks."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):  # the kernel kills it with its parent, at once
+        import ctypes
 
-    def watch():
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+    def watch():  # elsewhere (and as a fallback): poll
         while os.getppid() == parent:
             time.sleep(0.5)
         os._exit(1)

@@ -1,6 +1,7 @@
 """A synthetic build stopped, misdirected or fed bad parameters: one line, nothing left behind."""
 
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -61,6 +62,33 @@ def test_a_rerun_removes_what_a_killed_build_left_in_the_cache(tmp_path):
     assert not any(p.exists() for p in left) and live.exists()
 
 
+def _children(pid):
+    found = []
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid):
+    try:
+        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _cmdline(pid):
+    try:
+        return pathlib.Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return ""
+
+
 def _started(root):
     tmp = root / ".tmp"
     return tmp.is_dir() and any(tmp.iterdir())
@@ -70,7 +98,7 @@ def _started(root):
 def test_a_stopped_build_prints_one_line_and_its_workers_stop(tmp_path, sig):
     root = tmp_path / "d"
     cmd = [sys.executable, "-m", "dpcgjax.data", "build", "--out", str(root), "--quiet"]
-    cmd += ["--per-category", "6", "--categories", "chair,table", "--workers", "2"]
+    cmd += ["--per-category", "40", "--categories", "chair,table,car,lamp", "--workers", "2"]
     env = dict(os.environ, PYTHONPATH=REPO)
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -78,9 +106,12 @@ def test_a_stopped_build_prints_one_line_and_its_workers_stop(tmp_path, sig):
         while not _started(root) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
         assert _started(root), "the workers never began"
+        workers = [w for w in _children(proc.pid) if "spawn_main" in _cmdline(w)]
+        assert workers
         proc.send_signal(sig)
         proc.wait(timeout=60)
         time.sleep(3)  # an orphaned worker would go on writing and print a broken pipe
+        assert not [w for w in workers if _alive(w)]
         snapshot = sorted(str(p) for p in root.rglob("*"))
         time.sleep(2)
         assert sorted(str(p) for p in root.rglob("*")) == snapshot
