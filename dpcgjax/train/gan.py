@@ -243,8 +243,8 @@ def train_and_evaluate(
     root = pathlib.Path(data).absolute() if data else _ed_data_root(ed_workdir, ed_cfg)
     dim = ed_cfg.model.gfv_dim
     ed_json = {
-        "ed_workdir": _same_path(workdir, ed_workdir),
-        "data_root": str(root),
+        "ed_workdir": _same_path(workdir, "ed_workdir", ed_workdir),
+        "data_root": _same_path(workdir, "data_root", root),
         "ed_params_sha256": params_digest(ed_params),
     }
     state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
@@ -377,12 +377,13 @@ def params_digest(params) -> str:
     return h.hexdigest()
 
 
-def _same_path(workdir: pathlib.Path, ed_workdir) -> str:
-    """`ed_workdir` made absolute and normalised (`../g6/E` and `E` are one folder); where the
-    run's `ed.json` names the same folder in another spelling, that spelling is kept."""
-    new = os.path.abspath(ed_workdir)
+def _same_path(workdir: pathlib.Path, key: str, path) -> str:
+    """`path` made absolute and normalised (`../g6/E` and `E` are one folder); where the run's
+    `ed.json` names the same folder under `key` in another spelling (an older run's relative
+    one), that spelling is kept, so the resume is not refused."""
+    new = os.path.abspath(path)
     try:
-        held = json.loads((workdir / "ed.json").read_text())["ed_workdir"]
+        held = json.loads((workdir / "ed.json").read_text())[key]
     except (OSError, ValueError, KeyError, TypeError):
         return new
     return held if isinstance(held, str) and os.path.abspath(held) == new else new
