@@ -236,6 +236,13 @@ def load_run(
         raise FileNotFoundError(
             f"{workdir} is not {what} (no config.json){'; ' + hint if hint else ''}"
         )
+    try:  # a run of another kind is named before a model is built for it
+        kind = read_meta(workdir).get("kind")
+    except Exception:  # a damaged checkpoint is explained by the restore below
+        kind = None
+    named = {f"{k} run" for k in RUN_KINDS.values()}
+    if kind in RUN_KINDS and what in named and f"{RUN_KINDS[kind]} run" != what:
+        raise ValueError(f"{workdir} holds {RUN_KINDS[kind]} run, not {what}; name {what}")
     try:
         cfg = read_config(json.loads(path.read_text()))
     except (json.JSONDecodeError, TypeError, ValueError, UnicodeDecodeError) as e:
