@@ -26,24 +26,25 @@ def _dot32(a: jnp.ndarray, b: jnp.ndarray, dims) -> jnp.ndarray:
 
 
 def _bf16_matmul(dims, da_dims, db_dims, *, db_cotangent_first: bool) -> Callable:
-    """A bfloat16-input matmul `dot_general(a, b, dims)` whose VJP computes its two transposed
-    matmuls on bfloat16 inputs too, with float32 results: da = g . b over `da_dims`, and db over
-    `db_dims` as g . a (`db_cotangent_first`) or a . g. Autodiff through the casts would round
-    the weight gradient to bfloat16 and run the backward matmuls on mixed inputs."""
+    """A bfloat16-input matmul `dot_general(a, b, dims)` with a VJP of its own: da = g . b over
+    `da_dims` on bfloat16 inputs, and db over `db_dims` (as g . a with `db_cotangent_first`,
+    else a . g) in float32. db contracts the long row axis of both operands, a layout that
+    XLA's CPU runs slower in bfloat16 than in float32 ([32768, 256] x [32768, 256]: 59 against
+    38 ms), while da's layout runs 1.5x faster in bfloat16. Both gradients are float32:
+    autodiff through the casts would round the weight gradient to bfloat16."""
 
     @jax.custom_vjp
     def mm(a, b):
         return _dot32(_bf16(a), _bf16(b), dims)
 
     def fwd(a, b):
-        ab, bb = _bf16(a), _bf16(b)
-        return _dot32(ab, bb, dims), (ab, bb)
+        bb = _bf16(b)
+        return _dot32(_bf16(a), bb, dims), (a, bb)
 
     def bwd(res, g):
-        ab, bb = res
-        gb = _bf16(g)
-        db = _dot32(gb, ab, db_dims) if db_cotangent_first else _dot32(ab, gb, db_dims)
-        return _dot32(gb, bb, da_dims), db
+        a, bb = res
+        db = _dot32(g, a, db_dims) if db_cotangent_first else _dot32(a, g, db_dims)
+        return _dot32(_bf16(g), bb, da_dims), db
 
     mm.defvjp(fwd, bwd)
     return mm

@@ -369,6 +369,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         "with a fresh optimiser; ignored when the workdir resumes",
     )
     p.add_argument(
+        "--start-step",
+        type=int,
+        default=None,
+        metavar="S",
+        help="with --init-from: go on with the preset's plan at step S (the weights' own step), "
+        "so its schedules continue instead of restarting",
+    )
+    p.add_argument(
         "--max-minutes",
         type=float,
         default=None,
@@ -396,6 +404,7 @@ FIELD_FLAGS = {
     "batch_size": "batch_size",
     "train_grid": "train_grid",
     "init_from": "init_from",
+    "start_step": "start_step",
 }
 
 
