@@ -156,7 +156,7 @@ def train_and_evaluate(
     cfg: C.EDConfig, workdir: str | pathlib.Path, time_limit_s: float | None = None
 ) -> dict:
     """Trains (or resumes) the encoder-decoder in `workdir`; returns the summary (step, wall
-    seconds, the final validation metrics). With `time_limit_s`, this sitting stops (evaluated
+    seconds, the final validation metrics). With `time_limit_s`, the run stops (evaluated
     and saved) once that many seconds of training are spent; calling again goes on."""
     workdir = pathlib.Path(workdir)
     run = loop.open_run(
@@ -381,7 +381,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=float,
         default=None,
         metavar="M",
-        help="end this sitting after M minutes of training (evaluated and saved); re-running "
+        help="end the run after M minutes of training (evaluated and saved); re-running "
         "the same command goes on",
     )
     p.add_argument(
