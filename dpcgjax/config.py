@@ -132,7 +132,7 @@ class EDConfig:
                 f"alpha_values needs one value more than alpha_boundaries, got "
                 f"{len(self.alpha_values)} values for {len(self.alpha_boundaries)} boundaries"
             )
-        if not 0 <= self.start_step < self.num_steps:
+        if self.start_step < 0 or 0 < self.num_steps <= self.start_step:
             raise ValueError(
                 f"start_step must be in [0, num_steps={self.num_steps}), got {self.start_step}"
             )

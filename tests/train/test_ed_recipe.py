@@ -1,6 +1,7 @@
 """The long-training recipe: warm-up + cosine schedule, --init-from, augmentation in the stream."""
 
 import dataclasses
+import pathlib
 from unittest import mock
 
 import jax
@@ -126,7 +127,7 @@ def test_command_line_overrides_reach_the_config():
         700,
         700,
         "runs/x",
-        "data/other",
+        str(pathlib.Path("data/other").absolute()),  # absolute: a run started elsewhere finds it
     )
     base = ed.config_from_args(ed.parse_args(["--config", "cpu-long"]))
     assert (base.num_steps, base.lr_decay_steps) == (4_000, 4_000)
