@@ -9,6 +9,7 @@ from nbclient import NotebookClient
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_quickstart_runs():
     from dpcgjax.api import WEIGHTS_DIR
 

@@ -159,6 +159,7 @@ def _assert_close(a, b):
         np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=2e-4, atol=2e-6)
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path, tiny_root):
     procs = _launch_pair(tiny_root, tmp_path / "pair")
     run_pipelines(str(tiny_root), str(tmp_path / "one"))  # meanwhile, the same in this process
