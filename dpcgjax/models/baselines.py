@@ -90,8 +90,9 @@ class FoldingDecoder(nn.Module):
         gfv = check_vectors(gfv, cfg.gfv_dim, "FoldingDecoder", "gfv")
         grid = grid_2d(*grid_shape(cfg.n_dense), self.grid_scale)[None]
         g = gfv[:, None]
-        folded = FoldMLP(tuple(cfg.fold_mlp), cfg.matmul_dtype, name="fold1")(grid, g)
-        dense = FoldMLP(tuple(cfg.fold_mlp), cfg.matmul_dtype, name="fold2")(folded, g)
+        dot = dot_general_for(cfg.matmul_dtype)
+        folded = FoldMLP(tuple(cfg.fold_mlp), dot, name="fold1")(grid, g)
+        dense = FoldMLP(tuple(cfg.fold_mlp), dot, name="fold2")(folded, g)
         chex.assert_shape(dense, (gfv.shape[0], cfg.n_dense, 3))
         return strided_coarse(dense, cfg.n_coarse), dense
 

@@ -13,6 +13,8 @@ per dense point, so the [B, M g^2, 2 + 256 + 3 + 1024] concatenation is never bu
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import chex
 import flax.linen as nn
 import jax
@@ -88,16 +90,16 @@ class FoldMLP(nn.Module):
 
     Attributes:
       hidden: hidden sizes (ReLU after each); the output has 3 channels, linear.
-      matmul_dtype: `ModelConfig.matmul_dtype`.
+      dot_general: the layers' matmul, as in `MLP`.
     """
 
     hidden: tuple[int, ...]
-    matmul_dtype: str = "float32"
+    dot_general: Callable = jax.lax.dot_general
 
     @nn.compact
     def __call__(self, *terms: jnp.ndarray) -> jnp.ndarray:
         """terms: arrays [..., C_i] that broadcast together -> [broadcast shape, 3]."""
-        dot = dot_general_for(self.matmul_dtype)
+        dot = self.dot_general
         h = nn.relu(ConcatDense(self.hidden[0], dot_general=dot, name="first")(*terms))
         return MLP((*self.hidden[1:], 3), dot_general=dot, name="rest")(h)
 
@@ -143,7 +145,8 @@ class Decoder(nn.Module):
         if self.local_features:
             terms.append(LocalFeatures(cfg, name="local")(coarse)[:, :, None])
         terms += [coarse[:, :, None], gfv[:, None, None]]
-        offsets = FoldMLP(tuple(cfg.fold_mlp), cfg.matmul_dtype, name="fold")(*terms)
+        fold = FoldMLP(tuple(cfg.fold_mlp), dot_general_for(cfg.matmul_dtype), name="fold")
+        offsets = fold(*terms)
         dense = (coarse[:, :, None] + offsets).reshape(b, m * gg, 3)
         chex.assert_shape([coarse, dense], [(b, m, 3), (b, m * gg, 3)])
         return coarse, dense

@@ -13,8 +13,11 @@ cloud; 400 MiB for a batch of 24, about twice that when the backward pass keeps 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import chex
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from dpcgjax.config import ModelConfig
@@ -44,10 +47,11 @@ class SelfAttention(nn.Module):
     softmax at initialisation.
 
     Attributes:
-      matmul_dtype: `ModelConfig.matmul_dtype`; the softmax stays float32 either way.
+      dot_general: the projections' and attention's matmul, as in `MLP`; the softmax stays
+        float32 either way.
     """
 
-    matmul_dtype: str = "float32"
+    dot_general: Callable = jax.lax.dot_general
 
     @nn.compact
     def __call__(
@@ -63,7 +67,7 @@ class SelfAttention(nn.Module):
         terms = (feats,) if shared is None else (feats, shared[:, None, :])
         c = sum(t.shape[-1] for t in terms)
         c_qk = max(c // 8, 1)
-        dot = dot_general_for(self.matmul_dtype)
+        dot = self.dot_general
         q = ConcatDense(c_qk, dot_general=dot, name="query")(*terms)
         k = ConcatDense(c_qk, dot_general=dot, name="key")(*terms)
         logits = batched_matmul(q, k, dot, transpose_b=True) / jnp.sqrt(float(c_qk))
@@ -107,7 +111,7 @@ class Encoder(nn.Module):
         f = MLP(self.cfg.enc_mlp1, activate_last=True, dot_general=dot, name="mlp1")(points)
         g = masked_max_pool(f, mask)
         if self.cfg.attention:
-            feats = SelfAttention(self.cfg.matmul_dtype, name="attention")(f, mask, shared=g)
+            feats = SelfAttention(dot, name="attention")(f, mask, shared=g)
         else:
             feats = concat_shared(f, g)
         h = MLP(self.cfg.enc_mlp2, dot_general=dot, name="mlp2")(feats)

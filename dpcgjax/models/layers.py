@@ -71,8 +71,9 @@ def bfloat16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_
     Only the matmul's inputs are rounded: parameters, activations and everything outside the
     matmul stay float32 (the CPU runs bfloat16 matmuls 1.7-1.9x faster, other bfloat16 ops
     slower). The model's three matmul shapes (a 2-D matmul, a batched one and a batched one
-    against a transpose) carry a VJP whose two backward matmuls take bfloat16 inputs as well
-    and return float32 gradients; any other shape differentiates through the casts.
+    against a transpose) carry a VJP of their own (`_bf16_matmul`): the input-side gradient
+    on bfloat16 inputs, the weight-side one in float32, both returned in float32. Any other
+    shape differentiates through the casts.
     """
     del preferred_element_type
     (contract, _), _ = dimension_numbers

@@ -180,10 +180,8 @@ def train_and_evaluate(
         state = with_params(state, init_params(cfg.init_from, state.params))
         if cfg.start_step:
             # Continues a planned run: the schedules and batches go on from start_step.
-            state, start = (
-                state.replace(step=jnp.asarray(cfg.start_step, jnp.int32)),
-                cfg.start_step,
-            )
+            start = cfg.start_step
+            state = state.replace(step=jnp.asarray(start, jnp.int32))
         at = f" at step {start} of {cfg.num_steps}" if start else ""
         print(f"[train-ed] new run from the parameters of {cfg.init_from}{at} (fresh optimiser)")
     state = sharding.replicate(state, mesh)
@@ -272,10 +270,10 @@ def selection_score(metrics: dict) -> float:
 
 def served_params(state, metrics: dict | None):
     """The parameters a run serves: the EMA's where its validation EMD was the lower."""
-    ema = getattr(state, "ema_params", None)
-    if ema is None or metrics is None or "ema_emd_x10" not in metrics:
+    if not isinstance(state, EMATrainState) or metrics is None:
         return state.params
-    return ema if metrics["ema_emd_x10"] < metrics["emd_x10"] else state.params
+    # The EMA is served exactly where it is what picked the checkpoint.
+    return state.ema_params if selection_score(metrics) < metrics["emd_x10"] else state.params
 
 
 def _predictor(params, model_cfg: C.ModelConfig):
