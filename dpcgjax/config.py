@@ -304,11 +304,27 @@ def _cpu_fast() -> tuple[EDConfig, GANConfig]:
     return ed, dataclasses.replace(gan, name="cpu-fast")
 
 
+def _tables() -> tuple[EDConfig, GANConfig]:
+    # The tables' models (N-DPC and every baseline) trained from scratch on cpu-fast's recipe:
+    # the cpu widths, bfloat16 matmuls, 4 folding offsets a step (ndpc, pcn), EMA, batch 16,
+    # augmentation, warm-up then cosine; 1250 steps (20,000 samples), the paper's alpha ramp
+    # at the paper's fractions of its plan (10k / 20k / 50k of 60k steps).
+    ed, gan = _cpu_fast()
+    n = 1_250
+    ed = dataclasses.replace(
+        ed, name="tables", num_steps=n, lr=3e-4, warmup_steps=50, lr_decay_steps=n, lr_min=1e-5,
+        alpha_boundaries=(n // 6, n // 3, 5 * n // 6), alpha_values=(0.01, 0.1, 0.5, 1.0),
+        eval_every=125, n_val=64, init_from=None,
+    )  # fmt: skip
+    return ed, dataclasses.replace(gan, name="tables")
+
+
 PRESETS = {
     "paper": _paper,
     "cpu": _cpu,
     "cpu-long": _cpu_long,
     "cpu-fast": _cpu_fast,
+    "tables": _tables,
     "tiny": _tiny,
 }
 
@@ -409,7 +425,12 @@ def _classifier_tiny() -> ClassifierConfig:
     )
 
 
-CLASSIFIER_PRESETS = {"paper": ClassifierConfig, "cpu": _classifier_cpu, "tiny": _classifier_tiny}
+CLASSIFIER_PRESETS = {
+    "paper": ClassifierConfig,
+    "cpu": _classifier_cpu,
+    "tables": lambda: dataclasses.replace(_classifier_cpu(), name="tables"),  # the cpu recipe
+    "tiny": _classifier_tiny,
+}
 
 
 def classifier_preset(name: str) -> ClassifierConfig:

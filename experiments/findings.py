@@ -17,13 +17,14 @@ EXPERIMENTS = ("masking_sweep", "categories", "kitti_registration", "ablation", 
 # `--full-resolution` opts in; the report shows the conditions scored in full).
 FULL = "full_resolution"
 SPREAD = "retrain_spread"  # run on its own (a GAN retrain per seed); read where present
+CURVES = "curves"  # the encoder-decoders' budget and validation curves (`experiments.curves`)
 FULL_TAG = "@full"
 
 
 def load_results(out: pathlib.Path) -> dict[str, dict | None]:
     """{experiment: its results.json, or None where it has not run}."""
     found = {}
-    for name in EXPERIMENTS + (FULL, SPREAD):
+    for name in EXPERIMENTS + (FULL, SPREAD, CURVES):
         path = out / name / "results.json"
         found[name] = json.loads(path.read_text()) if path.exists() else None
     return found

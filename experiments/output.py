@@ -62,10 +62,15 @@ def check_settings(path: pathlib.Path, settings: dict) -> None:
             f"{path} holds results that record no settings ({SETTINGS}); pass another --out, "
             "or delete that folder to replace them"
         )
-    preset = wanted.get("config")
-    for other in sorted(path.parent.glob(f"*/{SETTINGS}")):
+    check_preset(path.parent, wanted.get("config"), besides=path)
+
+
+def check_preset(root: pathlib.Path, preset: str | None, besides: pathlib.Path | None = None):
+    """Refuses (a ValueError naming `--out`) where an experiment folder in `root` other than
+    `besides` holds results of another preset than `preset`: one results folder, one preset."""
+    for other in sorted(pathlib.Path(root).glob(f"*/{SETTINGS}")):
         theirs = json.loads(other.read_text()).get("config")
-        if other.parent != path and preset is not None and theirs not in (None, preset):
+        if other.parent != besides and preset is not None and theirs not in (None, preset):
             raise ValueError(
                 f"{other.parent} holds results of preset {theirs!r}, this run is {preset!r}; one "
                 "results folder holds one preset (the report reads them together): pass "

@@ -35,6 +35,7 @@ LABELS = {
     "dpcg": "DPCG-Net (ours)",
 }
 RATIOS = (0.3, 0.5, 0.6, 0.8)
+GRID_DECODERS = ("ndpc", "pcn")  # the decoders that fold a g x g grid per coarse point
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,11 @@ class Runs:
         if self.data:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=self.data))
         if decoder != "ndpc":
-            cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, decoder))
+            # The preset's recipe, less the folding-offset subset where a decoder folds no
+            # per-point grid (fc, folding, topnet); the bfloat16 matmuls and the EMA apply to all.
+            grid = cfg.train_grid if decoder in GRID_DECODERS else None
+            model = with_decoder(cfg.model, decoder)
+            cfg = dataclasses.replace(cfg, model=model, train_grid=grid)
             if self.baseline_steps:
                 cfg = dataclasses.replace(cfg, num_steps=self.baseline_steps)
         return cfg

@@ -13,6 +13,7 @@ from experiments.ablation import LOSS_COLUMN
 from experiments.categories import COLUMN, PAPER_ORDER
 from experiments.claims import claims
 from experiments.findings import (
+    CURVES,
     EXPERIMENTS,
     FULL,
     FULL_TAG,
@@ -235,6 +236,8 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
     at_full = full_claims(full, (found.get(FULL) or {}).get("default_chunk"))
     lines = [f"# Reproduction report (preset `{preset}`)", "", INTRO, "", "## Claims", ""]
     lines += _claims_table(verdicts, at_full, claims(PAPER)) + [""]
+    if found.get(CURVES):
+        lines += budget_section(found[CURVES]) + [""]
     for key, heading in HEADINGS.items():
         lines += [f"## {heading}", ""]
         if key in t:
@@ -248,6 +251,38 @@ def report(found: dict, preset: str) -> tuple[str, dict]:
         + "`."
     ]
     return "\n".join(lines) + "\n", verdicts | {k + FULL_TAG: v for k, v in at_full.items()}
+
+
+def budget_section(res: dict) -> list[str]:
+    """The report's section on the encoder-decoders' training (`experiments.curves`): the
+    budget, the recipe, each model's samples and wall time, and which is still improving."""
+    from experiments.curves import FIGURE, table
+
+    budget = sorted(set(res["budget"].values()))
+    same = f"{budget[0]:,} samples each" if len(budget) == 1 else "unequal budgets"
+    still = [registry.LABELS[m] for m, r in res["runs"].items() if not r["flattening"]["flat"]]
+    rule = res["rule"]
+    return [
+        "## Training budget",
+        "",
+        f"The encoder-decoders of Tables I-III trained on one recipe, {same}: {res['recipe']}.",
+        "",
+        table(res["runs"]),
+        "",
+        f"Samples and wall time are read from each run (its last step times its batch; the loop's "
+        f"logged time, validation included). Validation EMD x10 on {res['n_val']} validation "
+        f"shapes ({res['eval_points']}-point subsets), the better of raw and EMA parameters. "
+        f"A model has flattened when over the last {100 * rule['window']:g} % of its steps its "
+        f"validation EMD improves by under {100 * rule['tolerance']:g} %: "
+        + (
+            f"**still improving: {', '.join(still)}**; its rows below rank a model not yet "
+            "converged."
+            if still
+            else "every model has."
+        ),
+        "",
+        f"![validation EMD against samples seen, every model]({CURVES}/{FIGURE})",
+    ]
 
 
 def emd_line(protocol: dict | None, fidelity: bool = False) -> str:
@@ -351,8 +386,13 @@ def fidelity_line(full: dict[str, float], subset: dict | None) -> str:
 
 def write_report(out: pathlib.Path, preset: str) -> pathlib.Path:
     """Writes REPORT.md and report.json (the verdicts) into `out` from its results."""
-    text, verdicts = report(load_results(out), preset)
+    found = load_results(out)
+    text, verdicts = report(found, preset)
     out.mkdir(parents=True, exist_ok=True)
     (out / "REPORT.md").write_text(text)
-    (out / "report.json").write_text(json.dumps({"preset": preset, "claims": verdicts}, indent=2))
+    record = {"preset": preset, "claims": verdicts}
+    if found.get(CURVES):  # the encoder-decoders' samples seen and wall seconds, from the runs
+        record["budget"] = found[CURVES]["budget"]
+        record["wall_s"] = {m: r["wall_s"] for m, r in found[CURVES]["runs"].items()}
+    (out / "report.json").write_text(json.dumps(record, indent=2))
     return out / "REPORT.md"

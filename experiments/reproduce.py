@@ -21,9 +21,9 @@ import pathlib
 
 from tqdm.auto import tqdm
 
-from experiments import registry
+from experiments import output, registry
 from experiments.claims import claims
-from experiments.findings import EXPERIMENTS, load_results, ours
+from experiments.findings import CURVES, EXPERIMENTS, load_results, ours
 from experiments.report import write_report
 
 
@@ -47,6 +47,8 @@ def experiment_argv(args, name: str) -> list[str]:
         argv.append("--no-train")
     if args.baseline_steps:
         argv += ["--baseline-steps", str(args.baseline_steps)]
+    if name == CURVES:  # it reads the runs: no scoring options
+        return argv
     argv += ["--seed", str(args.seed)]
     if name != "classification":
         argv += ["--eval-points", str(args.eval_points)]
@@ -97,8 +99,11 @@ def full_variants(args) -> str:
 
 def run(args) -> dict:
     out = pathlib.Path(args.out)
+    output.check_preset(out, args.config)  # the report never mixes presets, nor relabels one
     if not args.report_only:
-        for name in tqdm(EXPERIMENTS, desc="experiments"):
+        # the encoder-decoders' budget first: it trains the missing ones, and says at once
+        # whether they have flattened
+        for name in tqdm((CURVES, *EXPERIMENTS), desc="experiments"):
             module = importlib.import_module(f"experiments.{name}")
             module.run(module.build_args(experiment_argv(args, name)))
         if args.full_resolution:
@@ -148,9 +153,18 @@ def build_args(argv=None):
         help="also score the tables' EMD at 16384 points: N-DPC and DPCG-Net in Tables I-IV, "
         "DPCG-Net's variants in V-VI (hours on 2 cores)",
     )
+    p.set_defaults(out=None)
     args = p.parse_args(argv)
+    args.out = args.out or default_out(args.config)
     registry.parse_models(args.models)  # fail before hours of work, not after
     return args
+
+
+def default_out(preset: str) -> str:
+    """Where a preset's results go unless `--out` says: `results` for `cpu` (the committed
+    report), `results/<preset>` for any other, so no other preset's run meets the committed
+    results (which `experiments.output` would refuse)."""
+    return "results" if preset == "cpu" else f"results/{preset}"
 
 
 def main(argv=None) -> None:
