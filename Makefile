@@ -1,4 +1,4 @@
-# dpcgjax: every user-facing job is a make target. Variables: CONFIG, DATA, WORKDIR, ED_WORKDIR.
+# dpcgjax: every user-facing job is a make target. Variables: CONFIG, DATA, WORKDIR, ED_WORKDIR, OUT.
 PY ?= .venv/bin/python
 CONFIG ?= cpu
 DATA ?=
@@ -12,7 +12,7 @@ REPRO_ARGS ?= --per-category 8 --eval-points 1024
 # train-gan's WORKDIR is the GAN run's when given on the command line, else runs/gan-<config>.
 GAN_DIR = $(if $(findstring command line,$(origin WORKDIR)),$(WORKDIR),$(GAN_WORKDIR))
 
-.PHONY: setup test test-fast lint bench data data-wide train-ed train-gan sweep demo reproduce
+.PHONY: setup test test-fast lint bench data data-wide train-ed train-gan sweep demo reproduce train-all plan
 
 setup:
 	python3 -m venv .venv
@@ -56,7 +56,16 @@ demo:
 	$(PY) -m dpcgjax demo
 
 reproduce:
-	$(PY) -m experiments.reproduce --config $(CONFIG) $(DATA_ARG) $(REPRO_ARGS)
+	$(PY) -m experiments.reproduce --config $(CONFIG) $(DATA_ARG) $(if $(OUT),--out $(OUT),) $(REPRO_ARGS)
+
+# Every run a preset's tables read, in order, skipping finished ones; a SIGTERM stops it with
+# the checkpoint saved and the same command goes on (docs/experiments.md).
+train-all:
+	$(PY) -m experiments.train_all --config $(CONFIG) $(DATA_ARG)
+
+# A few steps of each encoder-decoder and of the GAN, timed here, and the preset's estimate.
+plan:
+	$(PY) -m experiments.plan --config $(CONFIG) $(DATA_ARG) --gan
 
 # One call on a GPU machine (docs/gpu.md): every stage within BUDGET seconds, default 480
 # (ARGS=--dry-run: the tiny preset on this CPU). The GPU image has no .venv: python3 runs it.

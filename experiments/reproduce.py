@@ -2,9 +2,12 @@
 
     python -m experiments.reproduce [--config cpu] [--epochs E] [--kitti DIR]   (= make reproduce)
 
-Runs masking_sweep (Tables II, III, Fig. 5), categories (Table I), kitti_registration
+Runs curves (each encoder-decoder's samples, wall time and validation curve, and whether it
+has flattened), masking_sweep (Tables II, III, Fig. 5), categories (Table I), kitti_registration
 (Table IV, Fig. 7), ablation (Tables V, VI) and classification (Table VII, Fig. 8) on the same
-preset and runs (missing runs are trained on demand), then writes the report: each table with
+preset and runs (missing runs are trained on demand; `experiments.train_all` trains them all
+beforehand), then writes the report into `--out` (default `results` for `cpu`, the committed
+report, and `results/<preset>` for any other preset): each table with
 our number and the paper's side by side, and one line per table saying whether the paper's
 qualitative claim holds here, computed from the numbers. `--full-resolution` also scores
 N-DPC and DPCG-Net on the full 16384-point clouds in Tables I-III, Table IV's completion

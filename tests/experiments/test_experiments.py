@@ -18,6 +18,7 @@ from experiments import (
     categories,
     claims,
     classification,
+    curves,
     findings,
     full_resolution,
     kitti_registration,
@@ -339,7 +340,7 @@ def test_reproduce_writes_report(env):
         assert (out / name / "results.json").exists()
     # every linked figure exists
     links = [line.split("](")[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
-    assert len(links) == 5 and all((out / link).is_file() for link in links)
+    assert len(links) == 6 and all((out / link).is_file() for link in links)
     # the claims in the report are the ones computed from the written numbers
     assert set(result["claims"]) == set(paper.HEADINGS)
     for key, (verdict, _) in result["claims"].items():
@@ -349,6 +350,20 @@ def test_reproduce_writes_report(env):
     assert " / 0.845 |" in text
     # each table with an EMD (I-VI) says which EMD it uses
     assert text.count(f"exact (the optimal assignment, scipy LSA) on random {EVAL_POINTS}-") == 6
+    # the budget, read from the run: 30 steps of 4 samples, its curve beside the report
+    record = json.loads((out / "report.json").read_text())
+    ed_cfg = env.runs.ed_config()
+    assert record["budget"] == {"ned": ed_cfg.num_steps * ed_cfg.batch_size}
+    assert 0 < record["wall_s"]["ned"] < 3600
+    assert "## Training budget" in text and "120 samples each" in text
+    assert (out / "curves" / curves.FIGURE).is_file()
+    rows = [json.loads(x) for x in (env.runs.ed_dir() / "metrics.jsonl").read_text().splitlines()]
+    final = [r["emd_x10"] for r in rows if r["split"] == "val"][-1]  # the tiny preset has no EMA
+    assert "| N-DPC | 120 | 30 |" in text and f"| {final:.3f} (step 30) |" in text
+    # run again with every run present: the same report, byte for byte
+    before = {p: (out / p).read_bytes() for p in ("REPORT.md", "report.json")}
+    reproduce.run(reproduce.build_args(argv))
+    assert {p: (out / p).read_bytes() for p in before} == before
 
 
 def test_report_states_each_tables_emd():
@@ -591,3 +606,46 @@ def test_report_puts_the_variants_full_cloud_rows_in_tables_v_and_vi():
             key = full_resolution.model_of(v["feature_loss"], v["chunk"], 128)
             v[cond] = conditions[cond][key]["subset"]["mean"]
     assert report.retrain_line(found, "V") is None and report.retrain_line(found, "VI") is None
+
+
+@pytest.mark.slow
+def test_train_all_resumes_after_sigterm_and_curves_read_the_run(env, capsys):
+    import os
+    import signal
+    import threading
+    import time
+
+    from experiments import train_all
+
+    base = ["--config", "tiny", "--runs", str(env.runs.root), "--data", str(env.root)]
+    argv = base + ["--baseline-steps", "200", "--jobs", "ed-fc"]
+    runs = dataclasses.replace(env.runs, baseline_steps=200)
+    metrics = runs.ed_dir("fc") / "metrics.jsonl"
+
+    def stop_once_training():  # SIGTERM as `kill` sends it, once the first rows are logged
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            if metrics.exists() and metrics.read_text().count('"train"') >= 2:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.05)
+
+    threading.Thread(target=stop_once_training, daemon=True).start()
+    with pytest.raises(SystemExit) as e:
+        train_all.run(train_all.build_args(argv))
+    assert e.value.code == 128 + signal.SIGTERM
+    assert "interrupted in ed-fc" in capsys.readouterr().err
+    job = train_all.select(train_all.jobs(runs), "ed-fc")[0]
+    assert train_all.status(job).startswith("resumes after step")
+    result = train_all.run(train_all.build_args(argv))  # the same command goes on
+    assert result["left"] == [] and set(result["trained"]) == {"ed-fc"}
+    rows = [json.loads(x) for x in metrics.read_text().splitlines()]
+    train_steps = [r["step"] for r in rows if r["split"] == "train"]
+    assert train_steps == sorted(set(train_steps)) and train_steps[-1] == 200
+    assert train_all.run(train_all.build_args(argv))["trained"] == {}  # finished: skipped
+    out = env.tmp / "curves-fc"
+    more = ["--baseline-steps", "200", "--models", "fc,ned", "--out", str(out)]
+    data = curves.run(curves.build_args(base + more))
+    assert data["budget"] == {"fc": 200 * 4, "ned": 30 * 4}
+    assert [p["step"] for p in data["runs"]["fc"]["curve"]][-1] == 200
+    assert (out / "curves" / curves.FIGURE).is_file()
