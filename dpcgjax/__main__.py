@@ -131,8 +131,7 @@ def cmd_demo(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from dpcgjax.train.ed import load_ed
-    from dpcgjax.train.gan import load_gan
+    from dpcgjax.runs import load_ed, load_gan
     from dpcgjax.weights_format import save_weights
 
     out = pathlib.Path(args.out)

@@ -3,8 +3,9 @@ written back as runs.
 
 `load_models` reads a weights file (a shipped name or a path), a GAN run (its ED run found
 through `ed.json`) or an encoder-decoder run into (ed_params, ed_cfg, g_params, gan_cfg);
-`weights_to_runs` is the inverse of `dpcgjax export-weights`. Above the trainers (a run's
-restore target is its trainer's state), below the API.
+`weights_to_runs` is the inverse of `dpcgjax export-weights`; `load_ed`, `load_ed_state` and
+`load_gan` read one run. Below the trainers and the API: a run's restore target is its model's
+state (`dpcgjax.train.states`), never a trainer.
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ import jax
 
 from dpcgjax import config as C
 from dpcgjax.train import loop
-from dpcgjax.train.ed import create_train_state, load_ed
-from dpcgjax.train.gan import create_gan_state, load_gan, pairs_per_step
+from dpcgjax.train.states import create_gan_state, create_train_state, pairs_per_step
+from dpcgjax.train.states import load_ed as load_ed
+from dpcgjax.train.states import load_ed_state as load_ed_state
+from dpcgjax.train.states import load_gan as load_gan
+from dpcgjax.train.states import read_ed_config as read_ed_config
 from dpcgjax.weights_format import load_weights, resolve_checkpoint
 
 

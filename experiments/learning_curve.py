@@ -23,7 +23,7 @@ from dpcgjax.train import loop
 
 
 def run_config(run: pathlib.Path) -> C.EDConfig:
-    from dpcgjax.train.ed import read_config
+    from dpcgjax.runs import read_ed_config as read_config
 
     return read_config(json.loads((run / "config.json").read_text()))
 
@@ -82,7 +82,7 @@ def curve(run: pathlib.Path, cfg: C.EDConfig, start_samples: int) -> list[dict]:
 
 def checkpoint_points(run: pathlib.Path, ref: C.EDConfig, start_samples: int) -> list[dict]:
     """The run's best and latest checkpoints scored on `ref`'s validation items."""
-    from dpcgjax.train.ed import load_ed_state
+    from dpcgjax.runs import load_ed_state
 
     out = []
     for which in ("best", "latest"):
@@ -189,7 +189,7 @@ def main(argv=None) -> None:
 
 def _best_step(run: pathlib.Path) -> int:
     """The step of the run's best checkpoint (where a later stage's --init-from starts)."""
-    from dpcgjax.train.ed import load_ed_state
+    from dpcgjax.runs import load_ed_state
 
     return int(load_ed_state(run, "best")[0].step)
 

@@ -139,7 +139,7 @@ def spent_seconds(workdir: pathlib.Path) -> float:
 
 
 def run(args) -> dict:
-    from dpcgjax.train.ed import load_ed
+    from dpcgjax.runs import load_ed
     from experiments.learning_curve import start_point, validation_score
 
     base, _ = C.preset(args.config)

@@ -214,8 +214,7 @@ def predictor(
     runs: Runs, model: str, train_missing: bool = True, gan_dir: pathlib.Path | None = None
 ) -> tuple[Callable, int]:
     """(predict [B, n_input, 3] -> dense [B, K, 3], n_input) for one of MODELS."""
-    from dpcgjax.train.ed import load_ed
-    from dpcgjax.train.gan import load_gan
+    from dpcgjax.runs import load_ed, load_gan
 
     decoder = {"ned": "ndpc", "dpcg": "ndpc"}.get(model, model)
     ed_params, ed_cfg = load_ed(ensure_ed(runs, decoder, train_missing))

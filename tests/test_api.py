@@ -73,8 +73,7 @@ def tiny_weights():
     import jax
 
     from dpcgjax import config as C
-    from dpcgjax.train.ed import create_train_state
-    from dpcgjax.train.gan import create_gan_state
+    from dpcgjax.train.states import create_gan_state, create_train_state
 
     ed_cfg, gan_cfg = C.preset("tiny")
     ed_params = create_train_state(ed_cfg, jax.random.key(0)).params
@@ -136,9 +135,7 @@ def test_weights_back_to_runs(tmp_path, tiny_weights):
     """A weights file written back as runs restores the same parameters and completes alike."""
     import jax
 
-    from dpcgjax.runs import weights_to_runs
-    from dpcgjax.train.ed import load_ed
-    from dpcgjax.train.gan import load_gan
+    from dpcgjax.runs import load_ed, load_gan, weights_to_runs
 
     ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
     path = save_weights(tmp_path / "w.npz", ed_params, ed_cfg, g_params, gan_cfg, dtype=np.float32)

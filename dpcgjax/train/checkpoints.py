@@ -26,6 +26,7 @@ class Checkpoints:
     keep: int = 3
     # the workdir's lock while a run trains here: `open_run` sets it, `close` releases it
     lock: WorkdirLock | None = dataclasses.field(default=None, init=False, repr=False)
+    _closed: bool = dataclasses.field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         self.workdir = pathlib.Path(self.workdir).absolute()
@@ -95,7 +96,11 @@ class Checkpoints:
         return out["state"], dict(out["meta"])
 
     def close(self) -> None:
-        """Closes both managers and releases the workdir lock that `open_run` took, if any."""
+        """Closes both managers and releases the workdir lock that `open_run` took, if any.
+        A second call does nothing."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             self.latest.wait_until_finished()
             self.best.wait_until_finished()

@@ -4,7 +4,7 @@ The paper trains the classifier on the ground truths of ShapeNet (PCN's training
 then classifies partial clouds and completions. Here: complete clouds of the train split,
 a fresh random subset of ``n_points`` per model per step, light augmentation (PCN data is
 canonically aligned, so no rotations: an isotropic scale and clipped Gaussian jitter), Adam
-with PointNet's staircase decay, a jitted step and the shared step loop of `train.loop`.
+with PointNet's staircase decay, a jitted step and the shared trainer of `train.trainer`.
 
 `train_classifier(cfg, root, workdir)` is the notebook entry point; `python -m
 dpcgjax.train.classifier` only parses flags.
@@ -18,7 +18,6 @@ import functools
 import json
 import pathlib
 import tempfile
-import time
 from collections.abc import Iterator, Sequence
 
 import chex
@@ -34,7 +33,7 @@ from dpcgjax.config import ClassifierConfig
 from dpcgjax.data.pcn import CATEGORIES, PackedSplit, load_packed
 from dpcgjax.data.pipeline import epoch_order, resample
 from dpcgjax.models.classifier import PointNetClassifier
-from dpcgjax.train import loop
+from dpcgjax.train import flags, loop, sharding, trainer
 
 PRESETS = C.CLASSIFIER_PRESETS
 preset = C.classifier_preset
@@ -282,7 +281,10 @@ def confusion_matrix(
 
 
 def train_classifier(
-    cfg: ClassifierConfig, root: str | pathlib.Path, workdir: str | pathlib.Path | None = None
+    cfg: ClassifierConfig,
+    root: str | pathlib.Path,
+    workdir: str | pathlib.Path | None = None,
+    time_limit_s: float | None = None,
 ):
     """Trains the classifier on the complete clouds of ``root``'s train split.
 
@@ -292,6 +294,8 @@ def train_classifier(
       workdir: checkpoints, ``metrics.jsonl``, ``config.json`` and ``summary.json`` go here.
         A finished run there is reloaded instead of retrained; an unfinished one resumes.
         None: train in a temporary folder that is removed afterwards.
+      time_limit_s: stop (evaluated and saved) once that many seconds of steps are spent; the
+        metrics then say ``stopped``, and calling again goes on.
 
     Returns:
       ``(params, metrics)``; metrics: ``step``, ``train_loss``, ``train_accuracy`` (the last
@@ -304,8 +308,10 @@ def train_classifier(
     """
     if workdir is None:
         with tempfile.TemporaryDirectory(prefix="dpcgjax-classifier-") as tmp:
-            return _train(cfg, pathlib.Path(root), pathlib.Path(tmp))
-    return _train(cfg, pathlib.Path(root), pathlib.Path(workdir))
+            return train_classifier(cfg, root, tmp, time_limit_s)
+    task = ClassifierTask(pathlib.Path(root), pathlib.Path(workdir))
+    out = trainer.run(task, cfg, workdir, time_limit_s=time_limit_s)
+    return out.state.params, dict(out.summary, reloaded=out.reloaded)
 
 
 def _eval_items(root: pathlib.Path, cfg: ClassifierConfig):
@@ -317,63 +323,71 @@ def _eval_items(root: pathlib.Path, cfg: ClassifierConfig):
     return packed.complete[models], packed.labels[models]
 
 
-def _train(cfg: ClassifierConfig, root: pathlib.Path, workdir: pathlib.Path):
-    summary_path = workdir / "summary.json"
-    state = create_train_state(cfg, jax.random.key(cfg.seed))
-    run = loop.open_run(workdir, cfg, state, read_config=read_config, extends=("steps",))
-    ckpts, state, start, log = run.ckpts, run.state, run.start, run.log
-    if start >= cfg.steps and summary_path.exists():
-        ckpts.close()
-        return state.params, dict(json.loads(summary_path.read_text()), reloaded=True)
+class ClassifierTask:
+    """The classifier as a `trainer.Task`: cross-entropy on the complete clouds of the train
+    split, scored by the accuracy on ``cfg.eval_split``. A finished run is reloaded."""
 
-    train = load_packed(root, "train")
-    models = training_models(train)
-    items = _eval_items(root, cfg)
+    kind = "classifier"
+    extends = ("steps",)
+    curves = {"train": ["loss"], "val": ["accuracy"]}
+    reload_at: int | None = None  # the config's step count, once `sidecars` has seen it
 
-    def evaluate(s, step):
-        if items is None:
+    def __init__(self, root: pathlib.Path, workdir: pathlib.Path):
+        self.root, self.workdir = root, workdir
+
+    def read_config(self, d: dict) -> ClassifierConfig:
+        return read_config(d)
+
+    def sidecars(self, cfg: ClassifierConfig, workdir: pathlib.Path) -> dict:
+        self.reload_at = cfg.steps
+        return {}
+
+    def initial_state(self, cfg: ClassifierConfig):
+        return create_train_state(cfg, jax.random.key(cfg.seed))
+
+    def setup(self, cfg: ClassifierConfig, state, start: int) -> trainer.Plan:
+        self.cfg = cfg
+        self.train = load_packed(self.root, "train")
+        self.models = training_models(self.train)
+        self.items = _eval_items(self.root, cfg)
+        meta = {
+            "kind": "classifier",
+            "config": dataclasses.asdict(cfg),
+            "data_root": str(self.root),
+        }
+        return trainer.Plan(state, start, cfg.steps, meta, batch_rows=cfg.batch_size)
+
+    def make_step(self):
+        return make_train_step(self.cfg)
+
+    def batches(self, start: int) -> Iterator[dict]:
+        return _batches(self.train, self.models, self.cfg, start)
+
+    def evaluate(self, s, step: int) -> tuple[dict, float]:
+        if self.items is None:
             return {}, 0.0
+        cfg = self.cfg
         acc = accuracy(
-            s.params, *items, n_points=cfg.n_points, batch_size=cfg.batch_size, seed=cfg.seed
+            s.params, *self.items, n_points=cfg.n_points, batch_size=cfg.batch_size, seed=cfg.seed
         )
         return {"accuracy": acc}, 1.0 - acc
 
-    spec = loop.LoopSpec(
-        num_steps=cfg.steps,
-        batch_size=cfg.batch_size,
-        ckpt_every=cfg.ckpt_every,
-        eval_every=cfg.eval_every,
-        meta={"kind": "classifier", "config": dataclasses.asdict(cfg), "data_root": str(root)},
-        postfix=lambda m: {"loss": f"{m['loss']:.3f}", "acc": f"{m['accuracy']:.2f}"},
-        desc=f"train-classifier[{cfg.name}]",
-    )
-    t0 = time.perf_counter()
-    state = loop.run_loop(
-        spec,
-        state,
-        start,
-        make_train_step(cfg),
-        _batches(train, models, cfg, start),
-        evaluate,
-        ckpts,
-        log,
-    )
-    wall = time.perf_counter() - t0
-    ckpts.close()
-    rows = loop.read_metrics(workdir / "metrics.jsonl")
-    last_train = ([r for r in rows if r["split"] == "train"] or [{}])[-1]
-    last_eval = ([r for r in rows if r["split"] == "val"] or [{}])[-1]
-    metrics = {
-        "step": int(state.step),
-        "train_loss": last_train.get("loss"),
-        "train_accuracy": last_train.get("accuracy"),
-        "eval_accuracy": last_eval.get("accuracy"),
-        "eval_split": cfg.eval_split,
-        "wall_s": wall,
-        "train_models": int(len(models)),
-    }
-    loop.write_text_atomic(summary_path, json.dumps(metrics, indent=2))
-    return state.params, dict(metrics, reloaded=False)
+    def postfix(self, m: dict) -> dict:
+        return {"loss": f"{m['loss']:.3f}", "acc": f"{m['accuracy']:.2f}"}
+
+    def summary(self, state, wall_s: float) -> dict:
+        rows = loop.read_metrics(self.workdir / "metrics.jsonl")
+        last_train = ([r for r in rows if r["split"] == "train"] or [{}])[-1]
+        last_eval = ([r for r in rows if r["split"] == "val"] or [{}])[-1]
+        return {
+            "step": int(state.step),
+            "train_loss": last_train.get("loss"),
+            "train_accuracy": last_train.get("accuracy"),
+            "eval_accuracy": last_eval.get("accuracy"),
+            "eval_split": self.cfg.eval_split,
+            "wall_s": wall_s,
+            "train_models": int(len(self.models)),
+        }
 
 
 def load_classifier(workdir: str | pathlib.Path):
@@ -396,6 +410,17 @@ def read_config(d: dict) -> ClassifierConfig:
     )
 
 
+# Command-line flags that override one ClassifierConfig field each.
+OVERRIDES = (
+    flags.Override(
+        "--steps",
+        "steps",
+        flags.count(1),
+        "override the preset's number of steps (may only grow on resume)",
+    ),
+)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(
         description="Train the PointNet classifier of the paper's Table VII."
@@ -406,30 +431,23 @@ def main(argv=None) -> None:
         default=None,
         help="dataset root in PCN layout (default: the embedded synthetic set)",
     )
-    p.add_argument("--workdir", default=None, help="default: runs/classifier-<config>")
-    p.add_argument(
-        "--steps",
-        type=loop.positive_int,
-        default=None,
-        help="override the preset's number of steps (may only grow on resume)",
-    )
+    flags.add_run_flags(p, "runs/classifier-<config>")
+    flags.add_overrides(p, OVERRIDES)
     args = p.parse_args(argv)
-    cfg = preset(args.config)
-    if args.steps is not None:
-        cfg = dataclasses.replace(cfg, steps=args.steps)
+    cfg = flags.apply_overrides(preset(args.config), args, OVERRIDES, p)
+    sharding.initialize(args.distributed)
     workdir = args.workdir or f"runs/classifier-{args.config}"
 
     def body():
-        loop.lock_early(workdir)  # a busy workdir is reported before data or model is built
         if args.data is None:
             from dpcgjax.data.build import ensure_dataset
 
             root = ensure_dataset()
         else:
             root = pathlib.Path(args.data).absolute()
-        return train_classifier(cfg, root, workdir)
+        return train_classifier(cfg, root, workdir, flags.time_limit_s(args))
 
-    _, metrics = loop.cli(body, workdir, "train-classifier")
+    _, metrics = trainer.command("train-classifier", workdir, body)
     print(json.dumps(metrics, indent=2))
 
 

@@ -8,12 +8,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pathlib
-import time
 from collections.abc import Iterator
 from functools import partial
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +26,15 @@ from dpcgjax.data.pipeline import batch_iterator
 from dpcgjax.data.splits import resolve_data, validation_items
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.completion import ed_loss
-from dpcgjax.models.autoencoder import AutoEncoder
-from dpcgjax.train import loop, sharding
+from dpcgjax.train import flags, loop, sharding, trainer
+from dpcgjax.train.states import (
+    EMATrainState,
+    copy_tree,
+    create_train_state,
+    load_ed,
+    selection_score,
+)
+from dpcgjax.train.states import read_ed_config as read_config
 from dpcgjax.weights_format import load_weights, resolve_checkpoint
 
 
@@ -45,40 +49,9 @@ def alpha_schedule(cfg: C.EDConfig) -> optax.Schedule:
     return schedule
 
 
-class EMATrainState(train_state.TrainState):
-    """A TrainState that also carries an exponential moving average of its parameters."""
-
-    ema_params: Any = None
-
-
 def ema_update(ema, params, decay: float):
     """ema <- decay * ema + (1 - decay) * params, leaf by leaf."""
     return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
-
-
-def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainState:
-    """Adam on the schedule of `cfg`; an `EMATrainState` when `cfg.ema_decay` is set."""
-    model = AutoEncoder(cfg.model)
-    dummy = jnp.zeros((1, cfg.data.n_input, 3), jnp.float32)
-    params = model.init(rng, dummy)["params"]
-    lr = loop.lr_schedule(
-        cfg.lr,
-        cfg.lr_decay_steps,
-        cfg.lr_decay_rate,
-        kind=cfg.lr_kind,
-        warmup_steps=cfg.warmup_steps,
-        lr_min=cfg.lr_min,
-    )
-    if cfg.ema_decay is None:
-        return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
-    return EMATrainState.create(
-        apply_fn=model.apply, params=params, tx=optax.adam(lr), ema_params=_copy(params)
-    )
-
-
-def _copy(tree):
-    # Separate buffers: the train step donates the state, and a buffer cannot be donated twice.
-    return jax.tree.map(jnp.copy, tree)
 
 
 def make_train_step(cfg: C.EDConfig, knn_backend: str = "auto"):
@@ -152,83 +125,74 @@ def eval_config(cfg: C.EDConfig) -> EvalConfig:
     )
 
 
+class EDTask:
+    """The encoder-decoder as a `trainer.Task`: eq. 1 on the batches of `batches_from`,
+    validated (raw and EMA parameters) on the config's validation items."""
+
+    kind = "ed"
+    extends = ("num_steps",)
+    curves = {
+        "train": ["loss", "emd_coarse", "cd_dense"],
+        "val": ["emd_x10", "cd_paper_x1e3", "ema_emd_x10", "ema_cd_paper_x1e3"],
+    }
+    reload_at = None
+    read_config = staticmethod(read_config)
+
+    def sidecars(self, cfg: C.EDConfig, workdir: pathlib.Path) -> dict:
+        return {}
+
+    def initial_state(self, cfg: C.EDConfig):
+        return create_train_state(cfg, jax.random.key(cfg.seed))
+
+    def setup(self, cfg: C.EDConfig, state, start: int) -> trainer.Plan:
+        self.cfg = cfg
+        root = resolve_data(cfg)
+        self.train = load_packed(root, "train")
+        self.val_items = validation_items(load_packed(root, "val"), cfg.n_val, cfg.seed)
+        self.ecfg = eval_config(cfg)
+        self.last = {}  # the loop's evaluation of the final step is the run's final evaluation
+        if start == 0 and cfg.init_from:
+            state = with_params(state, init_params(cfg.init_from, state.params))
+            if cfg.start_step:
+                # Continues a planned run: the schedules and batches go on from start_step.
+                start = cfg.start_step
+                state = state.replace(step=jnp.asarray(start, jnp.int32))
+            at = f" at step {start} of {cfg.num_steps}" if start else ""
+            print(
+                f"[train-ed] new run from the parameters of {cfg.init_from}{at} (fresh optimiser)"
+            )
+        meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
+        return trainer.Plan(state, start, cfg.num_steps, meta, batch_rows=cfg.batch_size)
+
+    def make_step(self):
+        return make_train_step(self.cfg)
+
+    def batches(self, start: int) -> Iterator[dict]:
+        return batches_from(self.train, self.cfg, start)
+
+    def evaluate(self, state, step: int) -> tuple[dict, float]:
+        m = validate(state, self.cfg, self.val_items, self.ecfg)
+        self.last = {"step": step, "metrics": m}
+        return m, selection_score(m)
+
+    def postfix(self, m: dict) -> dict:
+        return {"loss": f"{m['loss']:.4f}", "alpha": f"{m['alpha']:.2f}"}
+
+    def summary(self, state, wall_s: float) -> dict:
+        if self.last.get("step") == int(state.step):
+            final = self.last["metrics"]
+        else:  # a finished run, re-opened: the loop ran no step
+            final = validate(state, self.cfg, self.val_items, self.ecfg)
+        return {"step": int(state.step), "wall_s": wall_s, "val": final}
+
+
 def train_and_evaluate(
     cfg: C.EDConfig, workdir: str | pathlib.Path, time_limit_s: float | None = None
 ) -> dict:
     """Trains (or resumes) the encoder-decoder in `workdir`; returns the summary (step, wall
     seconds, the final validation metrics). With `time_limit_s`, the run stops (evaluated
     and saved) once that many seconds of training are spent; calling again goes on."""
-    workdir = pathlib.Path(workdir)
-    run = loop.open_run(
-        workdir,
-        cfg,
-        create_train_state(cfg, jax.random.key(cfg.seed)),
-        read_config=read_config,
-        extends=("num_steps",),
-        desc="train-ed",
-    )
-    ckpts, start, log = run.ckpts, run.start, run.log
-    root = resolve_data(cfg)
-    train = load_packed(root, "train")
-    val = load_packed(root, "val")
-    val_items = validation_items(val, cfg.n_val, cfg.seed)
-
-    mesh = sharding.data_mesh()
-    sharding.check_batch_size(cfg.batch_size, mesh)
-    state = run.state
-    if start == 0 and cfg.init_from:
-        state = with_params(state, init_params(cfg.init_from, state.params))
-        if cfg.start_step:
-            # Continues a planned run: the schedules and batches go on from start_step.
-            start = cfg.start_step
-            state = state.replace(step=jnp.asarray(start, jnp.int32))
-        at = f" at step {start} of {cfg.num_steps}" if start else ""
-        print(f"[train-ed] new run from the parameters of {cfg.init_from}{at} (fresh optimiser)")
-    state = sharding.replicate(state, mesh)
-    meta = {"kind": "ed", "config": C.to_dict(cfg), "data_root": str(root)}
-
-    step_fn = make_train_step(cfg)
-    ecfg = eval_config(cfg)
-
-    last = {}  # the loop's evaluation of the final step is the run's final evaluation
-
-    def do_eval(s, step):
-        m = validate(s, cfg, val_items, ecfg)
-        last.update(step=step, metrics=m)
-        return m, selection_score(m)
-
-    spec = loop.LoopSpec(
-        num_steps=cfg.num_steps,
-        batch_size=cfg.batch_size,
-        ckpt_every=cfg.ckpt_every,
-        eval_every=cfg.eval_every,
-        meta=meta,
-        postfix=lambda m: {"loss": f"{m['loss']:.4f}", "alpha": f"{m['alpha']:.2f}"},
-        desc=f"train-ed[{cfg.name}]",
-        time_limit_s=time_limit_s,
-    )
-    t0 = time.perf_counter()
-    batches = (sharding.shard_batch(b, mesh) for b in batches_from(train, cfg, start))
-    state = loop.run_loop(spec, state, start, step_fn, batches, do_eval, ckpts, log)
-    wall = time.perf_counter() - t0
-    if last.get("step") == int(state.step):
-        final = last["metrics"]
-    else:  # a finished run, re-opened: the loop ran no step
-        final = validate(state, cfg, val_items, ecfg)
-    ckpts.close()
-    loop.plot_curves(
-        workdir / "metrics.jsonl",
-        workdir / "curves.png",
-        {
-            "train": ["loss", "emd_coarse", "cd_dense"],
-            "val": ["emd_x10", "cd_paper_x1e3", "ema_emd_x10", "ema_cd_paper_x1e3"],
-        },
-    )
-    summary = {"step": int(state.step), "wall_s": wall, "val": final}
-    if summary["step"] < cfg.num_steps:
-        summary["stopped"] = f"time limit ({time_limit_s:g} s) at step {summary['step']}"
-    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return trainer.run(EDTask(), cfg, workdir, time_limit_s=time_limit_s).summary
 
 
 def init_params(name_or_path: str, like):
@@ -251,7 +215,9 @@ def init_params(name_or_path: str, like):
 def with_params(state, params):
     """`state` with new parameters (and its EMA restarted at them)."""
     state = state.replace(params=params)
-    return state.replace(ema_params=_copy(params)) if isinstance(state, EMATrainState) else state
+    if isinstance(state, EMATrainState):
+        return state.replace(ema_params=copy_tree(params))
+    return state
 
 
 def validate(state, cfg: C.EDConfig, val_items, ecfg: EvalConfig) -> dict:
@@ -263,59 +229,58 @@ def validate(state, cfg: C.EDConfig, val_items, ecfg: EvalConfig) -> dict:
     return m
 
 
-def selection_score(metrics: dict) -> float:
-    """The validation EMD that picks the best checkpoint: the better of raw and EMA."""
-    return min(metrics["emd_x10"], metrics.get("ema_emd_x10", float("inf")))
-
-
-def served_params(state, metrics: dict | None):
-    """The parameters a run serves: the EMA's where its validation EMD was the lower."""
-    if not isinstance(state, EMATrainState) or metrics is None:
-        return state.params
-    # The EMA is served exactly where it is what picked the checkpoint.
-    return state.ema_params if selection_score(metrics) < metrics["emd_x10"] else state.params
-
-
 def _predictor(params, model_cfg: C.ModelConfig):
     return lambda points: complete_batch(params, None, points, model_cfg=model_cfg)["dense"]
 
 
-def read_config(d: dict) -> C.EDConfig:
-    return C.from_dict(C.EDConfig, d)
+# Command-line flags that override one EDConfig field each.
+OVERRIDES = (
+    flags.Override(
+        "--steps",
+        "num_steps",
+        flags.count(1),
+        "override the preset's number of steps (may only grow on resume)",
+    ),
+    flags.Override(
+        "--lr-decay-steps",
+        "lr_decay_steps",
+        flags.count(1),
+        "override where the cosine decay ends (or the staircase period); a new run's setting",
+        metavar="N",
+    ),
+    flags.Override("--lr", "lr", flags.positive, "override the peak learning rate"),
+    flags.Override("--batch-size", "batch_size", flags.count(1), "override the batch size"),
+    flags.Override(
+        "--train-grid",
+        "train_grid",
+        flags.count(1),
+        "training only: fold a random K of the g^2 grid offsets per step (the shipped "
+        "model folds all); a new run's setting",
+        metavar="K",
+    ),
+    flags.Override(
+        "--init-from",
+        "init_from",
+        str,
+        "start a new run from saved parameters (shipped weights name, .npz, or a run folder), "
+        "with a fresh optimiser; ignored when the workdir resumes",
+        metavar="NAME_OR_PATH",
+    ),
+    flags.Override(
+        "--start-step",
+        "start_step",
+        flags.count(0),
+        "with --init-from: go on with the preset's plan at step S (the weights' own step), "
+        "so its schedules continue instead of restarting",
+        metavar="S",
+    ),
+)
 
 
-def load_ed_state(workdir: str | pathlib.Path, which: str = "best"):
-    """(TrainState, EDConfig) of a trained encoder-decoder run; `which` is "best" or "latest"."""
-    return loop.load_run(
-        workdir,
-        read_config,
-        lambda c: create_train_state(c, jax.random.key(0)),
-        which=which,
-        what="an encoder-decoder run",
-        hint="run `make train-ed` first",
-    )
-
-
-def load_ed(workdir: str | pathlib.Path, which: str = "best"):
-    """(params, EDConfig) of a trained encoder-decoder run: with an EMA, the better of the raw
-    and averaged parameters by that checkpoint's validation."""
-    state, cfg = load_ed_state(workdir, which)
-    return served_params(state, validation_at(workdir, int(state.step))), cfg
-
-
-def validation_at(workdir: str | pathlib.Path, step: int) -> dict | None:
-    """The validation row the run logged at `step` (None if there is none)."""
-    path = pathlib.Path(workdir) / "metrics.jsonl"
-    if not path.exists():
-        return None
-    rows = loop.read_metrics(path, drop_torn=True)
-    return next((r for r in rows if r.get("split") == "val" and r.get("step") == step), None)
-
-
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description="Train the DPCG-Net encoder-decoder (N-DPC), eq. 1.")
     p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
-    p.add_argument("--workdir", default=None, help="default: runs/ed-<config>")
+    flags.add_run_flags(p, "runs/ed-<config>")
     p.add_argument(
         "--data",
         default=None,
@@ -328,114 +293,49 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="train a baseline decoder instead of N-DPC",
     )
     p.add_argument(
-        "--steps",
-        type=loop.positive_int,
-        default=None,
-        help="override the preset's number of steps (may only grow on resume)",
-    )
-    p.add_argument(
-        "--lr-decay-steps",
-        type=loop.positive_int,
-        default=None,
-        metavar="N",
-        help="override where the cosine decay ends (or the staircase period); a new run's setting",
-    )
-    p.add_argument("--lr", type=float, default=None, help="override the peak learning rate")
-    p.add_argument(
         "--alpha",
-        type=float,
+        type=flags.positive,
         default=None,
         help="a constant eq. 1 alpha (the dense CD's weight) instead of the preset's schedule; "
         "a new run's setting",
     )
-    p.add_argument(
-        "--batch-size", type=loop.positive_int, default=None, help="override the batch size"
-    )
-    p.add_argument(
-        "--train-grid",
-        type=int,
-        default=None,
-        metavar="K",
-        help="training only: fold a random K of the g^2 grid offsets per step (the shipped "
-        "model folds all); a new run's setting",
-    )
-    p.add_argument(
-        "--init-from",
-        default=None,
-        metavar="NAME_OR_PATH",
-        help="start a new run from saved parameters (shipped weights name, .npz, or a run folder), "
-        "with a fresh optimiser; ignored when the workdir resumes",
-    )
-    p.add_argument(
-        "--start-step",
-        type=int,
-        default=None,
-        metavar="S",
-        help="with --init-from: go on with the preset's plan at step S (the weights' own step), "
-        "so its schedules continue instead of restarting",
-    )
-    p.add_argument(
-        "--max-minutes",
-        type=float,
-        default=None,
-        metavar="M",
-        help="end the run after M minutes of training (evaluated and saved); re-running "
-        "the same command goes on",
-    )
-    p.add_argument(
-        "--distributed",
-        action="store_true",
-        help="multi-host: call jax.distributed.initialize() first",
-    )
-    args = p.parse_args(argv)
-    for flag in ("max_minutes", "lr", "alpha", "batch_size", "train_grid"):
-        if (v := getattr(args, flag)) is not None and v <= 0:
-            p.error(f"--{flag.replace('_', '-')} must be > 0, got {v:g}")
-    return args
+    flags.add_overrides(p, OVERRIDES)
+    return p
 
 
-# Command-line flags that override one EDConfig field each: flag dest -> field.
-FIELD_FLAGS = {
-    "steps": "num_steps",
-    "lr_decay_steps": "lr_decay_steps",
-    "lr": "lr",
-    "batch_size": "batch_size",
-    "train_grid": "train_grid",
-    "init_from": "init_from",
-    "start_step": "start_step",
-}
+def parse_args(argv=None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
-def config_from_args(args: argparse.Namespace) -> C.EDConfig:
-    """The preset with the command line's overrides."""
+def config_from_args(
+    args: argparse.Namespace, parser: argparse.ArgumentParser | None = None
+) -> C.EDConfig:
+    """The preset with the command line's overrides (a value the config refuses: one line
+    through `parser`)."""
     cfg, _ = C.preset(args.config)
+    extra = {}
     if args.data is not None:  # absolute: a GAN run started elsewhere finds the same data
         root = str(pathlib.Path(args.data).absolute())
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=root))
-    if args.decoder:
+        extra["data"] = dataclasses.replace(cfg.data, root=root)
+    if args.decoder is not None:
         from dpcgjax.models.baselines import with_decoder
 
-        cfg = dataclasses.replace(cfg, model=with_decoder(cfg.model, args.decoder))
-    changes = {
-        field: v for flag, field in FIELD_FLAGS.items() if (v := getattr(args, flag)) is not None
-    }
+        extra["model"] = with_decoder(cfg.model, args.decoder)
     if args.alpha is not None:
-        changes.update(alpha_boundaries=(), alpha_values=(args.alpha,))
-    return dataclasses.replace(cfg, **changes)
+        extra.update(alpha_boundaries=(), alpha_values=(args.alpha,))
+    return flags.apply_overrides(cfg, args, OVERRIDES, parser, **extra)
 
 
 def main(argv=None) -> None:
-    args = parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    cfg = config_from_args(args, parser)
     sharding.initialize(args.distributed)
-    cfg = config_from_args(args)
     workdir = args.workdir or f"runs/ed-{args.config}"
-    limit = None if args.max_minutes is None else 60 * args.max_minutes
 
-    def body():
-        loop.lock_early(workdir)  # a busy workdir is reported before the model is built
-        return train_and_evaluate(cfg, workdir, limit)
-
-    summary = loop.cli(body, workdir, "train-ed")
+    summary = trainer.command(
+        "train-ed", workdir, lambda: train_and_evaluate(cfg, workdir, flags.time_limit_s(args))
+    )
     v = summary["val"]
     done = "stopped" if "stopped" in summary else "done"
     print(

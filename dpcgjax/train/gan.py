@@ -19,12 +19,9 @@ import time
 from collections.abc import Iterator
 from functools import partial
 
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from flax.training import train_state
 
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, encode, map_batches
@@ -34,30 +31,16 @@ from dpcgjax.data.pipeline import resample
 from dpcgjax.data.splits import resolve_data, validation_items
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, generator_loss
-from dpcgjax.models.discriminator import Discriminator
 from dpcgjax.models.generator import Generator
-from dpcgjax.train import loop, sharding
-from dpcgjax.train.ed import load_ed
-
-
-class GANState(flax.struct.PyTreeNode):
-    g: train_state.TrainState
-    d: train_state.TrainState
-    step: jnp.ndarray
-
-
-def create_gan_state(cfg: C.GANConfig, dim: int, rng: jax.Array) -> GANState:
-    kg, kd = jax.random.split(rng)
-    gen, disc = Generator(cfg, dim), Discriminator(cfg)
-    x = jnp.zeros((1, dim), jnp.float32)
-    g_params = gen.init(kg, x)["params"]
-    d_params = disc.init(kd, x, x)["params"]
-    tx = lambda: optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)  # paper IV-A2
-    return GANState(
-        g=train_state.TrainState.create(apply_fn=gen.apply, params=g_params, tx=tx()),
-        d=train_state.TrainState.create(apply_fn=disc.apply, params=d_params, tx=tx()),
-        step=jnp.zeros((), jnp.int32),
-    )
+from dpcgjax.train import flags, loop, sharding, trainer
+from dpcgjax.train.states import (
+    GANState,
+    create_gan_state,
+    load_ed,
+    pairs_per_step,
+    read_ed_config,
+    read_gan_config,
+)
 
 
 def make_gan_step(cfg: C.GANConfig):
@@ -164,11 +147,6 @@ def features(
     return x, y
 
 
-def pairs_per_step(cfg: C.GANConfig) -> int:
-    """D sees d_steps minibatches of batch_size pairs per step (an epoch shows each pair once)."""
-    return cfg.batch_size * cfg.d_steps
-
-
 def gan_batches(
     x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_step: int
 ) -> Iterator[dict]:
@@ -231,139 +209,155 @@ def compare(
 # ---------------------------------------------------------------------------------------------
 
 
+class GANTask:
+    """G and D as a `trainer.Task`, on the frozen encoder of `ed_workdir`: the global features
+    of every training pair are computed once, then each step is `make_gan_step`."""
+
+    kind = "gan"
+    extends = ("epochs",)
+    curves = {
+        "train": ["loss_d", "loss_g", "g_adv", "g_feat", "l1_gx_y"],
+        "val": ["l1_gx_y", "l1_x_y", "emd_x10"],
+    }
+    reload_at = None
+    read_config = staticmethod(read_gan_config)
+
+    def __init__(self, ed_workdir: str | pathlib.Path, data: str | None = None):
+        self.ed_workdir, self.data = ed_workdir, data
+
+    def sidecars(self, cfg: C.GANConfig, workdir: pathlib.Path) -> dict:
+        self.ed_params, self.ed_cfg = load_ed(self.ed_workdir)
+        data = self.data
+        self.root = (
+            pathlib.Path(data).absolute() if data else _ed_data_root(self.ed_workdir, self.ed_cfg)
+        )
+        ed_json = {
+            "ed_workdir": _same_path(workdir, "ed_workdir", self.ed_workdir),
+            "data_root": _same_path(workdir, "data_root", self.root),
+            "ed_params_sha256": params_digest(self.ed_params),
+        }
+        return {"ed.json": ed_json}
+
+    def initial_state(self, cfg: C.GANConfig) -> GANState:
+        return create_gan_state(cfg, self.ed_cfg.model.gfv_dim, jax.random.key(cfg.seed))
+
+    def setup(self, cfg: C.GANConfig, state: GANState, start: int) -> trainer.Plan:
+        self.cfg = cfg
+        ed_params, ed_cfg = self.ed_params, self.ed_cfg
+        n_input = ed_cfg.data.n_input
+        train = load_packed(self.root, "train")
+        val = load_packed(self.root, "val")
+        t0 = time.perf_counter()
+        views = pair_views(train, cfg.max_pairs, cfg.seed)
+        self.x, y = features(ed_params, ed_cfg.model, train, n_input, cfg.seed, views=views)
+        self.feature_cache_s = time.perf_counter() - t0
+        self.y_of_pair = y[train.partial_model[views]]
+        self.val_items = validation_items(val, cfg.n_val, cfg.seed)
+        self.vx = _encode_all(
+            ed_params,
+            ed_cfg.model,
+            np.stack(
+                [resample(p, n_input, np.random.default_rng(cfg.seed)) for p in self.val_items[0]]
+            ).astype(np.float32),
+            16,
+            "encode val",
+        )
+        self.vy = _encode_all(
+            ed_params,
+            ed_cfg.model,
+            np.stack(
+                [
+                    c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)]
+                    for c in self.val_items[1]
+                ]
+            ).astype(np.float32),
+            16,
+            "encode val gt",
+        )
+        self.ecfg = EvalConfig(
+            n_input=n_input,
+            eval_points=ed_cfg.eval_points,
+            batch_size=ed_cfg.batch_size,
+            seed=cfg.seed,
+        )
+        self.gen = Generator(cfg, ed_cfg.model.gfv_dim)
+        self.l1_x = float(np.abs(self.vx - self.vy).mean())
+        self.last = {}  # the loop's evaluation of the final step is DPCG-Net's depth comparison
+        num_steps = cfg.epochs * loop.steps_per_epoch(len(self.x), pairs_per_step(cfg))
+        meta = {"kind": "gan", "config": C.to_dict(cfg), "ed_workdir": str(self.ed_workdir)}
+        return trainer.Plan(
+            state,
+            start,
+            num_steps,
+            meta,
+            batch_rows=cfg.batch_size,
+            batch_axis=1,
+            samples_per_step=pairs_per_step(cfg),
+        )
+
+    def make_step(self):
+        return make_gan_step(self.cfg)
+
+    def batches(self, start: int) -> Iterator[dict]:
+        return gan_batches(self.x, self.y_of_pair, self.cfg, start)
+
+    def evaluate(self, s: GANState, step: int) -> tuple[dict, float]:
+        gx = np.asarray(self.gen.apply({"params": s.g.params}, self.vx))
+        dense = lambda pts: complete_batch(
+            self.ed_params, s.g.params, pts, model_cfg=self.ed_cfg.model, gan_cfg=self.cfg
+        )["dense"]
+        m = evaluate(dense, *self.val_items, self.ecfg)
+        self.last = {"step": step, "metrics": m}
+        return {
+            "l1_gx_y": float(np.abs(gx - self.vy).mean()),
+            "l1_x_y": self.l1_x,
+            "emd_x10": m["emd_x10"],
+            "cd_paper_x1e3": m["cd_paper_x1e3"],
+        }, m["emd_x10"]
+
+    def postfix(self, m: dict) -> dict:
+        return {
+            "D": f"{m['loss_d']:.3f}",
+            "G": f"{m['loss_g']:.3f}",
+            "acc r/f": f"{m['d_acc_real']:.2f}/{m['d_acc_fake']:.2f}",
+            "L1": f"{m['l1_gx_y']:.4f}",
+        }
+
+    def summary(self, state: GANState, wall_s: float) -> dict:
+        cfg, ed_params, ed_cfg, items = self.cfg, self.ed_params, self.ed_cfg, self.val_items
+        g_params = state.g.params
+        dpcg_depth = self.last["metrics"] if self.last.get("step") == int(state.step) else None
+        return {
+            "step": int(state.step),
+            "wall_s": wall_s,
+            "feature_cache_s": self.feature_cache_s,
+            "depth": compare(
+                ed_params, g_params, ed_cfg, cfg, items, self.ecfg, "depth", dpcg_metrics=dpcg_depth
+            ),
+            "mask80": compare(
+                ed_params,
+                g_params,
+                ed_cfg,
+                cfg,
+                masked_items(items[1], items[2], 0.8, cfg.seed),
+                self.ecfg,
+                "mask80",
+            ),
+        }
+
+
 def train_and_evaluate(
     cfg: C.GANConfig,
     workdir: str | pathlib.Path,
     ed_workdir: str | pathlib.Path,
     data: str | None = None,
+    time_limit_s: float | None = None,
 ) -> dict:
-    """Trains (or resumes) G and D on the frozen encoder of `ed_workdir`."""
-    workdir = pathlib.Path(workdir)
-    ed_params, ed_cfg = load_ed(ed_workdir)
-    root = pathlib.Path(data).absolute() if data else _ed_data_root(ed_workdir, ed_cfg)
-    dim = ed_cfg.model.gfv_dim
-    ed_json = {
-        "ed_workdir": _same_path(workdir, "ed_workdir", ed_workdir),
-        "data_root": _same_path(workdir, "data_root", root),
-        "ed_params_sha256": params_digest(ed_params),
-    }
-    state = create_gan_state(cfg, dim, jax.random.key(cfg.seed))
-    run = loop.open_run(
-        workdir,
-        cfg,
-        state,
-        read_config=read_config,
-        extends=("epochs",),
-        sidecars={"ed.json": ed_json},
-        desc="train-gan",
-    )
-    ckpts, start, log = run.ckpts, run.start, run.log
-
-    n_input = ed_cfg.data.n_input
-    train = load_packed(root, "train")
-    val = load_packed(root, "val")
-    t0 = time.perf_counter()
-    views = pair_views(train, cfg.max_pairs, cfg.seed)
-    x, y = features(ed_params, ed_cfg.model, train, n_input, cfg.seed, views=views)
-    t_feat = time.perf_counter() - t0
-    y_of_pair = y[train.partial_model[views]]
-    val_items = validation_items(val, cfg.n_val, cfg.seed)
-    vx = _encode_all(
-        ed_params,
-        ed_cfg.model,
-        np.stack(
-            [resample(p, n_input, np.random.default_rng(cfg.seed)) for p in val_items[0]]
-        ).astype(np.float32),
-        16,
-        "encode val",
-    )
-    vy = _encode_all(
-        ed_params,
-        ed_cfg.model,
-        np.stack(
-            [
-                c[np.random.default_rng(cfg.seed).choice(len(c), n_input, replace=False)]
-                for c in val_items[1]
-            ]
-        ).astype(np.float32),
-        16,
-        "encode val gt",
-    )
-
-    mesh = sharding.data_mesh()
-    sharding.check_batch_size(cfg.batch_size, mesh)
-    state = sharding.replicate(run.state, mesh)
-    num_steps = cfg.epochs * loop.steps_per_epoch(len(x), pairs_per_step(cfg))
-    ecfg = EvalConfig(
-        n_input=n_input, eval_points=ed_cfg.eval_points, batch_size=ed_cfg.batch_size, seed=cfg.seed
-    )
-    gen = Generator(cfg, dim)
-    l1_x = float(np.abs(vx - vy).mean())
-
-    last = {}  # the loop's evaluation of the final step is DPCG-Net's depth comparison
-
-    def do_eval(s, step):
-        gx = np.asarray(gen.apply({"params": s.g.params}, vx))
-        dense = lambda pts: complete_batch(
-            ed_params, s.g.params, pts, model_cfg=ed_cfg.model, gan_cfg=cfg
-        )["dense"]
-        m = evaluate(dense, *val_items, ecfg)
-        last.update(step=step, metrics=m)
-        return {
-            "l1_gx_y": float(np.abs(gx - vy).mean()),
-            "l1_x_y": l1_x,
-            "emd_x10": m["emd_x10"],
-            "cd_paper_x1e3": m["cd_paper_x1e3"],
-        }, m["emd_x10"]
-
-    spec = loop.LoopSpec(
-        num_steps=num_steps,
-        batch_size=cfg.batch_size * cfg.d_steps,
-        ckpt_every=cfg.ckpt_every,
-        eval_every=cfg.eval_every,
-        meta={"kind": "gan", "config": C.to_dict(cfg), "ed_workdir": str(ed_workdir)},
-        postfix=lambda m: {
-            "D": f"{m['loss_d']:.3f}",
-            "G": f"{m['loss_g']:.3f}",
-            "acc r/f": f"{m['d_acc_real']:.2f}/{m['d_acc_fake']:.2f}",
-            "L1": f"{m['l1_gx_y']:.4f}",
-        },
-        desc=f"train-gan[{cfg.name}]",
-    )
-    t1 = time.perf_counter()
-    batches = (sharding.shard_batch(b, mesh, axis=1) for b in gan_batches(x, y_of_pair, cfg, start))
-    state = loop.run_loop(spec, state, start, make_gan_step(cfg), batches, do_eval, ckpts, log)
-    wall = time.perf_counter() - t1
-    ckpts.close()
-    loop.plot_curves(
-        workdir / "metrics.jsonl",
-        workdir / "curves.png",
-        {
-            "train": ["loss_d", "loss_g", "g_adv", "g_feat", "l1_gx_y"],
-            "val": ["l1_gx_y", "l1_x_y", "emd_x10"],
-        },
-    )
-    g_params = state.g.params
-    dpcg_depth = last["metrics"] if last.get("step") == int(state.step) else None
-    summary = {
-        "step": int(state.step),
-        "wall_s": wall,
-        "feature_cache_s": t_feat,
-        "depth": compare(
-            ed_params, g_params, ed_cfg, cfg, val_items, ecfg, "depth", dpcg_metrics=dpcg_depth
-        ),
-        "mask80": compare(
-            ed_params,
-            g_params,
-            ed_cfg,
-            cfg,
-            masked_items(val_items[1], val_items[2], 0.8, cfg.seed),
-            ecfg,
-            "mask80",
-        ),
-    }
-    loop.write_text_atomic(workdir / "summary.json", json.dumps(summary, indent=2))
-    return summary
+    """Trains (or resumes) G and D on the frozen encoder of `ed_workdir`; returns the summary.
+    With `time_limit_s`, the run stops (evaluated and saved) once that many seconds of training
+    are spent; calling again goes on."""
+    task = GANTask(ed_workdir, data)
+    return trainer.run(task, cfg, workdir, time_limit_s=time_limit_s).summary
 
 
 def params_digest(params) -> str:
@@ -405,34 +399,15 @@ def _ed_data_root(ed_workdir, ed_cfg: C.EDConfig) -> pathlib.Path:
     return resolve_data(ed_cfg)
 
 
-def read_config(d: dict) -> C.GANConfig:
-    return C.from_dict(C.GANConfig, d)
-
-
-def load_gan(workdir: str | pathlib.Path, dim: int, which: str = "best"):
-    """(g_params, GANConfig) of a trained GAN run."""
-    state, cfg = loop.load_run(
-        workdir,
-        read_config,
-        lambda c: create_gan_state(c, dim, jax.random.key(0)),
-        which=which,
-        what="a GAN run",
-        hint="run `make train-gan` first",
-    )
-    return state.g.params, cfg
-
-
 def ed_finished(ed_workdir: pathlib.Path) -> bool:
     """Whether the ED run of `ed_workdir` has its last step's checkpoint (an interrupted or
     time-limited run has not)."""
-    from dpcgjax.train import ed as ed_mod
-
     if not loop.has_checkpoint(ed_workdir):
         return False
     path = ed_workdir / "config.json"
     if not path.exists():  # an imported run: its checkpoint is all there is
         return True
-    cfg = ed_mod.read_config(loop.read_json(path))
+    cfg = read_ed_config(loop.read_json(path))
     steps = [int(q.name) for q in (ed_workdir / "checkpoints").iterdir() if q.name.isdigit()]
     return max(steps) >= cfg.num_steps
 
@@ -446,7 +421,7 @@ def ensure_ed_run(ed_workdir: pathlib.Path, ed_cfg: C.EDConfig, data: str | None
         return
     if loop.has_checkpoint(ed_workdir):
         print(f"[train-gan] the encoder-decoder run in {ed_workdir} is unfinished: finishing it")
-        ed_cfg = ed_mod.read_config(loop.read_json(ed_workdir / "config.json"))
+        ed_cfg = read_ed_config(loop.read_json(ed_workdir / "config.json"))
     else:
         print(f"[train-gan] no encoder-decoder checkpoint in {ed_workdir}: training it first")
         if data is not None:
@@ -462,6 +437,19 @@ def ensure_ed_run(ed_workdir: pathlib.Path, ed_cfg: C.EDConfig, data: str | None
         raise SystemExit(128 + int(e.signum)) from None
 
 
+# Command-line flags that override one GANConfig field each.
+OVERRIDES = (
+    flags.Override("--feature-loss", "feature_loss", choices=C.FEATURE_LOSSES),
+    flags.Override("--chunk", "chunk", flags.count(1), "discriminator chunk size d"),
+    flags.Override(
+        "--epochs",
+        "epochs",
+        flags.count(1),
+        "override the preset's epochs (may only grow on resume)",
+    ),
+)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(
         description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder."
@@ -472,48 +460,26 @@ def main(argv=None) -> None:
         default=None,
         help="the encoder-decoder run to freeze (default runs/ed-<config>)",
     )
-    p.add_argument("--workdir", default=None, help="default: runs/gan-<config>")
+    flags.add_run_flags(p, "runs/gan-<config>")
     p.add_argument(
         "--data", default=None, help="dataset root in PCN layout (default: the ED run's data)"
     )
-    p.add_argument("--feature-loss", default=None, choices=C.FEATURE_LOSSES)
-    p.add_argument(
-        "--chunk", type=loop.positive_int, default=None, help="discriminator chunk size d"
-    )
-    p.add_argument(
-        "--epochs",
-        type=loop.positive_int,
-        default=None,
-        help="override the preset's epochs (may only grow on resume)",
-    )
-    p.add_argument(
-        "--distributed",
-        action="store_true",
-        help="multi-host: call jax.distributed.initialize() first",
-    )
+    flags.add_overrides(p, OVERRIDES)
     args = p.parse_args(argv)
-    sharding.initialize(args.distributed)
     ed_cfg, cfg = C.preset(args.config)
-    overrides = {
-        k: v
-        for k, v in {
-            "feature_loss": args.feature_loss,
-            "chunk": args.chunk,
-            "epochs": args.epochs,
-        }.items()
-        if v is not None
-    }
-    cfg = dataclasses.replace(cfg, **overrides)
+    cfg = flags.apply_overrides(cfg, args, OVERRIDES, p)
+    sharding.initialize(args.distributed)
     ed_workdir = pathlib.Path(args.ed_workdir or f"runs/ed-{args.config}")
     workdir = args.workdir or f"runs/gan-{args.config}"
     data = None if args.data is None else str(pathlib.Path(args.data).absolute())
 
     def body():
-        loop.lock_early(workdir)
         ensure_ed_run(ed_workdir, ed_cfg, data)
-        return train_and_evaluate(cfg, workdir, ed_workdir, data)
+        return train_and_evaluate(cfg, workdir, ed_workdir, data, flags.time_limit_s(args))
 
-    s = loop.cli(body, workdir, "train-gan")
+    s = trainer.command("train-gan", workdir, body)
+    if "stopped" in s:
+        print(f"stopped: {workdir}  step {s['step']} ({s['stopped']}); re-run to go on")
     for name in ("depth", "mask80"):
         r = s[name]
         print(

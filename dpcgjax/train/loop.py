@@ -1,13 +1,14 @@
 """The step loop shared by the training pipelines: opening a run, loading a finished one,
 schedules, the loop itself and its progress.
 
-Each pipeline (`ed.py`, `gan.py`, `classifier.py`) owns its model, loss and update step;
-everything about running a step loop safely lives here once: opening a run (lock the workdir,
-check the saved config, restore, only then write `config.json`), loading a finished run,
-signals that stop between steps and a tqdm bar. Its parts have modules of their own, whose
-names import from here too: `checkpoints` (orbax checkpoints: the last k steps and the best by
-a validation metric), `lock` (the workdir lock), `metrics_log` (JSONL metrics, `curves.png`)
-and `dpcgjax.exits` (`cli`, the one-line errors of every command line).
+`trainer.run` drives every pipeline (`ed.py`, `gan.py`, `classifier.py`) through these parts;
+each pipeline owns only its model, loss, update step, data and evaluation. Here, once: opening
+a run (lock the workdir, check the saved config, restore, only then write `config.json`),
+loading a finished run, signals that stop between steps, a time limit and a tqdm bar. Its
+parts have modules of their own, whose names import from here too: `checkpoints` (orbax
+checkpoints: the last k steps and the best by a validation metric), `lock` (the workdir lock),
+`metrics_log` (JSONL metrics, `curves.png`) and `dpcgjax.exits` (`cli`, the one-line errors of
+every command line).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from dpcgjax.train.checkpoints import has_checkpoint as has_checkpoint
 from dpcgjax.train.checkpoints import read_meta as read_meta
 from dpcgjax.train.checkpoints import restore_or_explain as restore_or_explain
 from dpcgjax.train.checkpoints import write_text_atomic as write_text_atomic
+from dpcgjax.train.flags import count
 from dpcgjax.train.lock import WorkdirLock as WorkdirLock
 from dpcgjax.train.lock import lock_early as lock_early
 from dpcgjax.train.metrics_log import MetricsLog as MetricsLog
@@ -286,17 +288,8 @@ def lr_schedule(
     return optax.exponential_decay(lr, decay_steps, decay_rate, staircase=True)
 
 
-def positive_int(text: str) -> int:
-    """argparse type of a count (steps, epochs, sizes): an integer >= 1, else one line."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+# argparse type of a count (steps, epochs, sizes): an integer >= 1, else one line.
+positive_int = count(1)
 
 
 def steps_per_epoch(n_items: int, per_step: int) -> int:
@@ -336,7 +329,8 @@ def run_loop(
     ckpts: Checkpoints,
     log: MetricsLog,
 ) -> PyTree:
-    """Runs steps `start_step .. spec.num_steps`, evaluating, logging and checkpointing.
+    """Runs steps `start_step .. spec.num_steps`, evaluating, logging and checkpointing. The
+    caller closes `ckpts` (`trainer.run` does, however the loop ends).
 
     `evaluate(state, step) -> (metrics, score)` where lower score is better. SIGTERM and Ctrl-C
     only raise a flag; the loop acts on it between steps, once the step's validation row and
@@ -384,13 +378,9 @@ def run_loop(
     except KeyboardInterrupt as e:
         bar.write(f"[{spec.desc}] interrupted at step {step}: saving a checkpoint before exit")
         ckpts.save(step, state, spec.meta, force=True)
-        ckpts.close()
         if isinstance(e, Interrupted):
             raise
         raise Interrupted(step) from None
-    except BaseException:
-        ckpts.close()  # releases the workdir lock
-        raise
     finally:
         bar.close()
         restore_signals()

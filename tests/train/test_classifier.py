@@ -48,6 +48,22 @@ def test_finished_run_reloads_without_training(tiny_root, tiny_run):
         clf.train_classifier(other, tiny_root, workdir)
 
 
+def test_time_limit_ends_a_run_that_the_next_call_finishes(tiny_root, tiny_run, tmp_path):
+    """A spent time limit stops after one step, evaluated and saved; the next call goes on to
+    the parameters of one straight run (and is not taken for a finished one)."""
+    cfg = clf.preset("tiny")
+    _, first = clf.train_classifier(cfg, tiny_root, tmp_path, time_limit_s=0.0)
+    assert first["step"] == 1 and first["stopped"].endswith("at step 1")
+    assert not first["reloaded"]
+    rows = loop.read_metrics(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in rows if r["split"] == "val"] == [1]
+    params, last = clf.train_classifier(cfg, tiny_root, tmp_path)
+    assert last["step"] == cfg.steps and "stopped" not in last and not last["reloaded"]
+    _, straight, _ = tiny_run
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(straight)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_train_step_compiles_once_and_runs_are_deterministic(tiny_root):
     cfg = dataclasses.replace(clf.preset("tiny"), dropout_rate=0.3)
     train = load_packed(tiny_root, "train", progress=False)

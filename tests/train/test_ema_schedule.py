@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dpcgjax import config as C
-from dpcgjax.train import ed
+from dpcgjax.train import ed, states
 
 
 def test_ema_update_is_the_moving_average():
@@ -43,9 +43,9 @@ def test_a_run_serves_the_better_of_raw_and_ema():
     state = ed.EMATrainState(
         step=0, apply_fn=None, params="raw", tx=None, opt_state=None, ema_params="ema"
     )
-    assert ed.served_params(state, {"emd_x10": 0.6, "ema_emd_x10": 0.5}) == "ema"
-    assert ed.served_params(state, {"emd_x10": 0.5, "ema_emd_x10": 0.6}) == "raw"
-    assert ed.served_params(state, None) == "raw"
+    assert states.served_params(state, {"emd_x10": 0.6, "ema_emd_x10": 0.5}) == "ema"
+    assert states.served_params(state, {"emd_x10": 0.5, "ema_emd_x10": 0.6}) == "raw"
+    assert states.served_params(state, None) == "raw"
     assert ed.selection_score({"emd_x10": 0.6, "ema_emd_x10": 0.5}) == 0.5
     assert ed.selection_score({"emd_x10": 0.6}) == 0.6
 

@@ -4,8 +4,10 @@ import dataclasses
 
 import jax
 import numpy as np
+import pytest
 
 from dpcgjax import config as C
+from dpcgjax import runs
 from dpcgjax.completion import encode
 from dpcgjax.data.pcn import load_packed
 from dpcgjax.models.autoencoder import AutoEncoder
@@ -44,22 +46,45 @@ def test_step_compiles_once_and_stays_stable(tiny_ed_run):
     assert int(state.step) == 300
 
 
-def test_train_and_evaluate_and_resume(tmp_path, tiny_ed_run):
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory, tiny_ed_run):
+    """A tiny GAN run trained in one call: (workdir, summary)."""
+    workdir = tmp_path_factory.mktemp("gan-straight")
+    return workdir, gan.train_and_evaluate(_tiny_gan(), workdir, tiny_ed_run)
+
+
+def _same_generator(a, b):
+    ga, _ = runs.load_gan(a, 128, which="latest")
+    gb, _ = runs.load_gan(b, 128, which="latest")
+    for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+
+
+def test_train_and_evaluate_and_resume(tmp_path, tiny_ed_run, straight_run):
     cfg = _tiny_gan()
-    straight = gan.train_and_evaluate(cfg, tmp_path / "a", tiny_ed_run)
-    assert {"depth", "mask80"} <= set(straight)
+    workdir, straight = straight_run
+    assert {"depth", "mask80"} <= set(straight) and "stopped" not in straight
     for name in ("ned", "dpcg"):
         assert np.isfinite(straight["mask80"][name]["emd_x10"])
-    assert (tmp_path / "a" / "curves.png").exists()
+    assert (workdir / "curves.png").exists()
 
-    n = straight["step"]
     gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), tmp_path / "b", tiny_ed_run)
     gan.train_and_evaluate(cfg, tmp_path / "b", tiny_ed_run)
-    a, _ = gan.load_gan(tmp_path / "a", 128, which="latest")
-    b, _ = gan.load_gan(tmp_path / "b", 128, which="latest")
-    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
-    assert n > 1
+    _same_generator(workdir, tmp_path / "b")
+    assert straight["step"] > 1
+
+
+def test_time_limit_ends_a_run_that_the_next_call_finishes(tmp_path, tiny_ed_run, straight_run):
+    """A spent time limit stops after one step, evaluated and saved; the next call goes on to
+    the generator of one straight run."""
+    workdir, straight = straight_run
+    first = gan.train_and_evaluate(_tiny_gan(), tmp_path, tiny_ed_run, time_limit_s=0.0)
+    assert first["step"] == 1 < straight["step"] and first["stopped"].endswith("at step 1")
+    rows = loop.read_metrics(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in rows if r["split"] == "val"] == [1]
+    last = gan.train_and_evaluate(_tiny_gan(), tmp_path, tiny_ed_run)
+    assert last["step"] == straight["step"] and "stopped" not in last
+    _same_generator(tmp_path, workdir)
 
 
 def test_encode_all_batches_match_one_call():

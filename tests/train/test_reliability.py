@@ -18,6 +18,7 @@ import pytest
 from flax.training import train_state
 
 from dpcgjax import config as C
+from dpcgjax import runs
 from dpcgjax.train import ed, gan, loop
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -332,7 +333,7 @@ def test_gan_rerun_with_other_settings_is_refused_and_the_run_still_loads(
     with pytest.raises(ValueError, match=setting):
         gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1, **change), workdir, tiny_ed_run)
     assert {p: (workdir / p).read_bytes() for p in files} == files
-    gan.load_gan(workdir, 128)
+    runs.load_gan(workdir, 128)
 
 
 def test_gan_refuses_another_encoder_on_resume(tiny_gan_run, tiny_ed_run, tmp_path):
@@ -481,6 +482,7 @@ def _main_fails(main, argv, capsys):
         ("ed", ["--steps", "0"]),
         ("ed", ["--steps", "-5"]),
         ("ed", ["--lr-decay-steps", "-3"]),
+        ("ed", ["--lr-decay-steps", "0"]),
         ("ed", ["--batch-size", "0"]),
         ("gan", ["--epochs", "0"]),
         ("gan", ["--epochs", "-1"]),
@@ -541,7 +543,7 @@ def test_the_gan_command_finishes_an_interrupted_ed_first(tmp_path, tiny_ed_cfg,
     ed.train_and_evaluate(short, ed_dir, time_limit_s=0)  # one step, then stopped
     assert not gan.ed_finished(ed_dir)
 
-    def reached(cfg, workdir, ed_workdir, data):
+    def reached(cfg, workdir, ed_workdir, data, time_limit_s=None):
         assert gan.ed_finished(ed_dir) and ed_workdir == ed_dir
         raise _Reached
 
@@ -601,7 +603,7 @@ def test_a_run_of_another_kind_is_named_not_offered_for_deletion(tiny_gan_run, t
         ed.init_params(str(workdir), None)  # --init-from GANRUN
     assert "delete" not in str(e.value)
     with pytest.raises(ValueError, match="holds an encoder-decoder run, not a GAN run"):
-        gan.load_gan(tiny_ed_run, 128)
+        runs.load_gan(tiny_ed_run, 128)
 
 
 _HOLD_PLAIN = (

@@ -1,0 +1,164 @@
+"""One trainer for every pipeline: a task says what is trained, `run` runs it.
+
+A task (`ed.EDTask`, `gan.GANTask`, `classifier.ClassifierTask`) gives its initial state, its
+jitted step, its batches, its evaluation, the names of its curves and its summary. `run(task,
+cfg, workdir)` does everything else once: the workdir lock and the config check
+(`loop.open_run`), the data mesh (`sharding`), the step loop with its signals and time limit
+(`loop.run_loop`), the checkpoints (closed here, however the run ends), `curves.png` and
+`summary.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any, Protocol, TypeVar
+
+from dpcgjax.train import loop, sharding
+
+PyTree = Any
+T = TypeVar("T")
+
+
+@dataclass
+class Plan:
+    """What a task knows once its run is open and its data loaded."""
+
+    state: PyTree  # the state to train on (restored, or new and maybe seeded from weights)
+    start: int  # the step it is at
+    num_steps: int  # the step the run ends at
+    meta: dict  # saved with every checkpoint: {"kind": ..., "config": ..., ...}
+    batch_rows: int  # rows of the sharded batch axis: a multiple of the devices
+    batch_axis: int = 0  # the axis of a batch that the data mesh splits
+    samples_per_step: int | None = None  # for the samples/s rate (None: batch_rows)
+
+
+class Task(Protocol):
+    """One training pipeline, as `run` drives it. `run` calls, in order: `sidecars`,
+    `initial_state`, (the run opens) `setup`, `make_step`, `batches`, `evaluate` at each
+    evaluation step, `postfix` for the progress bar, and `summary` once the loop ends."""
+
+    kind: str  # the checkpoint meta's "kind"; the bar and messages say "train-<kind>"
+    extends: tuple[str, ...]  # config fields a resume may grow (the run's length)
+    curves: dict[str, list[str]]  # per split, the metrics drawn in curves.png ({}: no figure)
+    # A run opened at this step or later whose summary.json exists is returned as it is, neither
+    # trained nor evaluated again (None: a finished run is evaluated and summarised anew).
+    reload_at: int | None
+
+    def read_config(self, d: dict) -> Any: ...
+
+    def sidecars(self, cfg: Any, workdir: pathlib.Path) -> dict[str, dict]: ...
+
+    def initial_state(self, cfg: Any) -> PyTree: ...
+
+    def setup(self, cfg: Any, state: PyTree, start: int) -> Plan: ...
+
+    def make_step(self): ...
+
+    def batches(self, start: int) -> Iterator[Any]: ...
+
+    def evaluate(self, state: PyTree, step: int) -> tuple[dict, float]: ...
+
+    def postfix(self, metrics: dict) -> dict: ...
+
+    def summary(self, state: PyTree, wall_s: float) -> dict: ...
+
+
+@dataclass
+class Outcome:
+    """A run's end: its state, its summary (as `summary.json` holds it) and whether it was
+    reloaded (a finished run returned untouched, `Task.reload_at`)."""
+
+    state: PyTree
+    summary: dict
+    reloaded: bool = False
+
+
+def run(
+    task: Task,
+    cfg: Any,
+    workdir: str | pathlib.Path,
+    *,
+    time_limit_s: float | None = None,
+) -> Outcome:
+    """Trains (or resumes) `task` with config `cfg` in `workdir`.
+
+    With `time_limit_s`, the loop stops once that many seconds of steps are spent (that step
+    evaluated and saved) and the summary says `stopped`; calling again goes on. SIGTERM and
+    Ctrl-C stop between steps with a checkpoint (`loop.Interrupted`).
+
+    Raises:
+      WorkdirInUse: another process trains in `workdir`.
+      ValueError: the run there has other settings, or the batch does not split over the
+        devices.
+    """
+    workdir = pathlib.Path(workdir)
+    desc = f"train-{task.kind}"
+    sidecars = task.sidecars(cfg, workdir)
+    opened = loop.open_run(
+        workdir,
+        cfg,
+        task.initial_state(cfg),
+        read_config=task.read_config,
+        extends=task.extends,
+        sidecars=sidecars or None,
+        desc=desc,
+    )
+    summary_path = workdir / "summary.json"
+    try:
+        if task.reload_at is not None and opened.start >= task.reload_at and summary_path.exists():
+            return Outcome(opened.state, loop.read_json(summary_path), reloaded=True)
+        plan = task.setup(cfg, opened.state, opened.start)
+        mesh = sharding.data_mesh()
+        sharding.check_batch_size(plan.batch_rows, mesh)
+        state = sharding.replicate(plan.state, mesh)
+        spec = loop.LoopSpec(
+            num_steps=plan.num_steps,
+            batch_size=plan.samples_per_step or plan.batch_rows,
+            ckpt_every=cfg.ckpt_every,
+            eval_every=cfg.eval_every,
+            meta=plan.meta,
+            postfix=task.postfix,
+            desc=f"{desc}[{cfg.name}]",
+            time_limit_s=time_limit_s,
+        )
+        batches = (
+            sharding.shard_batch(b, mesh, axis=plan.batch_axis) for b in task.batches(plan.start)
+        )
+        t0 = time.perf_counter()
+        state = loop.run_loop(
+            spec,
+            state,
+            plan.start,
+            task.make_step(),
+            batches,
+            task.evaluate,
+            opened.ckpts,
+            opened.log,
+        )
+        wall = time.perf_counter() - t0
+        if task.curves:
+            loop.plot_curves(workdir / "metrics.jsonl", workdir / "curves.png", task.curves)
+        summary = task.summary(state, wall)
+        step = int(state.step)
+        if time_limit_s is not None and step < plan.num_steps:
+            summary["stopped"] = f"time limit ({time_limit_s:g} s) at step {step}"
+        loop.write_text_atomic(summary_path, json.dumps(summary, indent=2))
+        return Outcome(state, summary)
+    finally:
+        opened.ckpts.close()  # the one close of a run's checkpoints; it releases the lock
+
+
+def command(prog: str, workdir: str | pathlib.Path, body: Callable[[], T]) -> T:
+    """A trainer's command line around `body`: the workdir's lock first (a busy workdir is
+    reported before data or a model is built; `run` takes the lock over), then `body`, with the
+    one-line errors and exit codes of `loop.cli`."""
+
+    def locked() -> T:
+        loop.lock_early(workdir)
+        return body()
+
+    return loop.cli(locked, workdir, prog)
