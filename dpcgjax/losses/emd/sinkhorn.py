@@ -9,6 +9,7 @@ from typing import NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from dpcgjax.losses.emd.bounds import c_transform_bound, rounded_plan_bound
@@ -36,6 +37,10 @@ def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=
     in one `lax.scan`; the last f and g updates are plain, so the column marginals of the
     returned plan are exact and sum P = 1.
 
+    With the dense cost and a concrete schedule, the sweeps run in the absorbed scaling form
+    (`_dense_run`): the same iterates, each update a matrix-vector product instead of a
+    log-sum-exp over the N x M cost.
+
     Args:
       x: [N, 3]; y: [M, 3]; schedule: [T] relative epsilons (`eps_schedule`).
       omega: over-relaxation; tiles: None for one dense cost (built once, reused by every
@@ -46,7 +51,8 @@ def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=
       `Potentials(f [N], g [M], eps)`, eps the final absolute epsilon.
     """
     chex.assert_rank([x, y], 2)
-    eps_all = jnp.asarray(schedule, x.dtype) * (diameter(x, y) if scale is None else scale)
+    unit = diameter(x, y) if scale is None else scale
+    eps_all = jnp.asarray(schedule, x.dtype) * unit
     if tiles is None:
         cost = pairwise_dist(x, y)
         rows = lambda g, e: softmin_dense(cost, g, e)
@@ -57,6 +63,10 @@ def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=
     f, g = (
         (jnp.zeros(x.shape[0], x.dtype), jnp.zeros(y.shape[0], x.dtype)) if init is None else init
     )
+    if tiles is None and isinstance(schedule, np.ndarray):
+        for rel, n_relaxed, last in _runs(schedule):
+            f, g = _dense_run(cost, f, g, rel * unit, n_relaxed, last, omega, rows, cols)
+        return Potentials(f, g, eps_all[-1])
 
     def sweep(carry, eps):
         f, g = carry
@@ -68,6 +78,81 @@ def sinkhorn_potentials(x, y, schedule, *, omega: float = 1.5, tiles=None, init=
     eps = eps_all[-1]
     f = rows(g, eps)
     return Potentials(f, cols(f, eps), eps)
+
+
+# Most sweeps one absorbed kernel serves: the scalings' exponents grow with the sweeps (a
+# long run at a small epsilon would overflow them), and a fresh kernel costs one exp pass.
+ABSORB_EVERY = 8
+
+
+def _runs(schedule: np.ndarray) -> list[tuple[np.float32, int, bool]]:
+    """The sweeps of `sinkhorn_potentials` in runs of one epsilon, each at most
+    ABSORB_EVERY sweeps: (relative epsilon, relaxed sweeps, whether the run ends with the
+    plain final f and g updates at it)."""
+    relaxed = [np.float32(e) for e in schedule[:-1]]
+    final = np.float32(schedule[-1])
+    runs: list[list] = []
+    for e in relaxed:
+        if runs and runs[-1][0] == e and runs[-1][1] < ABSORB_EVERY:
+            runs[-1][1] += 1
+        else:
+            runs.append([e, 1, False])
+    if runs and runs[-1][0] == final and runs[-1][1] < ABSORB_EVERY:
+        runs[-1][2] = True
+    else:
+        runs.append([final, 0, True])
+    return [tuple(r) for r in runs]
+
+
+def _dense_run(cost, f, g, eps, n_relaxed: int, last: bool, omega: float, rows, cols):
+    """`n_relaxed` over-relaxed sweeps at one epsilon (then, with `last`, the plain f and g
+    updates) on the dense cost, in the absorbed scaling form.
+
+    With the kernel K_ij = exp((f0_i + g0_j - C_ij) / eps) of the run's starting potentials
+    and f = f0 + eps a, g = g0 + eps b, the log-domain updates are exactly
+        a <- (1 - omega) a - omega log(K e^b / M),   b <- (1 - omega) b - omega log(K^T e^a / N)
+    (omega = 1 for the plain updates), so each sweep costs two matrix-vector products and one
+    exp pass builds K for the run. Should K or the scalings leave float32's range (a start
+    far from the run's epsilon), the run is redone in the log domain (`rows`, `cols`).
+
+    cost: [N, M]; f: [N]; g: [M]; eps: scalar -> (f [N], g [M]).
+    """
+    n, m = cost.shape
+    kernel = jnp.exp((f[:, None] + g[None, :] - cost) / eps)
+
+    def row(a, b, w):
+        return (1 - w) * a - w * jnp.log((kernel @ jnp.exp(b)) / m)
+
+    def col(a, b, w):
+        return (1 - w) * b - w * jnp.log((jnp.exp(a) @ kernel) / n)
+
+    def sweep(carry, _):
+        a, b = carry
+        a = row(a, b, omega)
+        return (a, col(a, b, omega)), None
+
+    a, b = jnp.zeros_like(f), jnp.zeros_like(g)
+    if n_relaxed:
+        (a, b), _ = lax.scan(sweep, (a, b), None, length=n_relaxed)
+    if last:
+        a = row(a, b, 1.0)
+        b = col(a, b, 1.0)
+    scaled = (f + eps * a, g + eps * b)
+
+    def log_sweep(carry, _):
+        fl, gl = carry
+        fl = (1 - omega) * fl + omega * rows(gl, eps)
+        return (fl, (1 - omega) * gl + omega * cols(fl, eps)), None
+
+    def log_domain(_):
+        fl, gl = lax.scan(log_sweep, (f, g), None, length=n_relaxed)[0] if n_relaxed else (f, g)
+        if last:
+            fl = rows(gl, eps)
+            gl = cols(fl, eps)
+        return fl, gl
+
+    finite = jnp.isfinite(scaled[0]).all() & jnp.isfinite(scaled[1]).all()
+    return lax.cond(finite, lambda _: scaled, log_domain, None)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
