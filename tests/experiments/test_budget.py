@@ -126,3 +126,27 @@ def test_results_of_another_preset_go_to_their_own_folder(tmp_path):
     with pytest.raises(ValueError, match="holds results of preset 'cpu'"):
         reproduce.run(args)
     assert not (tmp_path / "REPORT.md").exists()
+
+
+def test_plan_leaves_out_each_rounds_compiling_row_and_adds_up_the_estimate():
+    from experiments import plan
+
+    rows = [
+        {"split": "train", "step": 10, "samples_per_s": 0.5},  # compiling
+        {"split": "train", "step": 20, "samples_per_s": 2.0},
+        {"split": "val", "step": 20, "emd_x10": 1.0},
+        {"split": "train", "step": 30, "samples_per_s": 0.7},  # the resumed round compiling
+        {"split": "train", "step": 40, "samples_per_s": 3.0},
+    ]
+    assert plan.train_rates(rows, 0) == [2.0, 0.7, 3.0]
+    assert plan.train_rates(rows, 20) == [3.0]
+    cfg = C.preset("tables")[0]
+    res = {
+        "ed": {"ned": {"samples_per_s": 4.0, "validation_s": 30.0}},
+        "gan": {"s_per_view": 0.01, "pairs_per_s": 400.0, "views": 4096, "epochs": 120},
+    }
+    est = plan.estimate(res, cfg, n_gans=5, extra_min=60)
+    # 20,000 samples at 4/s, and 10 validations of raw and EMA at 30 s
+    assert est["ed_h"]["ned"] == pytest.approx((20_000 / 4 + 20 * 30) / 3600)
+    assert est["gan_h"] == pytest.approx((40.96 + 120 * 4096 / 400) / 3600)
+    assert est["total_h"] == pytest.approx(est["ed_h"]["ned"] + 5 * est["gan_h"] + 1)
