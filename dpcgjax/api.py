@@ -188,6 +188,6 @@ class Completer:
 
 
 def load(name_or_path: str | pathlib.Path = DEFAULT_WEIGHTS, **kw) -> Completer:
-    """`dpcgjax.load()`: the shipped DPCG-Net trained longest (`DEFAULT_WEIGHTS`); `"cpu"` is
+    """`dpcgjax.load()`: the best-scoring shipped DPCG-Net (`DEFAULT_WEIGHTS`); `"cpu"` is
     the pair that the experiments' tables compare at the baselines' budget."""
     return Completer.from_checkpoint(name_or_path, **kw)

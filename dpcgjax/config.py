@@ -1,9 +1,12 @@
-"""Configs as frozen dataclasses, with the named presets `paper`, `cpu`, `cpu-long` and `tiny`.
+"""Configs as frozen dataclasses, with the named presets `paper`, `cpu`, `cpu-long`, `cpu-fast`,
+`tables` and `tiny`.
 
 `paper` is the paper's exact sizes and schedule (section III-A, IV-A2); `cpu` is sized for a
-2-core machine; `cpu-long` is `cpu` trained much longer from the `cpu` weights (the shipped
-default); `tiny` is for tests. Every job reads one of these and nothing else: the
-encoder-decoder (`EDConfig`), the GAN (`GANConfig`) and the classifier (`ClassifierConfig`).
+2-core machine; `cpu-long` is `cpu` trained much longer from the `cpu` weights; `cpu-fast`
+goes on from `cpu-long` with a cheaper step (the shipped default); `tables` trains the
+tables' models from scratch on `cpu-fast`'s recipe; `tiny` is for tests. Every job reads one
+of these and nothing else: the encoder-decoder (`EDConfig`), the GAN (`GANConfig`) and the
+classifier (`ClassifierConfig`).
 """
 
 from __future__ import annotations
