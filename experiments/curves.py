@@ -28,11 +28,6 @@ FLAT_TOLERANCE = 0.03  # under this relative improvement over the window counts 
 FIGURE = "validation_emd.png"
 
 
-def val_score(row: dict) -> float:
-    """A validation row's EMD x10 as the run selects checkpoints: the better of raw and EMA."""
-    return min(row["emd_x10"], row.get("ema_emd_x10", float("inf")))
-
-
 def loop_seconds(rows: list[dict], batch_size: int) -> float:
     """The training loop's wall seconds from its train rows: each row's rate covers the steps
     since the row before it (validation and checkpoints included)."""
@@ -66,15 +61,17 @@ def flattening(curve: list[tuple[int, float]], final_step: int) -> dict:
 
 def run_record(workdir: pathlib.Path) -> dict:
     """Samples, steps, batch size, wall seconds, validation curve and flattening of a finished
-    encoder-decoder run in `workdir`."""
+    encoder-decoder run in `workdir`. Each validation row scores as the run picked its best
+    checkpoint (`selection_score`: the better of raw and EMA)."""
     from dpcgjax.train import loop
+    from dpcgjax.train.states import selection_score
 
     summary = json.loads((workdir / "summary.json").read_text())
     cfg = json.loads((workdir / "config.json").read_text())
     rows = loop.read_metrics(workdir / "metrics.jsonl", drop_torn=True)
     batch, step = int(cfg["batch_size"]), int(summary["step"])
     begin = int(cfg.get("start_step", 0))
-    curve = [(r["step"], val_score(r)) for r in rows if r["split"] == "val"]
+    curve = [(r["step"], selection_score(r)) for r in rows if r["split"] == "val"]
     return {
         "workdir": str(workdir),
         "steps": step - begin,

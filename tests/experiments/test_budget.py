@@ -8,6 +8,7 @@ import pytest
 
 from dpcgjax import config as C
 from dpcgjax.exits import Interrupted
+from dpcgjax.train.states import selection_score
 from experiments import curves, output, registry, reproduce, train_all
 
 DECODERS = ("ndpc", "fc", "folding", "topnet", "pcn")
@@ -69,8 +70,8 @@ def test_loop_seconds_adds_each_rows_interval():
         {"split": "train", "step": 25, "samples_per_s": 10.0},  # 5 x 8 / 10 = 4 s
     ]
     assert curves.loop_seconds(rows, 8) == pytest.approx(34.0)
-    assert curves.val_score({"emd_x10": 0.9, "ema_emd_x10": 0.8}) == 0.8
-    assert curves.val_score({"emd_x10": 0.9}) == 0.9
+    assert selection_score({"emd_x10": 0.9, "ema_emd_x10": 0.8}) == 0.8
+    assert selection_score({"emd_x10": 0.9}) == 0.9
 
 
 def test_recipe_sentence_reads_the_runs_config():
