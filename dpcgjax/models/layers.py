@@ -86,6 +86,27 @@ def bfloat16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_
     return _dot32(_bf16(lhs), _bf16(rhs), dimension_numbers)
 
 
+# CPU flags of native bfloat16 matmuls (x86: AVX-512 BF16, AMX; Arm: BF16). Without one, XLA
+# emulates bfloat16 and its matmuls run slower than float32's (0.6x on an AVX2-only EPYC).
+_NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
+
+
+def cpu_has_native_bfloat16(cpuinfo: str | None = None) -> bool | None:
+    """Whether this CPU runs bfloat16 matmuls natively (None: unknown, no /proc/cpuinfo)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return None
+    words = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            words.update(value.split())
+    return any(flag in words for flag in _NATIVE_BF16_FLAGS) if words else None
+
+
 def dot_general_for(matmul_dtype: str) -> Callable:
     """The dot_general of a config's `matmul_dtype`: lax's own for float32."""
     if matmul_dtype not in MATMUL_DTYPES:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pathlib
+import sys
 from collections.abc import Iterator
 from functools import partial
 
@@ -26,6 +27,7 @@ from dpcgjax.data.pipeline import batch_iterator
 from dpcgjax.data.splits import resolve_data, validation_items
 from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.completion import ed_loss
+from dpcgjax.models.layers import cpu_has_native_bfloat16
 from dpcgjax.train import flags, loop, sharding, trainer
 from dpcgjax.train.states import (
     EMATrainState,
@@ -130,7 +132,8 @@ class EDTask:
     validated (raw and EMA parameters) on the config's validation items."""
 
     kind = "ed"
-    extends = ("num_steps",)
+    # the matmuls' precision is the machine's choice: a run may move to one without bfloat16
+    extends = ("num_steps", "model.matmul_dtype")
     curves = {
         "train": ["loss", "emd_coarse", "cd_dense"],
         "val": ["emd_x10", "cd_paper_x1e3", "ema_emd_x10", "ema_cd_paper_x1e3"],
@@ -299,6 +302,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="a constant eq. 1 alpha (the dense CD's weight) instead of the preset's schedule; "
         "a new run's setting",
     )
+    p.add_argument(
+        "--matmul-dtype",
+        default=None,
+        choices=C.MATMUL_DTYPES,
+        help="the matmuls' input precision (accumulation, parameters and losses stay float32); "
+        "bfloat16 pays only on hardware that has it (AVX-512 BF16 or AMX CPUs, GPUs); may "
+        "change on resume",
+    )
     flags.add_overrides(p, OVERRIDES)
     return p
 
@@ -321,9 +332,21 @@ def config_from_args(
         from dpcgjax.models.baselines import with_decoder
 
         extra["model"] = with_decoder(cfg.model, args.decoder)
+    if args.matmul_dtype is not None:
+        model = extra.get("model", cfg.model)
+        extra["model"] = dataclasses.replace(model, matmul_dtype=args.matmul_dtype)
     if args.alpha is not None:
         extra.update(alpha_boundaries=(), alpha_values=(args.alpha,))
     return flags.apply_overrides(cfg, args, OVERRIDES, parser, **extra)
+
+
+def bfloat16_is_emulated(matmul_dtype: str) -> bool:
+    """Whether `matmul_dtype` asks for bfloat16 on a CPU known to lack it."""
+    return (
+        matmul_dtype == "bfloat16"
+        and jax.default_backend() == "cpu"
+        and cpu_has_native_bfloat16() is False
+    )
 
 
 def main(argv=None) -> None:
@@ -332,6 +355,12 @@ def main(argv=None) -> None:
     cfg = config_from_args(args, parser)
     sharding.initialize(args.distributed)
     workdir = args.workdir or f"runs/ed-{args.config}"
+    if bfloat16_is_emulated(cfg.model.matmul_dtype):
+        print(
+            "warning: this CPU has no native bfloat16 (AVX-512 BF16 or AMX), so bfloat16 "
+            "matmuls run slower than float32 here; --matmul-dtype float32 is faster",
+            file=sys.stderr,
+        )
 
     summary = trainer.command(
         "train-ed", workdir, lambda: train_and_evaluate(cfg, workdir, flags.time_limit_s(args))
