@@ -131,7 +131,7 @@ def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> 
     workdir = runs.ed_dir(decoder)
     if decoder == "ndpc" and import_shipped(runs):
         return workdir
-    if not (workdir / "summary.json").exists():
+    if not finished(workdir):
         if not train_missing:
             raise FileNotFoundError(
                 f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config "
@@ -159,7 +159,7 @@ def ensure_gan(
     workdir = runs.gan_dir(feature_loss, chunk, epochs, seed)
     if workdir == runs.gan_dir() and import_shipped(runs):
         return workdir
-    if not (workdir / "summary.json").exists():
+    if not finished(workdir):
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         _, cfg = C.preset(runs.preset)
         if not train_missing:
@@ -393,7 +393,12 @@ def runs_from(args) -> Runs:
 
 
 def finished(workdir: pathlib.Path) -> bool:
-    return loop.has_checkpoint(workdir) and (workdir / "summary.json").exists()
+    """Whether `workdir` holds a run that ended where its plan ends: a run stopped by
+    `--max-minutes` also writes `summary.json` (marked `stopped`), and resumes instead."""
+    path = workdir / "summary.json"
+    if not (loop.has_checkpoint(workdir) and path.exists()):
+        return False
+    return "stopped" not in loop.read_json(path)
 
 
 def cli(run: Callable, build_args: Callable, argv=None):
