@@ -39,24 +39,24 @@ def cli(
     """Runs a command line body: a known error (one of `errors`) prints one line,
     `<prog>: error: <message>`, and exits with status 2, never a traceback.
 
-    For a trainer (`workdir` given), an interrupt also says what was saved and exits with
-    128 + the signal's number; any other command lets an interrupt through as it is.
+    An interrupt (Ctrl-C, or SIGTERM in a trainer) is one line too, and exits with 128 + the
+    signal's number: a trainer (`workdir` given) says what it saved; any other command says
+    which step a training run it started saved, if one did.
     """
+    name = prog or "interrupted"
     try:
         return body()
     except Interrupted as e:
-        if workdir is None:
-            raise
+        where = f"is saved in {workdir}" if workdir is not None else "of a training run is saved"
         print(
-            f"\n{prog}: interrupted: the checkpoint of step {e.step} is saved in {workdir}; "
+            f"\n{name}: interrupted: the checkpoint of step {e.step} {where}; "
             "re-run the same command to resume",
             file=sys.stderr,
         )
         raise SystemExit(128 + int(e.signum)) from None
     except KeyboardInterrupt:
-        if workdir is None:
-            raise
-        print(f"\n{prog}: interrupted before training began; nothing was saved", file=sys.stderr)
+        saved = "before training began; nothing was saved" if workdir is not None else ""
+        print(f"\n{name}: interrupted {saved}".rstrip(), file=sys.stderr)
         raise SystemExit(128 + int(signal.SIGINT)) from None
     except errors as e:
         print(f"{prog + ': ' if prog else ''}error: {e}", file=sys.stderr)

@@ -267,8 +267,8 @@ def test_cli_turns_known_errors_into_one_line_and_status_2(tmp_path, capsys):
 
 
 def test_cli_serves_a_command_that_trains_nothing(capsys):
-    """Without a workdir: the listed errors are one line and status 2 (the prefix optional);
-    an interrupt and an unlisted error go through as they are."""
+    """Without a workdir: the listed errors are one line and status 2 (the prefix optional),
+    an interrupt is one line and 128 + its signal, and an unlisted error goes through."""
 
     def missing():
         raise FileNotFoundError("no such run")
@@ -283,8 +283,19 @@ def test_cli_serves_a_command_that_trains_nothing(capsys):
     def stopped():
         raise KeyboardInterrupt
 
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as e:
         loop.cli(stopped, prog="dpcgjax")
+    assert e.value.code == 128 + signal.SIGINT
+    assert capsys.readouterr().err == "\ndpcgjax: interrupted\n"
+
+    def trained_then_stopped():  # an experiment whose training run was stopped by SIGTERM
+        raise loop.Interrupted(12, signal.SIGTERM)
+
+    with pytest.raises(SystemExit) as e:
+        loop.cli(trained_then_stopped)
+    assert e.value.code == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert err.count("\n") == 2 and "step 12 of a training run is saved" in err
     with pytest.raises(FileNotFoundError):
         loop.cli(missing, prog="dpcgjax", errors=(ValueError,))
     assert capsys.readouterr().err == ""
