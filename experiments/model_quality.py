@@ -57,13 +57,35 @@ def shape_scores(
 
 
 def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:
-    """Per-category means, then their mean, of CD-L1 x1e3, EMD x10 and F-Score@1 %."""
+    """Per-category means, then their mean, of CD-L1 x1e3, EMD x10 and F-Score@1 %, with each
+    shape's value (so that two models on the same shapes compare pair by pair)."""
     cats = [CATEGORIES[int(c)] for c in labels]
     out = {}
     for k, v in shape_scores(clouds, completes, eval_points, seed).items():
         per_cat, mean = metrics.per_category_mean(v, cats)
-        out[k] = {"mean": mean, "per_category": per_cat}
+        out[k] = {"mean": mean, "per_category": per_cat, "per_shape": v}
     return out
+
+
+def paired_difference(a: list[float], b: list[float]) -> tuple[float, float]:
+    """Mean of b - a over the same shapes, and its standard error: the noise of a comparison
+    of two models on one test set (a difference within about 2 standard errors is a tie)."""
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    if d.size < 2:
+        raise ValueError(f"a paired difference needs at least 2 shapes, got {d.size}")
+    return float(d.mean()), float(d.std(ddof=1) / np.sqrt(d.size))
+
+
+def paired_lines(table: dict) -> list[str]:
+    """Each model's CD-L1 against the first model's, shape by shape: difference and noise."""
+    rows = [(n, r["cd_l1_x1e3"]["per_shape"]) for n, r in table.items() if n != "input as it is"]
+    if len(rows) < 2:
+        return []
+    (first, ref), lines = rows[0], []
+    for name, values in rows[1:]:
+        mean, se = paired_difference(ref, values)
+        lines.append(f"- {name} - {first}: CD-L1 x1e3 {mean:+.2f} (standard error {se:.2f})")
+    return lines
 
 
 def figure_columns(completers: dict, keep_input: bool = False) -> dict:
@@ -194,7 +216,7 @@ def main(argv=None) -> None:
                 f"| {name} | {r['cd_l1_x1e3']['mean']:.2f} | {r['emd_x10']['mean']:.3f} | "
                 f"{r['fscore']['mean']:.3f} |"
             )
-        lines.append("")
+        lines += ["", *paired_lines(table), ""]
     (out / "table.md").write_text("\n".join(lines))
     print(f"wrote {out}/table.md")
     if args.figure:

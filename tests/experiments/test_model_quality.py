@@ -6,7 +6,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from experiments.model_quality import score
+from experiments.model_quality import paired_difference, paired_lines, score
 
 
 def test_score_matches_independent_references():
@@ -26,6 +26,21 @@ def test_score_matches_independent_references():
     assert out["cd_l1_x1e3"]["mean"] == pytest.approx(np.mean(cd), rel=1e-4)
     assert out["fscore"]["mean"] == pytest.approx(np.mean(fs), abs=1e-6)
     assert out["emd_x10"]["mean"] == pytest.approx(np.mean(em), rel=1e-4)
+    assert out["cd_l1_x1e3"]["per_shape"] == pytest.approx(cd, rel=1e-4)
+    assert out["emd_x10"]["per_shape"] == pytest.approx(em, rel=1e-4)
+
+
+def test_a_paired_difference_is_the_mean_gap_and_its_standard_error():
+    a, b = [10.0, 12.0, 14.0, 16.0], [9.0, 12.5, 13.0, 15.5]  # gaps -1, 0.5, -1, -0.5
+    mean, se = paired_difference(a, b)
+    assert mean == pytest.approx(-0.5)
+    # sample variance of the gaps: (0.25 + 1 + 0.25 + 0) / 3 = 0.5, over 4 shapes
+    assert se == pytest.approx(np.sqrt(0.5 / 4))
+    with pytest.raises(ValueError, match="at least 2 shapes"):
+        paired_difference([1.0], [2.0])
+    row = lambda v: {"cd_l1_x1e3": {"per_shape": v}}
+    table = {"input as it is": row([0.0] * 4), "old": row(a), "new": row(b)}
+    assert paired_lines(table) == ["- new - old: CD-L1 x1e3 -0.50 (standard error 0.35)"]
 
 
 def test_figure_only_draws_the_real_scans_and_scores_nothing(tmp_path, monkeypatch):
