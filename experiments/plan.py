@@ -99,7 +99,7 @@ def estimate(res: dict, cfg: C.EDConfig, n_gans: int, extra_min: float) -> dict:
 
 
 def run(args) -> dict:
-    runs = registry.Runs(preset=args.config, data=args.data)
+    runs = registry.Runs(preset=args.config, data=args.data, matmul_dtype=args.matmul_dtype)
     decoders = [d for d in ED_ORDER if ED_NAMES[d] in registry.parse_models(args.models)]
     root = pathlib.Path(args.workdir or tempfile.mkdtemp(prefix="dpcgjax-plan-"))
     rates: dict[str, list[float]] = {d: [] for d in decoders}
@@ -133,6 +133,9 @@ def build_args(argv=None):
     p.add_argument("--config", default="tables", choices=sorted(C.PRESETS))
     p.add_argument("--data", default=None, help="dataset root (default: the embedded set)")
     p.add_argument("--models", default="fc,folding,topnet,pcn,ned", help="encoder-decoders")
+    p.add_argument(
+        "--matmul-dtype", default=None, choices=C.MATMUL_DTYPES, help="default: the preset's"
+    )
     p.add_argument("--steps", type=registry.loop.positive_int, default=20, help="steps a round")
     p.add_argument("--rounds", type=registry.loop.positive_int, default=2)
     p.add_argument("--gan", action="store_true", help="also time a short GAN run")

@@ -47,6 +47,9 @@ class Runs:
     root: pathlib.Path = pathlib.Path("runs")
     data: str | None = None  # dataset root; None = the embedded synthetic set
     baseline_steps: int | None = None  # override the ED steps for baselines (None: same as N-DPC)
+    # the matmuls' precision, a compute setting (None: the preset's; float32 where the CPU
+    # has no native bfloat16)
+    matmul_dtype: str | None = None
 
     def ed_dir(self, decoder: str = "ndpc") -> pathlib.Path:
         if decoder == "ndpc":
@@ -89,6 +92,9 @@ class Runs:
             cfg = dataclasses.replace(cfg, model=model, train_grid=grid)
             if self.baseline_steps:
                 cfg = dataclasses.replace(cfg, num_steps=self.baseline_steps)
+        if self.matmul_dtype is not None:
+            model = dataclasses.replace(cfg.model, matmul_dtype=self.matmul_dtype)
+            cfg = dataclasses.replace(cfg, model=model)
         return cfg
 
     def data_root(self) -> pathlib.Path:
@@ -389,6 +395,7 @@ def runs_from(args) -> Runs:
         root=pathlib.Path(args.runs),
         data=args.data,
         baseline_steps=args.baseline_steps,
+        matmul_dtype=getattr(args, "matmul_dtype", None),
     )
 
 

@@ -154,6 +154,13 @@ def build_args(argv=None):
         default=None,
         help="ED steps for the baseline decoders (default: the preset's)",
     )
+    p.add_argument(
+        "--matmul-dtype",
+        default=None,
+        choices=C.MATMUL_DTYPES,
+        help="the encoder-decoders' matmul precision (default: the preset's); float32 is faster "
+        "on a CPU without native bfloat16",
+    )
     p.add_argument("--jobs", default=None, help="comma-separated jobs or prefixes (default: all)")
     p.add_argument("--list", action="store_true", help="print each job's state and exit")
     args = p.parse_args(argv)

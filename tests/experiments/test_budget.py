@@ -84,6 +84,23 @@ def test_recipe_sentence_reads_the_runs_config():
     assert "augmentation on" in text and "from scratch" in text
 
 
+def test_the_matmul_precision_is_a_compute_setting_of_every_run(tmp_path):
+    argv = ["--runs", str(tmp_path), "--matmul-dtype", "float32"]
+    runs = registry.runs_from(train_all.build_args(argv))
+    assert runs.matmul_dtype == "float32"
+    preset = registry.Runs(preset="tables")
+    for d in DECODERS:
+        cfg, ref = runs.ed_config(d), preset.ed_config(d)
+        assert cfg.model.matmul_dtype == "float32" and ref.model.matmul_dtype == "bfloat16"
+        assert dataclasses_equal(cfg.model, ref.model, but=("matmul_dtype",))
+        assert cfg.train_grid == ref.train_grid and runs.ed_dir(d) == tmp_path / ref_dir(d)
+    assert registry.runs_from(train_all.build_args(argv[:2])).matmul_dtype is None
+
+
+def ref_dir(decoder: str) -> str:
+    return "ed-tables" if decoder == "ndpc" else f"ed-tables-{decoder}"
+
+
 def test_train_all_lists_every_run_of_the_tables_in_order(tmp_path):
     runs = registry.Runs(preset="tables", root=tmp_path)
     jobs = train_all.jobs(runs)
