@@ -35,13 +35,15 @@ def cli(
     prog: str = "",
     *,
     errors: tuple[type[BaseException], ...] = KNOWN_ERRORS,
+    on_interrupt: str = "",
 ) -> Any:
     """Runs a command line body: a known error (one of `errors`) prints one line,
     `<prog>: error: <message>`, and exits with status 2, never a traceback.
 
-    An interrupt (Ctrl-C, or SIGTERM in a trainer) is one line too, and exits with 128 + the
-    signal's number: a trainer (`workdir` given) says what it saved; any other command says
-    which step a training run it started saved, if one did.
+    An interrupt (Ctrl-C, or SIGTERM where a command turns it into one) is one line too, and
+    exits with 128 + the signal's number: a trainer (`workdir` given) says what it saved; any
+    other command says which step a training run it started saved, if one did, or
+    `on_interrupt` (what is kept, how to go on).
     """
     name = prog or "interrupted"
     try:
@@ -54,10 +56,17 @@ def cli(
             file=sys.stderr,
         )
         raise SystemExit(128 + int(e.signum)) from None
-    except KeyboardInterrupt:
-        saved = "before training began; nothing was saved" if workdir is not None else ""
-        print(f"\n{name}: interrupted {saved}".rstrip(), file=sys.stderr)
-        raise SystemExit(128 + int(signal.SIGINT)) from None
+    except KeyboardInterrupt as e:
+        if workdir is not None:
+            print(
+                f"\n{name}: interrupted before training began; nothing was saved", file=sys.stderr
+            )
+        else:
+            print(
+                f"\n{name}: interrupted" + (f"; {on_interrupt}" if on_interrupt else ""),
+                file=sys.stderr,
+            )
+        raise SystemExit(128 + int(getattr(e, "signum", signal.SIGINT))) from None
     except errors as e:
         print(f"{prog + ': ' if prog else ''}error: {e}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 
@@ -83,16 +82,14 @@ def _run(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
 
-    try:
-        cli(lambda: _run(args), prog="python -m dpcgjax.data", errors=(ValueError, OSError))
-    except KeyboardInterrupt as e:  # SIGTERM or Ctrl-C: one line, the workers stopped silently
-        signum = getattr(e, "signum", signal.SIGINT)
-        print(
-            "\npython -m dpcgjax.data: interrupted; the finished models are kept: re-run the "
-            "same command to resume",
-            file=sys.stderr,
-        )
-        raise SystemExit(128 + int(signum)) from None
+    # SIGTERM or Ctrl-C (the build raises either as a KeyboardInterrupt carrying its signal):
+    # one line, the workers stopped silently
+    cli(
+        lambda: _run(args),
+        prog="python -m dpcgjax.data",
+        errors=(ValueError, OSError),
+        on_interrupt="the finished models are kept: re-run the same command to resume",
+    )
 
 
 if __name__ == "__main__":
