@@ -9,8 +9,8 @@ All in one process, since a shared machine's speed drifts:
     - `xla`: XLA's cost analysis of the compiled step. It counts a loop body once (Sinkhorn's
       `lax.scan` over its sweeps, `lax.map` over pairs) and not at all the custom calls (the
       cKDTree kNN of chamfer is a `pure_callback`), so it is a lower bound on the work done.
-    - `model`: the network's matmul FLOPs counted by hand (`forward_matmul_flops`), times 3
-      for forward + backward, as MFU is usually quoted; the losses are not in it.
+    - `model`: the network's matmul FLOPs counted by hand (`flops.forward_matmul_flops`),
+      times 3 for forward + backward, as MFU is usually quoted; the losses are not in it.
 * Inference: one 16384-point completion (`complete_batch`, `paper` preset, batch 1, ED alone
   and ED + G) and clouds/s of the `cpu` preset at batch 8.
 * The PyTorch reference (`benchmarks.torch_reference`, a straightforward CPU implementation
@@ -42,6 +42,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from benchmarks.flops import Peak, forward_matmul_flops, timed, xla_flops
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, decode, encode
 from dpcgjax.models.autoencoder import AutoEncoder
@@ -98,78 +99,6 @@ def half_width(cfg: C.EDConfig) -> C.EDConfig:
     return dataclasses.replace(cfg, name="half", model=model, data=data, batch_size=16, n_gt=2048)
 
 
-# ----------------------------------------------------------------------------- FLOPs
-
-
-def xla_flops(compiled) -> float:
-    """The "flops" of a compiled computation's cost analysis (a dict, or a list of dicts)."""
-    cost = compiled.cost_analysis()
-    if isinstance(cost, dict):
-        cost = [cost]
-    return float(sum(c.get("flops", 0.0) for c in cost or []))
-
-
-def _mlp_flops(rows: int, widths) -> int:
-    """2 * rows * sum(in * out) of a shared MLP with layer sizes widths = (in, h1, ..., out)."""
-    return 2 * rows * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
-
-
-def forward_matmul_flops(
-    cfg: C.ModelConfig, batch: int, n_input: int, grid_points: int | None = None
-) -> int:
-    """Matmul FLOPs of one AutoEncoder forward as dpcgjax computes it (ndpc decoder).
-
-    Encoder: mlp1, self-attention (q, k projections of f per point and of g per cloud, q k^T,
-    A f, then (A f) W_v,f per point and g W_v,g per cloud), mlp2. Decoder: the
-    coarse FC head, the kNN distance einsum, the local MLP on M * k neighbours, the folding
-    MLP with its first layer factorised (W_L L and W_C C per coarse point, W_G G per cloud,
-    W_grid grid once), then the rest per dense point. Elementwise work is not counted.
-    `grid_points` folds that many of the g^2 grid offsets (`EDConfig.train_grid`).
-    """
-    n, m, k = n_input, cfg.n_coarse, cfg.local_k
-    gg = cfg.grid_size**2 if grid_points is None else grid_points
-    c = 2 * cfg.enc_mlp1[-1]
-    enc = _mlp_flops(n, (3, *cfg.enc_mlp1)) + _mlp_flops(n, (c, *cfg.enc_mlp2))
-    if cfg.attention:
-        c_qk, half = max(c // 8, 1), cfg.enc_mlp1[-1]  # F = concat(f, tile(g)): half each
-        enc += 2 * n * half * (2 * c_qk + c) + 2 * half * (2 * c_qk + c)
-        enc += 2 * n * n * (c_qk + half)
-    h0 = cfg.fold_mlp[0]
-    dec = _mlp_flops(1, (cfg.gfv_dim, *cfg.coarse_mlp, 3 * m))
-    dec += 2 * m * m * 3 + _mlp_flops(m * k, (3, *cfg.local_mlp))
-    dec += 2 * m * (cfg.local_mlp[-1] + 3) * h0 + 2 * cfg.gfv_dim * h0
-    dec += _mlp_flops(m * gg, (*cfg.fold_mlp, 3))
-    return batch * (enc + dec) + 2 * gg * 2 * h0
-
-
-def matmul_peak(n: int = 2048, reps: int = 8, dtype=jnp.float32) -> float:
-    """Best FLOP/s of a jitted [n, n] @ [n, n] of `dtype` (float32) over `reps` timings,
-    accumulated and returned in float32 (as the model's bfloat16 matmuls are)."""
-    a = jax.random.normal(jax.random.key(0), (n, n), dtype)
-    b = jax.random.normal(jax.random.key(1), (n, n), dtype)
-    dot = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
-    dot(a, b).block_until_ready()
-    best = min(_timed(lambda: dot(a, b).block_until_ready()) for _ in range(reps))
-    return 2.0 * n**3 / best
-
-
-class Peak:
-    """The float32 matmul peak, re-measured on demand; the best sample so far is the peak."""
-
-    def __init__(self, quick: bool = False):
-        self.samples: list[float] = []
-        self.quick = quick
-
-    def measure(self) -> float:
-        best = matmul_peak(2048, reps=4 if self.quick else 8)
-        self.samples.append(best if self.quick else max(best, matmul_peak(4096, reps=3)))
-        return self.value
-
-    @property
-    def value(self) -> float:
-        return max(self.samples)
-
-
 # ----------------------------------------------------------------------------- timing
 
 
@@ -177,12 +106,6 @@ def load_average() -> list[float]:
     """The 1, 5 and 15 minute load averages as a figure is taken: above the core count, the
     machine was shared and the figure reads low."""
     return [round(x, 2) for x in os.getloadavg()]
-
-
-def _timed(fn: Callable[[], object]) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def interleaved(
@@ -199,7 +122,7 @@ def interleaved(
     times = {name: [] for name in cases}
     for _ in tqdm(range(rounds), desc=desc, unit="round", leave=False):
         for name, (fn, per_round) in cases.items():
-            times[name] += [_timed(fn) for _ in range(per_round)]
+            times[name] += [timed(fn) for _ in range(per_round)]
     return times
 
 
@@ -353,7 +276,7 @@ def bench_inference(name: str, cfg: C.EDConfig, batch_size: int, reps: int, with
     run = lambda: complete_batch(
         params, g_params, points, model_cfg=cfg.model, gan_cfg=gan_cfg if with_g else None
     )["dense"].block_until_ready()
-    first = _timed(run)
+    first = timed(run)
     times = interleaved({"infer": (run, 1)}, reps, desc=f"infer[{name}]")["infer"]
     t = statistics.median(times)
     return dict(

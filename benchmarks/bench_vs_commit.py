@@ -117,7 +117,7 @@ def cases(commit: str, presets: Sequence[str] = ()) -> list[tuple[pathlib.Path, 
 
 def step_flops(spec: dict, batch_size: int, n_input: int) -> int:
     """Model matmul FLOPs of one train step (forward + backward = 3x the forward) of a case."""
-    from benchmarks.bench_train import forward_matmul_flops
+    from benchmarks.flops import forward_matmul_flops
     from dpcgjax import config as C
 
     cfg = dataclasses.replace(C.preset(spec["preset"])[0], **spec["overrides"])
@@ -128,7 +128,7 @@ def peaks() -> dict[str, float]:
     """The float32 and bfloat16 matmul peaks (FLOP/s), measured here between the cases."""
     import jax.numpy as jnp
 
-    from benchmarks.bench_train import matmul_peak
+    from benchmarks.flops import matmul_peak
 
     return {
         "float32": matmul_peak(2048, reps=4, dtype=jnp.float32),
