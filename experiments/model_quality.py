@@ -40,9 +40,8 @@ def shape_scores(
     """CD-L1 x1e3, EMD x10 (exact, on random `eval_points` subsets; None: no EMD) and
     F-Score@1 % of each cloud against its ground truth, in order."""
     rng = np.random.default_rng(seed)
-    rows = {"cd_l1_x1e3": [], "emd_x10": [], "fscore": []}
-    if eval_points is None:
-        del rows["emd_x10"]
+    rows = {"cd_l1_x1e3": [], "fscore": []}
+    pairs = []  # each shape's EMD subsets, drawn in shape order
     for pred, gt in zip(clouds, completes):
         pred, gt = np.asarray(pred, np.float32)[None], np.asarray(gt, np.float32)[None]
         rows["cd_l1_x1e3"].append(float(metrics.cd_l1_x1e3(pred, gt)[0]))
@@ -52,8 +51,25 @@ def shape_scores(
         sub = lambda a: a[:, rng.choice(a.shape[1], min(eval_points, a.shape[1]), replace=False)]
         p_s, g_s = sub(pred), sub(gt)
         m = min(p_s.shape[1], g_s.shape[1])
-        rows["emd_x10"].append(float(metrics.emd_x10(p_s[:, :m], g_s[:, :m])[0]))
-    return rows
+        pairs.append((p_s[0, :m], g_s[0, :m]))
+    if eval_points is not None:
+        rows["emd_x10"] = emd_x10_of(pairs)
+    return {k: rows[k] for k in ("cd_l1_x1e3", "emd_x10", "fscore") if k in rows}
+
+
+def emd_x10_of(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[float]:
+    """EMD x10 of each (pred [m, 3], gt [m, 3]) pair; pairs of one size in one batch, whose
+    exact solves share the cores."""
+    out: list[float] = [0.0] * len(pairs)
+    by_size: dict[int, list[int]] = {}
+    for i, (p, _) in enumerate(pairs):
+        by_size.setdefault(p.shape[0], []).append(i)
+    for idx in by_size.values():
+        preds = np.stack([pairs[i][0] for i in idx])
+        gts = np.stack([pairs[i][1] for i in idx])
+        for i, v in zip(idx, np.asarray(metrics.emd_x10(preds, gts))):
+            out[i] = float(v)
+    return out
 
 
 def score(clouds, completes, labels, eval_points: int, seed: int = 0) -> dict:

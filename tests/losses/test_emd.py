@@ -308,3 +308,14 @@ def test_options_presets():
         E.TRAIN.eps_end
     )
     assert np.all(np.diff(sched) <= 0)
+
+
+def test_exact_pairs_keep_their_order_across_threads():
+    # the host solves a batch's pairs on a thread per core: each value must land at its pair
+    x, y = batch(128, kinds=("near", "far"), shapes=("torus",))
+    x = np.concatenate([x, x[:1] * np.nan, x[::-1]])
+    y = np.concatenate([y, y[:1], y[::-1]])
+    got = np.asarray(jax.jit(lambda a, b: emd(a, b, method="exact"))(x, y))
+    ref = exact(np.delete(x, 2, 0), np.delete(y, 2, 0))
+    assert np.isnan(got[2])
+    np.testing.assert_allclose(np.delete(got, 2), ref, rtol=1e-5)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,17 +17,23 @@ from dpcgjax import hostcall
 # ----------------------------------------------------------------------------- exact
 
 
+def _lsa_pair(x: np.ndarray, y: np.ndarray) -> np.float32:
+    """Exact eq. 7 of one pair with scipy's LSA in float64: x, y [N, 3] -> scalar."""
+    cost = cdist(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    if not np.isfinite(cost).all():  # traced NaN/inf input: NaN out, as the Sinkhorn path gives
+        return np.float32(np.nan)
+    rows, cols = linear_sum_assignment(cost)
+    return np.float32(cost[rows, cols].mean())
+
+
 def _lsa_host(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Exact eq. 7 per pair with scipy's LSA in float64: x, y [B, N, 3] -> [B] float32."""
-    out = np.empty(x.shape[0], np.float32)
-    for b in range(x.shape[0]):
-        cost = cdist(np.asarray(x[b], np.float64), np.asarray(y[b], np.float64))
-        if not np.isfinite(cost).all():  # traced NaN/inf input: NaN out, as the Sinkhorn path gives
-            out[b] = np.nan
-            continue
-        rows, cols = linear_sum_assignment(cost)
-        out[b] = cost[rows, cols].mean()
-    return out
+    """Exact eq. 7 per pair: x, y [B, N, 3] -> [B] float32. The pairs of a batch run on a
+    thread per core: scipy's LSA releases the GIL, and each pair's value is the same either way."""
+    workers = min(x.shape[0], os.cpu_count() or 1)
+    if workers <= 1:
+        return np.array([_lsa_pair(a, b) for a, b in zip(x, y)], np.float32).reshape(x.shape[0])
+    with ThreadPoolExecutor(workers) as pool:
+        return np.array(list(pool.map(_lsa_pair, x, y)), np.float32)
 
 
 def exact_emd(x, y) -> jnp.ndarray:
