@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import optax
 from tqdm.auto import tqdm
 
@@ -286,6 +287,16 @@ def lr_schedule(
     if kind != "staircase":
         raise ValueError(f"lr kind must be 'staircase' or 'cosine', got {kind!r}")
     return optax.exponential_decay(lr, decay_steps, decay_rate, staircase=True)
+
+
+def continued_schedule(plan: optax.Schedule, start_step: int, rewarm_steps: int) -> optax.Schedule:
+    """`plan` from its step `start_step` on, for a fresh optimiser (whose own count starts at 0)
+    that continues a run from its weights: the plan's value at start_step + count, ramped up
+    linearly over the first `rewarm_steps` counts. The ramp is there because a fresh Adam's
+    first steps move every parameter by about the full learning rate, which sets trained
+    weights back."""
+    ramp = max(rewarm_steps, 1)
+    return lambda count: plan(count + start_step) * jnp.minimum(1.0, (count + 1) / ramp)
 
 
 # argparse type of a count (steps, epochs, sizes): an integer >= 1, else one line.

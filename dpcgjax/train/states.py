@@ -50,6 +50,8 @@ def create_train_state(cfg: C.EDConfig, rng: jax.Array) -> train_state.TrainStat
         warmup_steps=cfg.warmup_steps,
         lr_min=cfg.lr_min,
     )
+    if cfg.start_step:  # a fresh optimiser goes on with the plan at start_step
+        lr = loop.continued_schedule(lr, cfg.start_step, cfg.warmup_steps)
     if cfg.ema_decay is None:
         return train_state.TrainState.create(apply_fn=model.apply, params=params, tx=optax.adam(lr))
     return EMATrainState.create(

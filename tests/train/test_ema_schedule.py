@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dpcgjax import config as C
-from dpcgjax.train import ed, states
+from dpcgjax.train import ed, loop, states
 
 
 def test_ema_update_is_the_moving_average():
@@ -86,3 +86,31 @@ def test_cpu_fast_is_the_cpu_model_with_the_cheaper_step():
     assert fast.train_grid == 4
     assert fast.ema_decay is not None
     assert C.preset("cpu")[0].model.matmul_dtype == "float32"  # the tables' preset is unchanged
+
+
+def test_a_continued_run_takes_the_plans_learning_rate_at_its_start_step(tiny_ed_cfg):
+    """A fresh optimiser counts from 0; the continued run's rate is the plan's at start_step +
+    count, ramped over the warm-up (a fresh Adam's first steps move every weight by the full
+    rate), and the optimiser really applies it."""
+    plan = dataclasses.replace(
+        tiny_ed_cfg, num_steps=1000, lr=1e-3, lr_kind="cosine", warmup_steps=10,
+        lr_decay_steps=1000, lr_min=1e-5,
+    )  # fmt: skip
+    full = loop.lr_schedule(1e-3, 1000, 0.5, kind="cosine", warmup_steps=10, lr_min=1e-5)
+    go_on = loop.continued_schedule(full, 600, 10)
+    for count in (0, 4, 9, 10, 200, 399):
+        expected = float(full(600 + count)) * min(1.0, (count + 1) / 10)
+        assert float(go_on(count)) == pytest.approx(expected, rel=1e-6)
+    # Adam's first update is -lr for every weight with a nonzero gradient
+    cfg = dataclasses.replace(plan, init_from="cpu", start_step=600)
+    state = ed.create_train_state(cfg, jax.random.key(0))
+    grads = jax.tree.map(jnp.ones_like, state.params)
+    updates, _ = state.tx.update(grads, state.opt_state, state.params)
+    step0 = float(full(600)) / 10
+    for u in jax.tree.leaves(updates):
+        np.testing.assert_allclose(np.asarray(u), -step0, rtol=1e-4)
+    fresh = ed.create_train_state(plan, jax.random.key(0))  # a new run: the plan's own count 0
+    updates, _ = fresh.tx.update(grads, fresh.opt_state, fresh.params)
+    assert float(jax.tree.leaves(updates)[0].ravel()[0]) == pytest.approx(
+        -float(full(0)), abs=1e-12
+    )
