@@ -138,7 +138,7 @@ def cmd_export(args) -> None:
     if out.suffix != ".npz":  # numpy adds it; the message must name the file written
         out = out.with_name(out.name + ".npz")
     _check_writable(out, "--out")
-    ed_params, ed_cfg = load_ed(args.ed)
+    ed_params, ed_cfg = load_ed(args.ed, args.checkpoint)
     g_params, gan_cfg = load_gan(args.gan, ed_cfg.model.gfv_dim) if args.gan else (None, None)
     path = pathlib.Path(save_weights(out, ed_params, ed_cfg, g_params, gan_cfg))
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB)")
@@ -197,6 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--ed", required=True)
     e.add_argument("--gan", default=None)
     e.add_argument("--out", required=True)
+    e.add_argument(
+        "--checkpoint",
+        default="best",
+        choices=("best", "latest"),
+        help="the ED run's checkpoint: the best by validation EMD (default) or the latest",
+    )
     e.set_defaults(fn=cmd_export)
     return p
 

@@ -671,3 +671,16 @@ def test_export_weights_of_a_gan_run_as_the_ed_is_one_line(tiny_gan_run, tmp_pat
     )
     assert code == 2 and "holds a GAN run, not an encoder-decoder run" in line
     assert "delete" not in line and not (tmp_path / "w.npz").exists()
+
+
+def test_export_weights_takes_the_checkpoint_it_is_asked_for(tiny_ed_run, tmp_path):
+    from dpcgjax.__main__ import main
+    from dpcgjax.weights_format import load_weights
+
+    for which in ("best", "latest"):
+        out = tmp_path / f"{which}.npz"
+        main(["export-weights", "--ed", str(tiny_ed_run), "--out", str(out), "--checkpoint", which])
+        params, _, _, _ = load_weights(out)
+        want, _ = runs.load_ed(tiny_ed_run, which)
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(want)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b, np.float16), rtol=1e-3)
