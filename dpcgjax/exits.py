@@ -45,27 +45,23 @@ def cli(
     other command says which step a training run it started saved, if one did, or
     `on_interrupt` (what is kept, how to go on).
     """
-    name = prog or "interrupted"
+    lead = f"\n{prog}: " if prog else "\n"
     try:
         return body()
     except Interrupted as e:
         where = f"is saved in {workdir}" if workdir is not None else "of a training run is saved"
         print(
-            f"\n{name}: interrupted: the checkpoint of step {e.step} {where}; "
+            f"{lead}interrupted: the checkpoint of step {e.step} {where}; "
             "re-run the same command to resume",
             file=sys.stderr,
         )
         raise SystemExit(128 + int(e.signum)) from None
     except KeyboardInterrupt as e:
         if workdir is not None:
-            print(
-                f"\n{name}: interrupted before training began; nothing was saved", file=sys.stderr
-            )
+            tail = " before training began; nothing was saved"
         else:
-            print(
-                f"\n{name}: interrupted" + (f"; {on_interrupt}" if on_interrupt else ""),
-                file=sys.stderr,
-            )
+            tail = f"; {on_interrupt}" if on_interrupt else ""
+        print(f"{lead}interrupted{tail}", file=sys.stderr)
         raise SystemExit(128 + int(getattr(e, "signum", signal.SIGINT))) from None
     except errors as e:
         print(f"{prog + ': ' if prog else ''}error: {e}", file=sys.stderr)

@@ -296,6 +296,7 @@ def test_cli_serves_a_command_that_trains_nothing(capsys):
     assert e.value.code == 128 + signal.SIGTERM
     err = capsys.readouterr().err
     assert err.count("\n") == 2 and "step 12 of a training run is saved" in err
+    assert err.startswith("\ninterrupted: the checkpoint")  # no program name: no prefix
     with pytest.raises(FileNotFoundError):
         loop.cli(missing, prog="dpcgjax", errors=(ValueError,))
     assert capsys.readouterr().err == ""

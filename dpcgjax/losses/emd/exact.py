@@ -31,7 +31,7 @@ def _lsa_host(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     thread per core: scipy's LSA releases the GIL, and each pair's value is the same either way."""
     workers = min(x.shape[0], os.cpu_count() or 1)
     if workers <= 1:
-        return np.array([_lsa_pair(a, b) for a, b in zip(x, y)], np.float32).reshape(x.shape[0])
+        return np.array([_lsa_pair(a, b) for a, b in zip(x, y)], np.float32)
     with ThreadPoolExecutor(workers) as pool:
         return np.array(list(pool.map(_lsa_pair, x, y)), np.float32)
 
