@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 from dpcgjax.data.pcn import CATEGORIES
 from dpcgjax.evaluation import masked_inputs
 from dpcgjax.train import classifier as clf
+from dpcgjax.train import trainer
 from experiments import output, registry
 
 
@@ -39,7 +40,7 @@ def classifier_for(
         if steps in (None, clf.preset(name).steps)
         else f"classifier-{name}-s{steps}"
     )
-    if not train_missing and not registry.finished(workdir):
+    if not train_missing and not trainer.finished(workdir):
         raise FileNotFoundError(
             f"no finished classifier run in {workdir}; train it with "
             f"`python -m dpcgjax.train.classifier --config {name} --workdir {workdir}`"

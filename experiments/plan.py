@@ -25,6 +25,7 @@ import tempfile
 import time
 
 from dpcgjax import config as C
+from dpcgjax.train import flags
 from experiments import registry
 from experiments.train_all import ED_NAMES, ED_ORDER
 
@@ -133,9 +134,7 @@ def build_args(argv=None):
     p.add_argument("--config", default="tables", choices=sorted(C.PRESETS))
     p.add_argument("--data", default=None, help="dataset root (default: the embedded set)")
     p.add_argument("--models", default="fc,folding,topnet,pcn,ned", help="encoder-decoders")
-    p.add_argument(
-        "--matmul-dtype", default=None, choices=C.MATMUL_DTYPES, help="default: the preset's"
-    )
+    flags.add_matmul_dtype(p)
     p.add_argument("--steps", type=registry.loop.positive_int, default=20, help="steps a round")
     p.add_argument("--rounds", type=registry.loop.positive_int, default=2)
     p.add_argument("--gan", action="store_true", help="also time a short GAN run")

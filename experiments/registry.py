@@ -22,7 +22,7 @@ from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, map_batches
 from dpcgjax.data.pipeline import resample
 from dpcgjax.evaluation import MASK_METHODS
-from dpcgjax.train import loop
+from dpcgjax.train import loop, trainer
 
 # The paper's rows, in its order (Tables I-III, VII).
 MODELS = ("fc", "folding", "topnet", "pcn", "ned", "dpcg")
@@ -137,7 +137,7 @@ def ensure_ed(runs: Runs, decoder: str = "ndpc", train_missing: bool = True) -> 
     workdir = runs.ed_dir(decoder)
     if decoder == "ndpc" and import_shipped(runs):
         return workdir
-    if not finished(workdir):
+    if not trainer.finished(workdir):
         if not train_missing:
             raise FileNotFoundError(
                 f"no finished run in {workdir}; train it with `python -m dpcgjax.train.ed --config "
@@ -165,7 +165,7 @@ def ensure_gan(
     workdir = runs.gan_dir(feature_loss, chunk, epochs, seed)
     if workdir == runs.gan_dir() and import_shipped(runs):
         return workdir
-    if not finished(workdir):
+    if not trainer.finished(workdir):
         ed_dir = ensure_ed(runs, "ndpc", train_missing)
         _, cfg = C.preset(runs.preset)
         if not train_missing:
@@ -397,15 +397,6 @@ def runs_from(args) -> Runs:
         baseline_steps=args.baseline_steps,
         matmul_dtype=getattr(args, "matmul_dtype", None),
     )
-
-
-def finished(workdir: pathlib.Path) -> bool:
-    """Whether `workdir` holds a run that ended where its plan ends: a run stopped by
-    `--max-minutes` also writes `summary.json` (marked `stopped`), and resumes instead."""
-    path = workdir / "summary.json"
-    if not (loop.has_checkpoint(workdir) and path.exists()):
-        return False
-    return "stopped" not in loop.read_json(path)
 
 
 def cli(run: Callable, build_args: Callable, argv=None):

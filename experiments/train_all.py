@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from dpcgjax import config as C
 from dpcgjax.exits import Interrupted
+from dpcgjax.train import flags, trainer
 from experiments import registry
 
 ED_ORDER = ("ndpc", "fc", "folding", "topnet", "pcn")  # N-DPC first: the GANs freeze it
@@ -83,7 +84,7 @@ def status(job: Job) -> str:
     """ "done", "resumes at step S", "started" (a folder without a checkpoint) or "missing"."""
     from dpcgjax.train import loop
 
-    if registry.finished(job.workdir):
+    if trainer.finished(job.workdir):
         return "done"
     if loop.has_checkpoint(job.workdir):
         rows = []
@@ -136,7 +137,7 @@ def run(args) -> dict:
         walls[j.name] = time.perf_counter() - t0
         bar.write(f"[train_all] {j.name} done in {walls[j.name] / 60:.1f} min: {j.workdir}")
     bar.close()
-    left = [j.name for j in todo if not registry.finished(j.workdir)]
+    left = [j.name for j in todo if not trainer.finished(j.workdir)]
     print(f"[train_all] {len(todo) - len(left)} of {len(todo)} runs finished")
     return {"trained": walls, "left": left}
 
@@ -154,13 +155,7 @@ def build_args(argv=None):
         default=None,
         help="ED steps for the baseline decoders (default: the preset's)",
     )
-    p.add_argument(
-        "--matmul-dtype",
-        default=None,
-        choices=C.MATMUL_DTYPES,
-        help="the encoder-decoders' matmul precision (default: the preset's); float32 is faster "
-        "on a CPU without native bfloat16",
-    )
+    flags.add_matmul_dtype(p)
     p.add_argument("--jobs", default=None, help="comma-separated jobs or prefixes (default: all)")
     p.add_argument("--list", action="store_true", help="print each job's state and exit")
     args = p.parse_args(argv)

@@ -302,14 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a constant eq. 1 alpha (the dense CD's weight) instead of the preset's schedule; "
         "a new run's setting",
     )
-    p.add_argument(
-        "--matmul-dtype",
-        default=None,
-        choices=C.MATMUL_DTYPES,
-        help="the matmuls' input precision (accumulation, parameters and losses stay float32); "
-        "bfloat16 pays only on hardware that has it (AVX-512 BF16 or AMX CPUs, GPUs); may "
-        "change on resume",
-    )
+    flags.add_matmul_dtype(p, "; may change on resume")
     flags.add_overrides(p, OVERRIDES)
     return p
 

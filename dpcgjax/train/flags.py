@@ -13,6 +13,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from dpcgjax.config import MATMUL_DTYPES
+
 
 def count(minimum: int = 1) -> Callable[[str], int]:
     """argparse type of a count (steps, epochs, sizes): a whole number >= `minimum`."""
@@ -104,6 +106,18 @@ def add_run_flags(parser: argparse.ArgumentParser, workdir_default: str) -> None
         "--distributed",
         action="store_true",
         help="multi-host: call jax.distributed.initialize() first",
+    )
+
+
+def add_matmul_dtype(parser: argparse.ArgumentParser, note: str = "") -> None:
+    """--matmul-dtype: the encoder-decoders' matmul input precision (None: the preset's)."""
+    parser.add_argument(
+        "--matmul-dtype",
+        default=None,
+        choices=MATMUL_DTYPES,
+        help="the matmuls' input precision (accumulation, parameters and losses stay float32; "
+        "default: the preset's); bfloat16 pays only on hardware that has it (AVX-512 BF16 or "
+        "AMX CPUs, GPUs)" + note,
     )
 
 

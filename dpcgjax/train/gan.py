@@ -399,25 +399,12 @@ def _ed_data_root(ed_workdir, ed_cfg: C.EDConfig) -> pathlib.Path:
     return resolve_data(ed_cfg)
 
 
-def ed_finished(ed_workdir: pathlib.Path) -> bool:
-    """Whether the ED run of `ed_workdir` has its last step's checkpoint (an interrupted or
-    time-limited run has not)."""
-    if not loop.has_checkpoint(ed_workdir):
-        return False
-    path = ed_workdir / "config.json"
-    if not path.exists():  # an imported run: its checkpoint is all there is
-        return True
-    cfg = read_ed_config(loop.read_json(path))
-    steps = [int(q.name) for q in (ed_workdir / "checkpoints").iterdir() if q.name.isdigit()]
-    return max(steps) >= cfg.num_steps
-
-
 def ensure_ed_run(ed_workdir: pathlib.Path, ed_cfg: C.EDConfig, data: str | None) -> None:
     """Trains the GAN's missing encoder-decoder first (the preset's, on `data`), or finishes an
     interrupted one (with its own saved config); an interrupt says the ED's folder holds it."""
     from dpcgjax.train import ed as ed_mod
 
-    if ed_finished(ed_workdir):
+    if trainer.finished(ed_workdir):
         return
     if loop.has_checkpoint(ed_workdir):
         print(f"[train-gan] the encoder-decoder run in {ed_workdir} is unfinished: finishing it")

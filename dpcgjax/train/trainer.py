@@ -162,3 +162,24 @@ def command(prog: str, workdir: str | pathlib.Path, body: Callable[[], T]) -> T:
         return body()
 
     return loop.cli(locked, workdir, prog)
+
+
+def finished(workdir: str | pathlib.Path) -> bool:
+    """Whether `workdir` holds a run that ended where its plan ends.
+
+    A run stopped by its time limit (`summary.json` marked `stopped`) or interrupted (no
+    summary) resumes instead. Where the config plans a step count, the last checkpoint must
+    have reached it, so a summary left from before `--steps` grew does not count. A bare
+    checkpoint with neither file (an imported run) is all there is, and counts.
+    """
+    workdir = pathlib.Path(workdir)
+    if not loop.has_checkpoint(workdir):
+        return False
+    summary_path, config_path = workdir / "summary.json", workdir / "config.json"
+    if summary_path.exists() and "stopped" in loop.read_json(summary_path):
+        return False
+    planned = loop.read_json(config_path).get("num_steps") if config_path.exists() else None
+    if planned is not None:
+        steps = [int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
+        return max(steps) >= planned
+    return summary_path.exists() or not config_path.exists()

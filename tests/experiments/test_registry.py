@@ -3,6 +3,7 @@ read as if its plan had ended."""
 
 import json
 
+from dpcgjax.train import trainer
 from experiments import registry, train_all
 
 
@@ -16,11 +17,11 @@ def test_a_time_limited_run_is_resumed_not_taken_as_finished(tmp_path):
     workdir = runs.ed_dir("fc")
     summary = ed.train_and_evaluate(runs.ed_config("fc"), workdir, time_limit_s=1e-6)
     assert summary["step"] < runs.ed_config("fc").num_steps and "stopped" in summary
-    assert not registry.finished(workdir)
+    assert not trainer.finished(workdir)
     job = next(j for j in train_all.jobs(runs) if j.name == "ed-fc")
     assert train_all.status(job).startswith("resumes")
 
     assert registry.ensure_ed(runs, "fc") == workdir  # goes on to the plan's end
     done = json.loads((workdir / "summary.json").read_text())
     assert done["step"] == runs.ed_config("fc").num_steps and "stopped" not in done
-    assert registry.finished(workdir) and train_all.status(job) == "done"
+    assert trainer.finished(workdir) and train_all.status(job) == "done"

@@ -19,7 +19,7 @@ from flax.training import train_state
 
 from dpcgjax import config as C
 from dpcgjax import runs
-from dpcgjax.train import ed, gan, loop
+from dpcgjax.train import ed, gan, loop, trainer
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -553,10 +553,10 @@ def test_the_gan_command_finishes_an_interrupted_ed_first(tmp_path, tiny_ed_cfg,
     ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
     short = dataclasses.replace(tiny_ed_cfg, num_steps=4, eval_every=4, ckpt_every=2)
     ed.train_and_evaluate(short, ed_dir, time_limit_s=0)  # one step, then stopped
-    assert not gan.ed_finished(ed_dir)
+    assert not trainer.finished(ed_dir)
 
     def reached(cfg, workdir, ed_workdir, data, time_limit_s=None):
-        assert gan.ed_finished(ed_dir) and ed_workdir == ed_dir
+        assert trainer.finished(ed_dir) and ed_workdir == ed_dir
         raise _Reached
 
     argv = ["--config", "tiny", "--ed-workdir", str(ed_dir), "--workdir", str(gan_dir)]
