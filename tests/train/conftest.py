@@ -35,3 +35,16 @@ def tiny_ed_run(tmp_path_factory, tiny_ed_cfg):
     workdir = tmp_path_factory.mktemp("ed-tiny")
     ed.train_and_evaluate(tiny_ed_cfg, workdir)
     return workdir
+
+
+@pytest.fixture
+def main_fails(capsys):
+    """Runs a command's `main(argv)`, which must exit: its exit code and last stderr line."""
+
+    def run(main, argv):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        return e.value.code, err[-1] if err else ""
+
+    return run

@@ -3,7 +3,6 @@
 import dataclasses
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,8 +17,7 @@ import pytest
 from flax.training import train_state
 
 from dpcgjax import config as C
-from dpcgjax import runs
-from dpcgjax.train import ed, gan, loop, trainer
+from dpcgjax.train import ed, gan, loop
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -316,52 +314,6 @@ def test_ed_refuses_another_data_root_on_resume(tmp_path, tiny_ed_cfg):
     assert (tmp_path / "config.json").read_bytes() == before
 
 
-@pytest.fixture(scope="module")
-def tiny_gan_run(tmp_path_factory, tiny_ed_run):
-    workdir = tmp_path_factory.mktemp("gan-tiny")
-    _, cfg = C.preset("tiny")
-    with mock.patch.object(gan, "evaluate", wraps=gan.evaluate) as spy:
-        summary = gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), workdir, tiny_ed_run)
-    return workdir, summary, [c.kwargs.get("desc", "") for c in spy.call_args_list]
-
-
-def test_gan_compare_reuses_the_last_validation(tiny_gan_run):
-    workdir, summary, descs = tiny_gan_run
-    assert "depth dpcg" not in descs and "depth ned" in descs
-    last_val = [r for r in loop.read_metrics(workdir / "metrics.jsonl") if r["split"] == "val"][-1]
-    assert summary["depth"]["dpcg"]["emd_x10"] == pytest.approx(last_val["emd_x10"])
-
-
-@pytest.mark.parametrize(
-    "change, setting",
-    [({"chunk": 16}, "chunk"), ({"feature_loss": "l2"}, "feature_loss"), ({"name": "cpu"}, "name")],
-)
-def test_gan_rerun_with_other_settings_is_refused_and_the_run_still_loads(
-    tiny_gan_run, tiny_ed_run, change, setting
-):
-    workdir, summary, _ = tiny_gan_run
-    files = {p: (workdir / p).read_bytes() for p in ("config.json", "ed.json", "summary.json")}
-    _, cfg = C.preset("tiny")
-    with pytest.raises(ValueError, match=setting):
-        gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1, **change), workdir, tiny_ed_run)
-    assert {p: (workdir / p).read_bytes() for p in files} == files
-    runs.load_gan(workdir, 128)
-
-
-def test_gan_refuses_another_encoder_on_resume(tiny_gan_run, tiny_ed_run, tmp_path):
-    workdir, _, _ = tiny_gan_run
-    other = shutil.copytree(tiny_ed_run, tmp_path / "other-ed")
-    _, cfg = C.preset("tiny")
-    with pytest.raises(ValueError, match="ed_workdir"):
-        gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), workdir, other)
-
-
-def test_gan_reads_the_data_root_from_its_ed_run(tiny_ed_run, tiny_root):
-    cfg, _ = C.preset("tiny")  # data.root None: resolving it would build the embedded set
-    with mock.patch("dpcgjax.data.build.ensure_dataset", side_effect=AssertionError("built data")):
-        assert gan._ed_data_root(tiny_ed_run, cfg).resolve() == tiny_root.resolve()
-
-
 def test_one_mask_seed_rule():
     from dpcgjax.evaluation import masked_inputs as masked
 
@@ -481,13 +433,6 @@ def test_a_linked_config_json_is_replaced_not_written_through(tmp_path):
     assert json.loads((tmp_path / "config.json").read_text())["steps"] == 9
 
 
-def _main_fails(main, argv, capsys):
-    with pytest.raises(SystemExit) as e:
-        main(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    return e.value.code, err[-1] if err else ""
-
-
 @pytest.mark.parametrize(
     "module, argv",
     [
@@ -503,7 +448,7 @@ def _main_fails(main, argv, capsys):
         ("classifier", ["--steps", "-2"]),
     ],
 )
-def test_counts_below_one_are_refused_in_one_line(module, argv, tmp_path, capsys):
+def test_counts_below_one_are_refused_in_one_line(module, argv, tmp_path, main_fails):
     from dpcgjax.train import classifier
 
     main = {"ed": ed.main, "gan": gan.main, "classifier": classifier.main}[module]
@@ -512,9 +457,7 @@ def test_counts_below_one_are_refused_in_one_line(module, argv, tmp_path, capsys
     )
     target = {"ed": ed, "gan": gan, "classifier": classifier}[module]
     with mock.patch.object(target, trains, side_effect=AssertionError("trained")):
-        code, line = _main_fails(
-            main, ["--config", "tiny", "--workdir", str(tmp_path), *argv], capsys
-        )
+        code, line = main_fails(main, ["--config", "tiny", "--workdir", str(tmp_path), *argv])
     assert code == 2 and argv[0] in line and "at least 1" in line
 
 
@@ -545,79 +488,6 @@ def test_a_relative_data_record_not_found_here_is_refused_not_rebuilt(tmp_path, 
     assert not (tmp_path / "data").exists()
 
 
-class _Reached(Exception):
-    pass
-
-
-def test_the_gan_command_finishes_an_interrupted_ed_first(tmp_path, tiny_ed_cfg, tiny_root):
-    ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
-    short = dataclasses.replace(tiny_ed_cfg, num_steps=4, eval_every=4, ckpt_every=2)
-    ed.train_and_evaluate(short, ed_dir, time_limit_s=0)  # one step, then stopped
-    assert not trainer.finished(ed_dir)
-
-    def reached(cfg, workdir, ed_workdir, data, time_limit_s=None):
-        assert trainer.finished(ed_dir) and ed_workdir == ed_dir
-        raise _Reached
-
-    argv = ["--config", "tiny", "--ed-workdir", str(ed_dir), "--workdir", str(gan_dir)]
-    with mock.patch.object(gan, "train_and_evaluate", side_effect=reached):
-        with pytest.raises(_Reached):
-            gan.main([*argv, "--data", str(tiny_root)])
-    steps = loop.Checkpoints(ed_dir)
-    assert steps.latest_step() == short.num_steps
-    steps.close()
-
-
-def test_an_interrupt_while_the_gan_command_trains_its_ed_names_the_ed_folder(tmp_path, capsys):
-    ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
-    argv = ["--config", "tiny", "--ed-workdir", str(ed_dir), "--workdir", str(gan_dir)]
-    stop = loop.Interrupted(10, signal.SIGTERM)
-    with mock.patch.object(ed, "train_and_evaluate", side_effect=stop):
-        with pytest.raises(SystemExit) as e:
-            gan.main(argv)
-    err = capsys.readouterr().err
-    assert e.value.code == 128 + signal.SIGTERM
-    assert f"step 10 is saved in {ed_dir};" in err and str(gan_dir) not in err
-
-
-def test_gan_refuses_to_resume_on_changed_encoder_weights(tiny_gan_run, tiny_ed_cfg, tmp_path):
-    workdir, _, _ = tiny_gan_run
-    ed_dir, gan_dir = tmp_path / "E", tmp_path / "G"
-    shutil.copytree(json.loads((workdir / "ed.json").read_text())["ed_workdir"], ed_dir)
-    shutil.copytree(workdir, gan_dir)
-    side = json.loads((gan_dir / "ed.json").read_text())
-    (gan_dir / "ed.json").write_text(json.dumps(dict(side, ed_workdir=str(ed_dir))))
-    other = dataclasses.replace(tiny_ed_cfg, num_steps=2, eval_every=2, ckpt_every=2, seed=5)
-    ed.train_and_evaluate(other, tmp_path / "E2")
-    shutil.rmtree(ed_dir)
-    shutil.copytree(tmp_path / "E2", ed_dir)  # same folder, other weights
-    before = (gan_dir / "ed.json").read_bytes()
-    _, cfg = C.preset("tiny")
-    with pytest.raises(ValueError, match="ed_params_sha256") as e:
-        gan.train_and_evaluate(dataclasses.replace(cfg, epochs=2), gan_dir, ed_dir)
-    assert "\n" not in str(e.value) and (gan_dir / "ed.json").read_bytes() == before
-
-
-def test_gan_accepts_its_ed_folder_in_another_spelling(tiny_gan_run, monkeypatch):
-    workdir, _, _ = tiny_gan_run
-    ed_dir = json.loads((workdir / "ed.json").read_text())["ed_workdir"]
-    monkeypatch.chdir(ed_dir)
-    spelled = os.path.join("..", os.path.basename(ed_dir))
-    _, cfg = C.preset("tiny")
-    with mock.patch.object(gan, "load_packed", side_effect=_Reached):  # open_run passed
-        with pytest.raises(_Reached):
-            gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), workdir, spelled)
-
-
-def test_a_run_of_another_kind_is_named_not_offered_for_deletion(tiny_gan_run, tiny_ed_run):
-    workdir, _, _ = tiny_gan_run
-    with pytest.raises(ValueError, match="holds a GAN run, not an encoder-decoder run") as e:
-        ed.init_params(str(workdir), None)  # --init-from GANRUN
-    assert "delete" not in str(e.value)
-    with pytest.raises(ValueError, match="holds an encoder-decoder run, not a GAN run"):
-        runs.load_gan(tiny_ed_run, 128)
-
-
 _HOLD_PLAIN = (
     "import fcntl, os, sys, time\n"
     "fd = os.open(os.path.join(sys.argv[1], '.lock'), os.O_RDWR | os.O_CREAT)\n"
@@ -627,7 +497,7 @@ _HOLD_PLAIN = (
 
 
 @pytest.mark.parametrize("module", ["ed", "gan", "classifier"])
-def test_a_busy_workdir_is_reported_before_anything_is_built(module, tmp_path, capsys):
+def test_a_busy_workdir_is_reported_before_anything_is_built(module, tmp_path, main_fails):
     from dpcgjax.train import classifier
 
     holder = subprocess.Popen(
@@ -649,39 +519,8 @@ def test_a_busy_workdir_is_reported_before_anything_is_built(module, tmp_path, c
             else mock.patch.object(target, patches[1], side_effect=built)
         )
         with patch:
-            code, line = _main_fails(main, ["--config", "tiny", "--workdir", str(tmp_path)], capsys)
+            code, line = main_fails(main, ["--config", "tiny", "--workdir", str(tmp_path)])
     finally:
         holder.kill()
         holder.wait()
     assert code == 2 and f"in use by pid {holder.pid}" in line
-
-
-def test_export_weights_without_the_suffix_names_the_file_it_wrote(tiny_ed_run, tmp_path, capsys):
-    from dpcgjax.__main__ import main
-
-    main(["export-weights", "--ed", str(tiny_ed_run), "--out", str(tmp_path / "w")])
-    assert f"wrote {tmp_path / 'w.npz'} (" in capsys.readouterr().out
-
-
-def test_export_weights_of_a_gan_run_as_the_ed_is_one_line(tiny_gan_run, tmp_path, capsys):
-    from dpcgjax.__main__ import main
-
-    workdir, _, _ = tiny_gan_run
-    code, line = _main_fails(
-        main, ["export-weights", "--ed", str(workdir), "--out", str(tmp_path / "w.npz")], capsys
-    )
-    assert code == 2 and "holds a GAN run, not an encoder-decoder run" in line
-    assert "delete" not in line and not (tmp_path / "w.npz").exists()
-
-
-def test_export_weights_takes_the_checkpoint_it_is_asked_for(tiny_ed_run, tmp_path):
-    from dpcgjax.__main__ import main
-    from dpcgjax.weights_format import load_weights
-
-    for which in ("best", "latest"):
-        out = tmp_path / f"{which}.npz"
-        main(["export-weights", "--ed", str(tiny_ed_run), "--out", str(out), "--checkpoint", which])
-        params, _, _, _ = load_weights(out)
-        want, _ = runs.load_ed(tiny_ed_run, which)
-        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(want)):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b, np.float16), rtol=1e-3)
