@@ -73,10 +73,8 @@ class Runs:
         seeded = "" if seed in (None, gan_cfg.seed) else f"-seed{seed}"
         if feature_loss == "l1" and chunk in (None, default_chunk) and not suffix:
             return self.root / f"gan-{self.preset}{seeded}"
-        return (
-            self.root
-            / f"gan-{self.preset}-{feature_loss}-d{chunk or default_chunk}{suffix}{seeded}"
-        )
+        d = default_chunk if chunk is None else chunk
+        return self.root / f"gan-{self.preset}-{feature_loss}-d{d}{suffix}{seeded}"
 
     def ed_config(self, decoder: str = "ndpc") -> C.EDConfig:
         from dpcgjax.models.baselines import with_decoder
@@ -185,8 +183,8 @@ def ensure_gan(
         cfg = dataclasses.replace(
             cfg,
             feature_loss=feature_loss,
-            chunk=chunk or cfg.chunk,
-            epochs=epochs or cfg.epochs,
+            chunk=cfg.chunk if chunk is None else chunk,
+            epochs=cfg.epochs if epochs is None else epochs,
             seed=cfg.seed if seed is None else seed,
         )
         print(
