@@ -112,9 +112,17 @@ class Checkpoints:
                 lock.release()
 
 
-def has_checkpoint(workdir: str | pathlib.Path) -> bool:
+def saved_steps(workdir: str | pathlib.Path) -> list[int]:
+    """The steps of the checkpoints saved in `workdir`, ascending (read from the folder
+    names, without opening orbax)."""
     path = pathlib.Path(workdir) / "checkpoints"
-    return path.exists() and any(p.name.isdigit() for p in path.iterdir())
+    if not path.exists():
+        return []
+    return sorted(int(p.name) for p in path.iterdir() if p.name.isdigit())
+
+
+def has_checkpoint(workdir: str | pathlib.Path) -> bool:
+    return bool(saved_steps(workdir))
 
 
 def read_meta(workdir: str | pathlib.Path) -> dict:

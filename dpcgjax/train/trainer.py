@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
 from dpcgjax.train import loop, sharding
+from dpcgjax.train.checkpoints import saved_steps
 
 PyTree = Any
 T = TypeVar("T")
@@ -173,13 +174,13 @@ def finished(workdir: str | pathlib.Path) -> bool:
     checkpoint with neither file (an imported run) is all there is, and counts.
     """
     workdir = pathlib.Path(workdir)
-    if not loop.has_checkpoint(workdir):
+    steps = saved_steps(workdir)
+    if not steps:
         return False
     summary_path, config_path = workdir / "summary.json", workdir / "config.json"
     if summary_path.exists() and "stopped" in loop.read_json(summary_path):
         return False
     planned = loop.read_json(config_path).get("num_steps") if config_path.exists() else None
     if planned is not None:
-        steps = [int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
-        return max(steps) >= planned
+        return steps[-1] >= planned
     return summary_path.exists() or not config_path.exists()
