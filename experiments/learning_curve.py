@@ -39,6 +39,30 @@ def validation_score(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
     return {"emd_x10": m["emd_x10"], "cd_l1_x1e3": m["cd_l1_x1e3"]}
 
 
+def validation_shapes(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
+    """`validation_score`'s figures with each shape's, so that two models on the same items
+    compare pair by pair: {"emd_x10", "cd_l1_x1e3"} (means of the per-category means), "labels"
+    [M] and "per_shape": {score: [M]}."""
+    from dpcgjax import metrics
+    from dpcgjax.data.pcn import load_packed
+    from dpcgjax.data.synthetic import CATEGORIES
+    from dpcgjax.evaluation import complete_items, score_items
+    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
+
+    partials, completes, labels = validation_items(
+        load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed
+    )
+    ecfg = eval_config(cfg)
+    dense, rng = complete_items(_predictor(params, model_cfg), partials, ecfg)
+    items = score_items(dense, completes, ecfg, rng)
+    names = [CATEGORIES[int(c)] for c in labels]
+    out: dict = {"labels": [int(c) for c in labels], "per_shape": {}}
+    for key in ("emd_x10", "cd_l1_x1e3"):
+        out[key] = metrics.per_category_mean(items[key], names)[1]
+        out["per_shape"][key] = [float(v) for v in items[key]]
+    return out
+
+
 def start_point(name: str, cfg: C.EDConfig) -> dict:
     """The validation figures of the weights the run started from, with the run's own eval."""
     from dpcgjax.api import load_weights, resolve_checkpoint

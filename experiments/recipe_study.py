@@ -4,12 +4,14 @@ augmentation).
 
     python -m experiments.recipe_study [--config cpu-long] [--minutes 20] [--scratch]
         [--init-from NAME_OR_PATH] [--lr LR] [--variants base,lr-x3,...] [--n-val 64]
+        [--matmul-dtype float32|bfloat16]
 
 Each variant is the preset with a few fields changed (`VARIANTS`). It starts from the preset's
 `init_from` weights (a fresh optimiser), or from scratch with `--scratch`, and trains with a
 short warm-up and a constant learning rate until `--minutes` of its training loop are spent
 (`train_and_evaluate(time_limit_s=...)`). Its last parameters are then scored on the same
-validation items (EMD x10 exact on subsets, CD-L1 x1e3). Equal wall time is only fair on an
+validation items (EMD x10 exact on subsets, CD-L1 x1e3), and each against the first variant
+shape by shape, with the standard error of the paired difference. Equal wall time is only fair on an
 otherwise idle machine: the load average is recorded beside each row.
 
 A finished variant is not trained again: re-running the command scores what is missing.
@@ -28,6 +30,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dpcgjax import config as C
+from dpcgjax.train import flags
 from experiments import output, registry
 
 # name -> (what changes, the change). Each is applied to the preset's ED config.
@@ -67,12 +70,27 @@ VARIANTS: dict[str, tuple[str, Callable[[C.EDConfig], C.EDConfig]]] = {
         lambda c: dataclasses.replace(c, train_emd="debiased"),
     ),
     "paper-widths": (
-        "the paper's widths (from scratch only: no weights of that shape ship)",
-        lambda c: dataclasses.replace(c, model=C.preset("paper")[0].model),
+        "the paper's local features (k 16, [64, 128, 256]) and dense MLP [512, 512]",
+        lambda c: _widths(c, local_k=16, local_mlp=(64, 128, 256), fold_mlp=(512, 512)),
+    ),
+    "mid-widths": (
+        "local features k 12, [48, 96, 192] and dense MLP [384, 384] (between cpu and paper)",
+        lambda c: _widths(c, local_k=12, local_mlp=(48, 96, 192), fold_mlp=(384, 384)),
+    ),
+    "coarse-wide": (
+        "the coarse MLP [2048, 2048] (the paper's is [1024, 1024])",
+        lambda c: _widths(c, coarse_mlp=(2048, 2048)),
     ),
 }
-SCRATCH_ONLY = ("paper-widths",)
+# No shipped weights have these shapes, so they can only start from scratch.
+SCRATCH_ONLY = ("paper-widths", "mid-widths", "coarse-wide")
 WARMUP_STEPS = 20
+
+
+def _widths(cfg: C.EDConfig, **sizes) -> C.EDConfig:
+    """The config with the model's sizes changed and everything else (matmul precision too)
+    kept."""
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **sizes))
 
 
 def study_config(base: C.EDConfig, variant: str, scratch: bool) -> C.EDConfig:
@@ -140,7 +158,7 @@ def spent_seconds(workdir: pathlib.Path) -> float:
 
 def run(args) -> dict:
     from dpcgjax.runs import load_ed
-    from experiments.learning_curve import start_point, validation_score
+    from experiments.learning_curve import start_point, validation_shapes
 
     base, _ = C.preset(args.config)
     if args.data:
@@ -149,6 +167,9 @@ def run(args) -> dict:
         base = dataclasses.replace(base, init_from=args.init_from)
     if args.lr:
         base = dataclasses.replace(base, lr=args.lr)
+    if args.matmul_dtype:
+        model = dataclasses.replace(base.model, matmul_dtype=args.matmul_dtype)
+        base = dataclasses.replace(base, model=model)
     variants = parse_variants(args.variants, args.scratch)
     ref = score_config(base, args.n_val, args.eval_points)
     runs = pathlib.Path(args.runs) / ("recipe-scratch" if args.scratch else "recipe")
@@ -159,8 +180,9 @@ def run(args) -> dict:
         cfg = study_config(base, name, args.scratch)
         row = train_variant(cfg, runs / name, args.minutes)
         params, trained = load_ed(runs / name, which="latest")
-        results[name] = {**row, **validation_score(params, trained.model, ref)}
-        print(f"[recipe] {name}: {results[name]}")
+        results[name] = {**row, **validation_shapes(params, trained.model, ref)}
+        print(f"[recipe] {name}: {_brief(results[name])}")
+    first_name = variants[0]
     start = "from scratch" if args.scratch else f"from `{base.init_from}` (fresh optimiser)"
     rows = [
         [
@@ -171,15 +193,18 @@ def run(args) -> dict:
             r["train_loss_end"],
             r["emd_x10"],
             r["cd_l1_x1e3"],
+            *paired_cells(r, results[first_name]),
             "{:.1f} -> {:.1f}".format(*r["load_avg"]),
         ]
         for name, r in results.items()
     ]
     if first is not None:
         change = f"`{base.init_from}` as it is"
-        rows.insert(0, ["(start)", change, 0, 0, "", first["emd_x10"], first["cd_l1_x1e3"], ""])
+        row = ["(start)", change, 0, 0, "", first["emd_x10"], first["cd_l1_x1e3"], "", "", ""]
+        rows.insert(0, row)
     headers = ["variant", "change", "steps", "samples", "train loss (end)", "EMD x10"]
-    table = output.markdown_table([*headers, "CD-L1 x1e3", "load"], rows)
+    headers += ["CD-L1 x1e3", f"EMD x10 - {first_name}'s", f"CD-L1 - {first_name}'s", "load"]
+    table = output.markdown_table(headers, rows)
     notes = [
         f"Preset `{base.name}` ({base.data.root or 'the embedded set'}), {start}, base learning "
         f"rate {base.lr:g}; each variant "
@@ -188,6 +213,9 @@ def run(args) -> dict:
         "scored.",
         f"Validation: {args.n_val} shapes of the validation split (view 0), EMD x10 exact on "
         f"random {args.eval_points}-point subsets, CD-L1 x1e3 on the full clouds.",
+        f"The two differences are against `{first_name}` on the same shapes, ± the standard "
+        "error of the paired per-shape differences (stratified by category): a difference "
+        "within about two standard errors is a tie.",
         "Load: the 1-minute load average when the variant started and ended (2 cores; above "
         "about 2.5 the run shared them, and its row is not at equal wall time).",
     ]
@@ -198,6 +226,25 @@ def run(args) -> dict:
     output.write_results(out, "Recipe study at equal wall time", {"Variants": table}, data, notes)
     print((out / "table.md").read_text())
     return results
+
+
+def paired_cells(row: dict, ref: dict) -> list[str]:
+    """The row's EMD x10 and CD-L1 minus `ref`'s, shape by shape: "diff ± se" each ("-" for
+    `ref` itself)."""
+    from experiments.fit_gap import category_mean_se
+
+    if row is ref:
+        return ["-", "-"]
+    cells = []
+    for key, fmt in (("emd_x10", "+.4f"), ("cd_l1_x1e3", "+.2f")):
+        d = np.subtract(row["per_shape"][key], ref["per_shape"][key])
+        diff, se = category_mean_se(d, row["labels"])
+        cells.append(f"{diff:{fmt}} ± {se:.4f}" if se is not None else f"{diff:{fmt}} ± n/a")
+    return cells
+
+
+def _brief(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in ("per_shape", "labels")}
 
 
 def parse_variants(text: str, scratch: bool) -> list[str]:
@@ -230,6 +277,7 @@ def build_args(argv=None):
     )
     default = ",".join(n for n in VARIANTS if n not in SCRATCH_ONLY)
     p.add_argument("--variants", default=default, help="comma-separated subset of VARIANTS")
+    flags.add_matmul_dtype(p)
     p.add_argument("--n-val", type=int, default=64, help="validation shapes")
     p.add_argument("--eval-points", type=int, default=1024, help="EMD subset size")
     p.add_argument("--runs", default="runs", help="folder of the study's runs")

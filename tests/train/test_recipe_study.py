@@ -51,6 +51,11 @@ def test_study_trains_each_variant_once_and_scores_it(tmp_path, tiny_root):
     assert lrs["base"] == pytest.approx(2e-4) and lrs["lr-x3"] == pytest.approx(6e-4)
     table = (tmp_path / "out" / "recipe_study-scratch" / "table.md").read_text()
     assert "| lr-x3 | learning rate x3 |" in table
+    # each variant against the first on the same shapes
+    base, lr3 = first["base"], first["lr-x3"]
+    assert base["labels"] == lr3["labels"]
+    assert len(base["per_shape"]["cd_l1_x1e3"]) == len(base["labels"]) == 3
+    assert f"| {rs.paired_cells(lr3, base)[1]} |" in table
     # a second call scores the finished variants without training them again
     log = (runs / "base" / "metrics.jsonl").read_text()
     again = rs.run(rs.build_args(argv))
@@ -65,3 +70,44 @@ def test_grid_variant_trains_on_a_subset_of_the_folding_grid():
     model = dataclasses.replace(base.model, decoder="fc")
     with pytest.raises(ValueError, match="folding-grid decoder"):
         dataclasses.replace(base, model=model, train_grid=4)
+
+
+def test_per_shape_scores_agree_with_the_validation_figures(tiny_root):
+    from dpcgjax.train.states import create_train_state
+    from experiments.learning_curve import validation_score, validation_shapes
+
+    cfg = dataclasses.replace(
+        C.preset("tiny")[0], data=C.DataConfig(root=str(tiny_root), n_input=128), n_val=4
+    )
+    cfg = dataclasses.replace(cfg, eval_points=64)
+    import jax
+
+    params = create_train_state(cfg, jax.random.key(0)).params
+    shapes, means = (
+        validation_shapes(params, cfg.model, cfg),
+        validation_score(params, cfg.model, cfg),
+    )
+    for key in ("emd_x10", "cd_l1_x1e3"):
+        assert shapes[key] == pytest.approx(means[key], rel=1e-6)
+        assert len(shapes["per_shape"][key]) == len(shapes["labels"]) == 3
+
+
+def test_width_variants_keep_the_matmul_precision_and_start_from_scratch():
+    base = C.preset("cpu-fast")[0]
+    wide = rs.study_config(base, "paper-widths", scratch=True)
+    assert wide.model.local_mlp == C.preset("paper")[0].model.local_mlp
+    assert wide.model.matmul_dtype == base.model.matmul_dtype == "bfloat16"
+    assert rs.study_config(base, "coarse-wide", scratch=True).model.coarse_mlp == (2048, 2048)
+    with pytest.raises(ValueError, match="from scratch"):
+        rs.parse_variants("base,mid-widths", scratch=False)
+    args = rs.build_args(["--matmul-dtype", "float32"])
+    assert args.matmul_dtype == "float32"
+
+
+def test_paired_cells_are_the_stratified_mean_and_error_of_the_differences():
+    ref = {"labels": [0, 0, 1, 1], "per_shape": {"emd_x10": [1.0] * 4, "cd_l1_x1e3": [1, 2, 3, 4]}}
+    row = {"labels": [0, 0, 1, 1], "per_shape": {"emd_x10": [1.0] * 4, "cd_l1_x1e3": [2, 2, 5, 4]}}
+    # differences [1, 0 | 2, 0]: category means 0.5 and 1.0, variances 0.5 and 2 over 2 shapes
+    se = (0.5 / 2 + 2 / 2) ** 0.5 / 2
+    assert rs.paired_cells(row, ref) == ["+0.0000 ± 0.0000", f"+0.75 ± {se:.4f}"]
+    assert rs.paired_cells(ref, ref) == ["-", "-"]
