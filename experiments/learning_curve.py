@@ -9,7 +9,8 @@ run before it. Its own validation rows are on its own data's validation split; i
 latest checkpoints are also scored on the first run's validation items, so that the curve
 stays on one set.
 
-Writes results/learning_curve.png and results/learning_curve.md.
+Writes results/learning_curve_samples.png and results/learning_curve.md (`experiments.cost_curve`
+draws results/learning_curve.png from that table, against core-hours).
 """
 
 from __future__ import annotations
@@ -206,7 +207,7 @@ def main(argv=None) -> None:
         prev_best = [r for r in points if r["which"] == "best"]
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    plot(series, cfg.n_val, out / "learning_curve.png")
+    plot(series, cfg.n_val, out / "learning_curve_samples.png")
     (out / "learning_curve.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
