@@ -236,10 +236,10 @@ def paired_cells(row: dict, ref: dict) -> list[str]:
     if row is ref:
         return ["-", "-"]
     cells = []
-    for key, fmt in (("emd_x10", "+.4f"), ("cd_l1_x1e3", "+.2f")):
+    for key, digits in (("emd_x10", 4), ("cd_l1_x1e3", 2)):
         d = np.subtract(row["per_shape"][key], ref["per_shape"][key])
         diff, se = category_mean_se(d, row["labels"])
-        cells.append(f"{diff:{fmt}} ± {se:.4f}" if se is not None else f"{diff:{fmt}} ± n/a")
+        cells.append(f"{diff:+.{digits}f} ± " + ("n/a" if se is None else f"{se:.{digits}f}"))
     return cells
 
 

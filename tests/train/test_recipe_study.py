@@ -109,5 +109,5 @@ def test_paired_cells_are_the_stratified_mean_and_error_of_the_differences():
     row = {"labels": [0, 0, 1, 1], "per_shape": {"emd_x10": [1.0] * 4, "cd_l1_x1e3": [2, 2, 5, 4]}}
     # differences [1, 0 | 2, 0]: category means 0.5 and 1.0, variances 0.5 and 2 over 2 shapes
     se = (0.5 / 2 + 2 / 2) ** 0.5 / 2
-    assert rs.paired_cells(row, ref) == ["+0.0000 ± 0.0000", f"+0.75 ± {se:.4f}"]
+    assert rs.paired_cells(row, ref) == ["+0.0000 ± 0.0000", f"+0.75 ± {se:.2f}"]
     assert rs.paired_cells(ref, ref) == ["-", "-"]
