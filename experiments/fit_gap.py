@@ -2,7 +2,7 @@
 
 For each test partial (depth view 0, and the 80 %-masked input of `model_quality`):
 
-- the model's completion (default: the shipped DPCG-Net `cpu-long`);
+- the model's completion (default: the shipped DPCG-Net `cpu-fast`, the default weights);
 - retrieval: the training shape of the same category that lies nearest to the partial, by the
   mean one-sided distance from the partial's points to the shape's points (a cKDTree per
   shape), its 16384 points scored as a completion;
@@ -15,7 +15,7 @@ per-category means then their mean, with the standard error over the shapes; the
 also give their CD-L1 difference to the model with the standard error of that paired
 difference, so a difference smaller than about twice it is noise.
 
-    python -m experiments.fit_gap [--weights cpu-long] [--model dpcg] [--per-category N]
+    python -m experiments.fit_gap [--weights cpu-fast] [--model dpcg] [--per-category N]
 """
 
 from __future__ import annotations
@@ -258,7 +258,7 @@ def tables(results: dict, model_name: str, k: int) -> dict[str, str]:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--weights", default="cpu-long", help="shipped weights name, .npz or run folder")
+    p.add_argument("--weights", default="cpu-fast", help="shipped weights name, .npz or run folder")
     p.add_argument("--model", default="dpcg", choices=("dpcg", "ned"), help="DPCG-Net or N-DPC")
     p.add_argument("--data", default=None, help="dataset root (default: the embedded base set)")
     p.add_argument(
