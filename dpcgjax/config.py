@@ -332,6 +332,13 @@ PRESETS = {
 }
 
 
+def with_matmul_dtype(cfg: EDConfig, dtype: str | None) -> EDConfig:
+    """`cfg` with its model's matmul precision set to `dtype` (None: unchanged)."""
+    if dtype is None:
+        return cfg
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, matmul_dtype=dtype))
+
+
 def preset(name: str) -> tuple[EDConfig, GANConfig]:
     """The (encoder-decoder, GAN) configs of a named preset."""
     if name not in PRESETS:

@@ -25,11 +25,11 @@ import sys
 import numpy as np
 
 from dpcgjax.train import loop
-from experiments.learning_curve import wall_seconds
+from dpcgjax.train.states import selection_score
+from experiments.learning_curve import PAUSE_S, wall_seconds
 
-_ROW = re.compile(
-    r"^\| (?P<name>[^|]+) \| (?P<step>[^|]+) \| (?P<samples>\d+) \| (?P<wall>[^|]+) \|"
-)
+# a row of learning_curve.md's tables: | weights | step | samples seen | wall h | EMD | CD-L1 |
+_ROW = re.compile(r"^\| [^|]+ \| [^|]+ \| \d+ \| [^|]+ \|")
 
 
 def _table_rows(block: str) -> list[dict]:
@@ -72,20 +72,20 @@ def lineage_points(text: str) -> list[dict]:
 
 def served(row: dict) -> tuple[float, float]:
     """(EMD x10, CD-L1 x1e3) of the parameters a validation row's checkpoint serves: the EMA's
-    where its EMD is the lower (`states.selection_score`'s rule)."""
-    if row.get("ema_emd_x10", float("inf")) < row["emd_x10"]:
+    where its EMD is the lower (`states.served_params`' rule)."""
+    if selection_score(row) < row["emd_x10"]:
         return row["ema_emd_x10"], row["ema_cd_l1_x1e3"]
     return row["emd_x10"], row["cd_l1_x1e3"]
 
 
 def median_step_s(rows: list[dict]) -> float:
-    """The median seconds per step between consecutive training rows (pauses of over ten
-    minutes left out, as `wall_seconds` does)."""
+    """The median seconds per step between consecutive training rows (pauses left out, as
+    `wall_seconds` does)."""
     train = [r for r in rows if r["split"] == "train"]
     per_step = [
         (b["time"] - a["time"]) / (b["step"] - a["step"])
         for a, b in zip(train, train[1:])
-        if b["step"] > a["step"] and b["time"] - a["time"] < 600
+        if b["step"] > a["step"] and b["time"] - a["time"] < PAUSE_S
     ]
     if not per_step:
         raise ValueError("the run's log has no two consecutive training rows")
@@ -174,11 +174,11 @@ def main(argv=None) -> None:
     old = lineage_points(text)
     n_val = int(re.search(r"\((\d+) validation shapes", text).group(1))
     lines = [(args.lineage_name, old, "o-C0")]
-    given = " ".join(sys.argv[1:] if argv is None else argv)
+    command = ["python -m experiments.cost_curve", *(sys.argv[1:] if argv is None else argv)]
     md = [
         "# Validation error against training compute",
         "",
-        f"`python -m experiments.cost_curve {given}`".replace(" `", "`"),
+        f"`{' '.join(command)}`",
         "",
         f"Core-hours are wall hours of training times {args.cores}, counted from the shipped "
         "`cpu` weights; each point is validated on the same items.",

@@ -31,19 +31,14 @@ def run_config(run: pathlib.Path) -> C.EDConfig:
 
 def validation_score(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
     """EMD x10 and CD-L1 x1e3 of `params` on `cfg`'s validation items, with `cfg`'s eval."""
-    from dpcgjax.data.pcn import load_packed
-    from dpcgjax.evaluation import evaluate
-    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
-
-    items = validation_items(load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed)
-    m = evaluate(_predictor(params, model_cfg), *items, eval_config(cfg))
-    return {"emd_x10": m["emd_x10"], "cd_l1_x1e3": m["cd_l1_x1e3"]}
+    shapes = validation_shapes(params, model_cfg, cfg)
+    return {"emd_x10": shapes["emd_x10"], "cd_l1_x1e3": shapes["cd_l1_x1e3"]}
 
 
 def validation_shapes(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
-    """`validation_score`'s figures with each shape's, so that two models on the same items
-    compare pair by pair: {"emd_x10", "cd_l1_x1e3"} (means of the per-category means), "labels"
-    [M] and "per_shape": {score: [M]}."""
+    """The validation figures of `params` with each shape's, so that two models on the same
+    items compare pair by pair: {"emd_x10", "cd_l1_x1e3"} (means of the per-category means, as
+    `evaluation.evaluate` takes them), "labels" [M] and "per_shape": {score: [M]}."""
     from dpcgjax import metrics
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.data.synthetic import CATEGORIES
@@ -73,13 +68,16 @@ def start_point(name: str, cfg: C.EDConfig) -> dict:
     return {"samples": samples, **validation_score(params, start_cfg.model, cfg)}
 
 
+PAUSE_S = 600  # a gap between two metrics rows longer than this is a pause, not training
+
+
 def wall_seconds(rows: list[dict]) -> dict[int, float]:
     """Wall seconds of training at each step, from the metrics' timestamps; a gap of over ten
     minutes between rows is a pause between runs and is left out."""
     t, last, wall = {}, None, 0.0
     for r in rows:
         if r["split"] == "train":
-            if last is not None and r["time"] - last < 600:
+            if last is not None and r["time"] - last < PAUSE_S:
                 wall += r["time"] - last
             last = r["time"]
         t[r["step"]] = wall

@@ -167,9 +167,7 @@ def run(args) -> dict:
         base = dataclasses.replace(base, init_from=args.init_from)
     if args.lr:
         base = dataclasses.replace(base, lr=args.lr)
-    if args.matmul_dtype:
-        model = dataclasses.replace(base.model, matmul_dtype=args.matmul_dtype)
-        base = dataclasses.replace(base, model=model)
+    base = C.with_matmul_dtype(base, args.matmul_dtype)
     variants = parse_variants(args.variants, args.scratch)
     ref = score_config(base, args.n_val, args.eval_points)
     runs = pathlib.Path(args.runs) / ("recipe-scratch" if args.scratch else "recipe")

@@ -90,10 +90,7 @@ class Runs:
             cfg = dataclasses.replace(cfg, model=model, train_grid=grid)
             if self.baseline_steps:
                 cfg = dataclasses.replace(cfg, num_steps=self.baseline_steps)
-        if self.matmul_dtype is not None:
-            model = dataclasses.replace(cfg.model, matmul_dtype=self.matmul_dtype)
-            cfg = dataclasses.replace(cfg, model=model)
-        return cfg
+        return C.with_matmul_dtype(cfg, self.matmul_dtype)
 
     def data_root(self) -> pathlib.Path:
         """The dataset the runs train on (the embedded synthetic set built first if absent)."""

@@ -73,8 +73,11 @@ def test_grid_variant_trains_on_a_subset_of_the_folding_grid():
 
 
 def test_per_shape_scores_agree_with_the_validation_figures(tiny_root):
+    from dpcgjax.data.pcn import load_packed
+    from dpcgjax.evaluation import evaluate
+    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
     from dpcgjax.train.states import create_train_state
-    from experiments.learning_curve import validation_score, validation_shapes
+    from experiments.learning_curve import validation_shapes
 
     cfg = dataclasses.replace(
         C.preset("tiny")[0], data=C.DataConfig(root=str(tiny_root), n_input=128), n_val=4
@@ -83,10 +86,10 @@ def test_per_shape_scores_agree_with_the_validation_figures(tiny_root):
     import jax
 
     params = create_train_state(cfg, jax.random.key(0)).params
-    shapes, means = (
-        validation_shapes(params, cfg.model, cfg),
-        validation_score(params, cfg.model, cfg),
-    )
+    # the trainers' validation protocol, through evaluate
+    items = validation_items(load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed)
+    means = evaluate(_predictor(params, cfg.model), *items, eval_config(cfg))
+    shapes = validation_shapes(params, cfg.model, cfg)
     for key in ("emd_x10", "cd_l1_x1e3"):
         assert shapes[key] == pytest.approx(means[key], rel=1e-6)
         assert len(shapes["per_shape"][key]) == len(shapes["labels"]) == 3
