@@ -83,6 +83,18 @@ class AugmentConfig:
     mirror: bool = True  # reflect x -> -x with probability 1/2 (every category allows it)
     keep: tuple[float, float] = (0.3, 1.0)  # fraction of the partial kept (density, size)
     jitter: float = 0.002  # Gaussian noise on the partial only (std, in the unit box)
+    # With probability mask_prob, the partial is instead the complete cloud without the
+    # fraction mask_ratio (uniform in the range) nearest a random point of it: the masking
+    # test's kind of input, which depth views never show the encoder.
+    mask_prob: float = 0.0
+    mask_ratio: tuple[float, float] = (0.3, 0.85)
+
+    def __post_init__(self):
+        if not 0.0 <= self.mask_prob <= 1.0:
+            raise ValueError(f"mask_prob must be in [0, 1], got {self.mask_prob}")
+        lo, hi = self.mask_ratio
+        if not 0.0 <= lo <= hi < 1.0:
+            raise ValueError(f"mask_ratio must satisfy 0 <= lo <= hi < 1, got {self.mask_ratio}")
 
 
 @dataclass(frozen=True)
@@ -172,6 +184,11 @@ class GANConfig:
     batch_size: int = 32
     epochs: int = 120
     max_pairs: int | None = None  # train on a seeded subset of the partial views (None: all)
+    # A seeded mask_frac of the training pairs take, instead of their depth view, the truth
+    # without a fraction mask_ratio (uniform in the range) nearest a random point: so that G
+    # also learns to complete the masking test's kind of input.
+    mask_frac: float = 0.0
+    mask_ratio: tuple[float, float] = (0.3, 0.85)
     eval_every: int = 500
     ckpt_every: int = 500
     keep: int = 3
@@ -183,6 +200,11 @@ class GANConfig:
             raise ValueError(
                 f"feature_loss must be one of {FEATURE_LOSSES}, got {self.feature_loss!r}"
             )
+        if not 0.0 <= self.mask_frac <= 1.0:
+            raise ValueError(f"mask_frac must be in [0, 1], got {self.mask_frac}")
+        lo, hi = self.mask_ratio
+        if not 0.0 <= lo <= hi < 1.0:
+            raise ValueError(f"mask_ratio must satisfy 0 <= lo <= hi < 1, got {self.mask_ratio}")
 
 
 def _paper() -> tuple[EDConfig, GANConfig]:
@@ -304,7 +326,9 @@ def _cpu_fast() -> tuple[EDConfig, GANConfig]:
         init_from="cpu-long",
         ema_decay=0.998,
     )
-    return ed, dataclasses.replace(gan, name="cpu-fast")
+    # G also trains on masked truths (a quarter of its pairs): at 80 % missing it completes
+    # far better, for a little on depth views (docs/training.md).
+    return ed, dataclasses.replace(gan, name="cpu-fast", mask_frac=0.25)
 
 
 def _tables() -> tuple[EDConfig, GANConfig]:
@@ -319,7 +343,8 @@ def _tables() -> tuple[EDConfig, GANConfig]:
         alpha_boundaries=(n // 6, n // 3, 5 * n // 6), alpha_values=(0.01, 0.1, 0.5, 1.0),
         eval_every=125, n_val=64, init_from=None,
     )  # fmt: skip
-    return ed, dataclasses.replace(gan, name="tables")
+    # The paper's GAN: depth views only, so that Tables II and III test its method.
+    return ed, dataclasses.replace(gan, name="tables", mask_frac=0.0)
 
 
 PRESETS = {

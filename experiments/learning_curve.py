@@ -35,19 +35,26 @@ def validation_score(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
     return {"emd_x10": shapes["emd_x10"], "cd_l1_x1e3": shapes["cd_l1_x1e3"]}
 
 
-def validation_shapes(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict:
+def validation_shapes(
+    params, model_cfg: C.ModelConfig, cfg: C.EDConfig, mask_ratio: float | None = None
+) -> dict:
     """The validation figures of `params` with each shape's, so that two models on the same
     items compare pair by pair: {"emd_x10", "cd_l1_x1e3"} (means of the per-category means, as
-    `evaluation.evaluate` takes them), "labels" [M] and "per_shape": {score: [M]}."""
+    `evaluation.evaluate` takes them), "labels" [M] and "per_shape": {score: [M]}.
+
+    `mask_ratio`: the inputs are the masking test's (each truth without that fraction nearest a
+    random point, seeded by `cfg.seed`) instead of the depth views."""
     from dpcgjax import metrics
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.data.synthetic import CATEGORIES
-    from dpcgjax.evaluation import complete_items, score_items
+    from dpcgjax.evaluation import complete_items, masked_inputs, score_items
     from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
 
     partials, completes, labels = validation_items(
         load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed
     )
+    if mask_ratio is not None:
+        partials = masked_inputs(completes, mask_ratio, seed=cfg.seed)
     ecfg = eval_config(cfg)
     dense, rng = complete_items(_predictor(params, model_cfg), partials, ecfg)
     items = score_items(dense, completes, ecfg, rng)
@@ -59,13 +66,18 @@ def validation_shapes(params, model_cfg: C.ModelConfig, cfg: C.EDConfig) -> dict
     return out
 
 
-def start_point(name: str, cfg: C.EDConfig) -> dict:
-    """The validation figures of the weights the run started from, with the run's own eval."""
+def start_point(name: str, cfg: C.EDConfig, mask_ratio: float | None = None) -> dict:
+    """The validation figures of the weights the run started from, with the run's own eval;
+    with `mask_ratio`, also {"masked": the figures on the masking test's inputs}."""
     from dpcgjax.api import load_weights, resolve_checkpoint
 
     params, start_cfg, _, _ = load_weights(resolve_checkpoint(name))
     samples = start_cfg.num_steps * start_cfg.batch_size
-    return {"samples": samples, **validation_score(params, start_cfg.model, cfg)}
+    out = {"samples": samples, **validation_score(params, start_cfg.model, cfg)}
+    if mask_ratio is not None:
+        masked = validation_shapes(params, start_cfg.model, cfg, mask_ratio)
+        out["masked"] = {k: masked[k] for k in ("emd_x10", "cd_l1_x1e3")}
+    return out
 
 
 PAUSE_S = 600  # a gap between two metrics rows longer than this is a pause, not training

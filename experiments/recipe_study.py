@@ -4,7 +4,7 @@ augmentation).
 
     python -m experiments.recipe_study [--config cpu-long] [--minutes 20] [--scratch]
         [--init-from NAME_OR_PATH] [--lr LR] [--variants base,lr-x3,...] [--n-val 64]
-        [--matmul-dtype float32|bfloat16]
+        [--matmul-dtype float32|bfloat16] [--masked 0.8]
 
 Each variant is the preset with a few fields changed (`VARIANTS`). It starts from the preset's
 `init_from` weights (a fresh optimiser), or from scratch with `--scratch`, and trains with a
@@ -68,6 +68,12 @@ VARIANTS: dict[str, tuple[str, Callable[[C.EDConfig], C.EDConfig]]] = {
     "debiased": (
         "the coarse EMD as the debiased Sinkhorn divergence",
         lambda c: dataclasses.replace(c, train_emd="debiased"),
+    ),
+    "mask-aug": (
+        "a quarter of the partials masked (the truth without 30-85 % nearest a random point)",
+        lambda c: dataclasses.replace(
+            c, augment=dataclasses.replace(c.augment, enabled=True, mask_prob=0.25)
+        ),
     ),
     "paper-widths": (
         "the paper's local features (k 16, [64, 128, 256]) and dense MLP [512, 512]",
@@ -173,12 +179,14 @@ def run(args) -> dict:
     runs = pathlib.Path(args.runs) / ("recipe-scratch" if args.scratch else "recipe")
     results = {}
     # The weights every variant starts from, scored the same way: the row to beat.
-    first = None if args.scratch else start_point(base.init_from, ref)
+    first = None if args.scratch else start_point(base.init_from, ref, args.masked)
     for name in variants:
         cfg = study_config(base, name, args.scratch)
         row = train_variant(cfg, runs / name, args.minutes)
         params, trained = load_ed(runs / name, which="latest")
         results[name] = {**row, **validation_shapes(params, trained.model, ref)}
+        if args.masked is not None:
+            results[name]["masked"] = validation_shapes(params, trained.model, ref, args.masked)
         print(f"[recipe] {name}: {_brief(results[name])}")
     first_name = variants[0]
     start = "from scratch" if args.scratch else f"from `{base.init_from}` (fresh optimiser)"
@@ -202,7 +210,9 @@ def run(args) -> dict:
         rows.insert(0, row)
     headers = ["variant", "change", "steps", "samples", "train loss (end)", "EMD x10"]
     headers += ["CD-L1 x1e3", f"EMD x10 - {first_name}'s", f"CD-L1 - {first_name}'s", "load"]
-    table = output.markdown_table(headers, rows)
+    tables = {"Variants": output.markdown_table(headers, rows)}
+    if args.masked is not None:
+        tables[f"{args.masked:.0%} missing"] = masked_table(results, first_name, first)
     notes = [
         f"Preset `{base.name}` ({base.data.root or 'the embedded set'}), {start}, base learning "
         f"rate {base.lr:g}; each variant "
@@ -217,13 +227,38 @@ def run(args) -> dict:
         "Load: the 1-minute load average when the variant started and ended (2 cores; above "
         "about 2.5 the run shared them, and its row is not at equal wall time).",
     ]
+    if args.masked is not None:
+        notes.append(
+            f"{args.masked:.0%} missing: the same shapes, each input the truth without the "
+            f"{args.masked:.0%} of its points nearest a random one of them (the masking test's "
+            "inputs), scored the same way."
+        )
     out = output.out_dir("recipe_study" + ("-scratch" if args.scratch else ""), args.out)
     data = {"config": base.name, "scratch": args.scratch, "minutes": args.minutes, **results}
+    data["masked_ratio"] = args.masked
     if first is not None:
         data["start"] = {"init_from": base.init_from, **first}
-    output.write_results(out, "Recipe study at equal wall time", {"Variants": table}, data, notes)
+    output.write_results(out, "Recipe study at equal wall time", tables, data, notes)
     print((out / "table.md").read_text())
     return results
+
+
+def masked_table(results: dict, first_name: str, first: dict | None) -> str:
+    """The variants' scores on the masked inputs, each against the first variant's."""
+    rows = [
+        [
+            name,
+            r["masked"]["emd_x10"],
+            r["masked"]["cd_l1_x1e3"],
+            *paired_cells(r["masked"], results[first_name]["masked"]),
+        ]
+        for name, r in results.items()
+    ]
+    if first is not None and "masked" in first:
+        rows.insert(0, ["(start)", first["masked"]["emd_x10"], first["masked"]["cd_l1_x1e3"]])
+        rows[0] += ["", ""]
+    headers = ["variant", "EMD x10", "CD-L1 x1e3", f"EMD x10 - {first_name}'s"]
+    return output.markdown_table(headers + [f"CD-L1 - {first_name}'s"], rows)
 
 
 def paired_cells(row: dict, ref: dict) -> list[str]:
@@ -276,6 +311,13 @@ def build_args(argv=None):
     default = ",".join(n for n in VARIANTS if n not in SCRATCH_ONLY)
     p.add_argument("--variants", default=default, help="comma-separated subset of VARIANTS")
     flags.add_matmul_dtype(p)
+    p.add_argument(
+        "--masked",
+        type=float,
+        default=None,
+        metavar="RATIO",
+        help="also score every variant on the masking test's inputs at this ratio (e.g. 0.8)",
+    )
     p.add_argument("--n-val", type=int, default=64, help="validation shapes")
     p.add_argument("--eval-points", type=int, default=1024, help="EMD subset size")
     p.add_argument("--runs", default="runs", help="folder of the study's runs")
@@ -283,6 +325,8 @@ def build_args(argv=None):
     args = p.parse_args(argv)
     if args.minutes <= 0:
         p.error(f"--minutes must be > 0, got {args.minutes:g}")
+    if args.masked is not None and not 0 < args.masked < 1:
+        p.error(f"--masked must be in (0, 1), got {args.masked:g}")
     if args.lr is not None and args.lr <= 0:
         p.error(f"--lr must be > 0, got {args.lr:g}")
     return args

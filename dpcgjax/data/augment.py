@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from dpcgjax.config import AugmentConfig
+from dpcgjax.data.partials import mask_partial
 
 BOX = 0.5  # PCN-normalised clouds lie in [-0.5, 0.5]^3
 
@@ -32,6 +33,15 @@ def sparser(partial: np.ndarray, keep: tuple[float, float], rng: np.random.Gener
     return partial[np.concatenate([kept, rng.choice(kept, n - k)])]
 
 
+def masked_view(
+    complete: np.ndarray, n: int, ratio: tuple[float, float], rng: np.random.Generator
+) -> np.ndarray:
+    """[G, 3] -> [n, 3]: the complete cloud without the fraction r ~ U(ratio) of its points
+    nearest a random one of them, resampled to n points (with repeats when fewer remain)."""
+    kept = mask_partial(complete, rng.uniform(ratio[0], ratio[1]), rng)
+    return kept[rng.choice(len(kept), n, replace=len(kept) < n)]
+
+
 def augment_view(
     partial: np.ndarray, complete: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -43,6 +53,9 @@ def augment_view(
     m = view_transform(cfg, rng)
     complete = complete @ m.T
     partial = sparser(partial, cfg.keep, rng) @ m.T
+    # Drawn only when on, so that runs without masking see the same augmentations as before.
+    if cfg.mask_prob > 0 and rng.random() < cfg.mask_prob:
+        partial = masked_view(complete, len(partial), cfg.mask_ratio, rng)
     extent = np.abs(complete).max()
     if extent > BOX:
         complete, partial = complete * (BOX / extent), partial * (BOX / extent)

@@ -302,6 +302,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="a constant eq. 1 alpha (the dense CD's weight) instead of the preset's schedule; "
         "a new run's setting",
     )
+    p.add_argument(
+        "--mask-prob",
+        type=float,
+        default=None,
+        metavar="P",
+        help="with augmentation: replace each training partial, with probability P, by its "
+        "truth without 30-85 %% of the points nearest a random one (the masking test's kind of "
+        "input); a new run's setting",
+    )
     flags.add_matmul_dtype(p, "; may change on resume")
     flags.add_overrides(p, OVERRIDES)
     return p
@@ -330,7 +339,20 @@ def config_from_args(
         extra["model"] = dataclasses.replace(model, matmul_dtype=args.matmul_dtype)
     if args.alpha is not None:
         extra.update(alpha_boundaries=(), alpha_values=(args.alpha,))
+    if args.mask_prob is not None:
+        if not cfg.augment.enabled:
+            _refuse(parser, f"--mask-prob: preset {cfg.name!r} trains without augmentation")
+        try:
+            extra["augment"] = dataclasses.replace(cfg.augment, mask_prob=args.mask_prob)
+        except ValueError as e:
+            _refuse(parser, f"--mask-prob: {e}")
     return flags.apply_overrides(cfg, args, OVERRIDES, parser, **extra)
+
+
+def _refuse(parser: argparse.ArgumentParser | None, message: str):
+    if parser is None:
+        raise ValueError(message)
+    parser.error(message)
 
 
 def bfloat16_is_emulated(matmul_dtype: str) -> bool:

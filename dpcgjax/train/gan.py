@@ -25,6 +25,7 @@ import numpy as np
 
 from dpcgjax import config as C
 from dpcgjax.completion import complete_batch, encode, map_batches
+from dpcgjax.data.augment import masked_view
 from dpcgjax.data.partials import mask_partial
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import resample
@@ -130,21 +131,44 @@ def features(
     seed: int,
     batch_size: int = 16,
     views=None,
+    mask_frac: float = 0.0,
+    mask_ratio: tuple[float, float] = (0.3, 0.85),
 ):
     """x [V, D] for the partial views `views` (default all; resampled once, from `seed`) and
     y [M, D] for every complete cloud (a fixed random n_input-subset: the encoder was trained on
-    n_input points)."""
+    n_input points). With `mask_frac`, `masked_partials` replaces that share of the views."""
     rng = np.random.default_rng(seed)
     views = np.arange(len(packed)) if views is None else views
     partials = np.stack([resample(packed.partial(v), n_input, rng) for v in views]).astype(
         np.float32
     )
+    if mask_frac > 0:
+        partials = masked_partials(packed, views, partials, mask_frac, mask_ratio, seed)
     completes = np.stack(
         [c[rng.choice(len(c), n_input, replace=False)] for c in packed.complete]
     ).astype(np.float32)
     x = _encode_all(ed_params, model_cfg, partials, batch_size, "encode partials")
     y = _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes")
     return x, y
+
+
+def masked_partials(
+    packed: PackedSplit,
+    views: np.ndarray,
+    partials: np.ndarray,
+    frac: float,
+    ratio: tuple[float, float],
+    seed: int,
+) -> np.ndarray:
+    """partials [V, N, 3] with a seeded `frac` of them replaced by their view's truth without
+    r ~ U(ratio) of its points nearest a random one (`augment.masked_view`). Its own rng, so
+    the depth views' resampling is the same with and without it."""
+    rng = np.random.default_rng([seed, 13])
+    out = partials.copy()
+    for i in np.flatnonzero(rng.random(len(views)) < frac):
+        complete = packed.complete[packed.partial_model[views[i]]]
+        out[i] = masked_view(complete, partials.shape[1], ratio, rng)
+    return out
 
 
 def gan_batches(
@@ -249,7 +273,16 @@ class GANTask:
         val = load_packed(self.root, "val")
         t0 = time.perf_counter()
         views = pair_views(train, cfg.max_pairs, cfg.seed)
-        self.x, y = features(ed_params, ed_cfg.model, train, n_input, cfg.seed, views=views)
+        self.x, y = features(
+            ed_params,
+            ed_cfg.model,
+            train,
+            n_input,
+            cfg.seed,
+            views=views,
+            mask_frac=cfg.mask_frac,
+            mask_ratio=cfg.mask_ratio,
+        )
         self.feature_cache_s = time.perf_counter() - t0
         self.y_of_pair = y[train.partial_model[views]]
         self.val_items = validation_items(val, cfg.n_val, cfg.seed)
@@ -433,6 +466,14 @@ OVERRIDES = (
         "epochs",
         flags.count(1),
         "override the preset's epochs (may only grow on resume)",
+    ),
+    flags.Override(
+        "--mask-frac",
+        "mask_frac",
+        float,
+        "train G on this share of pairs with the truth masked (30-85 %% removed nearest a "
+        "random point) in place of the depth view; a new run's setting",
+        metavar="F",
     ),
 )
 

@@ -73,3 +73,55 @@ def test_disabled_is_the_identity():
     assert on["partial"].shape == (1, 256, 3) and not np.array_equal(
         on["complete"], batch["complete"]
     )
+
+
+def test_masked_view_is_the_complete_cloud_without_a_ball():
+    """With mask_prob 1 the partial is made of the transformed complete cloud's points, the
+    ratio's share of them is gone, and what is gone lies nearer one centre than what stays."""
+    cfg = AugmentConfig(enabled=True, jitter=0.0, mask_prob=1.0, mask_ratio=(0.8, 0.8))
+    partial, complete = _pair(np.random.default_rng(4), n=256, g=1000)
+    p2, c2 = augment_view(partial, complete, cfg, np.random.default_rng(9))
+    assert p2.shape == partial.shape and c2.shape == complete.shape
+    d = np.linalg.norm(p2[:, None] - c2[None], axis=-1)
+    assert d.min(axis=1).max() < 1e-6  # every partial point is a complete point
+    kept = np.unique(d.argmin(axis=1))
+    assert len(kept) <= 200  # 80 % of 1000 removed
+    # some point is the centre: every point drawn lies beyond its 800 nearest
+    dc = np.linalg.norm(c2[:, None] - c2[None], axis=-1)
+    assert any(dc[c, kept].min() >= np.sort(dc[c])[799] for c in range(len(c2)))
+
+
+def test_mask_prob_zero_draws_what_it_drew_before():
+    """Masking off consumes no extra draws: the next draw of the rng is the same as without the
+    field set, so a run without masking resumes on the same augmentations."""
+    partial, complete = _pair(np.random.default_rng(5))
+    outs = []
+    for cfg in (AugmentConfig(enabled=True), AugmentConfig(enabled=True, mask_prob=0.0)):
+        rng = np.random.default_rng(11)
+        outs.append((*augment_view(partial, complete, cfg, rng), rng.random()))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    assert outs[0][2] == outs[1][2]
+
+
+def test_mask_prob_mixes_both_kinds_of_partial():
+    cfg = AugmentConfig(enabled=True, jitter=0.0, keep=(1.0, 1.0), mask_prob=0.5)
+    partial, complete = _pair(np.random.default_rng(6), n=128, g=512)
+    rng = np.random.default_rng(2)
+    masked = []
+    for _ in range(40):
+        p2, c2 = augment_view(partial, complete, cfg, rng)
+        d = np.linalg.norm(p2[:, None] - c2[None], axis=-1).min(axis=1)
+        # the unmasked partial is complete[:128]: its images are complete points 0..127 only
+        idx = np.linalg.norm(p2[:, None] - c2[None], axis=-1).argmin(axis=1)
+        assert d.max() < 1e-5
+        masked.append(bool(idx.max() >= 128))
+    assert 8 < sum(masked) < 32
+
+
+def test_bad_mask_settings_are_refused():
+    import pytest
+
+    with pytest.raises(ValueError, match="mask_prob"):
+        AugmentConfig(mask_prob=1.5)
+    with pytest.raises(ValueError, match="mask_ratio"):
+        AugmentConfig(mask_ratio=(0.6, 1.0))

@@ -189,3 +189,18 @@ def test_alpha_flag_sets_a_constant_weight_and_schedules_stay_consistent():
         ed.parse_args(["--alpha", "-1"])
     with pytest.raises(ValueError, match="one value more"):
         dataclasses.replace(cfg, alpha_boundaries=(10,), alpha_values=(1.0,))
+
+
+def test_mask_prob_flag_sets_the_augmentation_and_refuses_bad_values(capsys):
+    cfg = ed.config_from_args(ed.parse_args(["--config", "cpu-fast", "--mask-prob", "0.25"]))
+    base = C.preset("cpu-fast")[0]
+    assert cfg.augment.mask_prob == 0.25
+    assert dataclasses.replace(cfg, augment=base.augment) == base
+    parser = ed.build_parser()
+    for argv, says in (
+        (["--config", "cpu-fast", "--mask-prob", "2"], "mask_prob must be in [0, 1]"),
+        (["--config", "cpu", "--mask-prob", "0.2"], "trains without augmentation"),
+    ):
+        with pytest.raises(SystemExit):
+            ed.config_from_args(parser.parse_args(argv), parser)
+        assert says in capsys.readouterr().err

@@ -96,3 +96,27 @@ def test_encode_all_batches_match_one_call():
     whole = np.asarray(encode(params, ed_cfg.model, clouds))
     assert batched.shape == whole.shape == (6, ed_cfg.model.gfv_dim)
     np.testing.assert_allclose(batched, whole, rtol=1e-5, atol=1e-6)
+
+
+def test_masked_pairs_replace_a_share_of_the_views_by_their_masked_truth(tiny_ed_run):
+    """mask_frac swaps about that share of the training partials for points of their own
+    model's truth, with the rest (and their resampling) left as they were."""
+    _, ed_cfg = ed.load_ed(tiny_ed_run)
+    train = load_packed(ed_cfg.data.root, "train")
+    views = np.arange(len(train))
+    rng = np.random.default_rng(0)
+    n = ed_cfg.data.n_input
+    depth = np.stack([gan.resample(train.partial(v), n, rng) for v in views]).astype(np.float32)
+    out = gan.masked_partials(train, views, depth, 0.5, (0.8, 0.8), seed=0)
+    changed = np.flatnonzero(np.any(out != depth, axis=(1, 2)))
+    assert 0.2 * len(views) < len(changed) < 0.8 * len(views)
+    for i in changed:
+        truth = train.complete[train.partial_model[i]]
+        d = np.linalg.norm(out[i][:, None] - truth[None], axis=-1).min(axis=1)
+        assert d.max() < 1e-6  # points of its own model's truth
+    assert gan.masked_partials(train, views, depth, 0.0, (0.8, 0.8), seed=0) is not depth
+    np.testing.assert_array_equal(
+        gan.masked_partials(train, views, depth, 0.0, (0.8, 0.8), 0), depth
+    )
+    with pytest.raises(ValueError, match="mask_frac"):
+        _tiny_gan(mask_frac=-0.1)

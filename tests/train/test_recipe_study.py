@@ -114,3 +114,40 @@ def test_paired_cells_are_the_stratified_mean_and_error_of_the_differences():
     se = (0.5 / 2 + 2 / 2) ** 0.5 / 2
     assert rs.paired_cells(row, ref) == ["+0.0000 ± 0.0000", f"+0.75 ± {se:.2f}"]
     assert rs.paired_cells(ref, ref) == ["-", "-"]
+
+
+def test_masked_scores_are_the_masking_tests_inputs_through_evaluate(tiny_root):
+    from dpcgjax.data.pcn import load_packed
+    from dpcgjax.evaluation import evaluate, masked_inputs
+    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
+    from dpcgjax.train.states import create_train_state
+    from experiments.learning_curve import validation_shapes
+
+    cfg = dataclasses.replace(
+        C.preset("tiny")[0], data=C.DataConfig(root=str(tiny_root), n_input=128), n_val=4
+    )
+    cfg = dataclasses.replace(cfg, eval_points=64)
+    import jax
+
+    params = create_train_state(cfg, jax.random.key(0)).params
+    _, completes, labels = validation_items(
+        load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed
+    )
+    partials = masked_inputs(completes, 0.8, seed=cfg.seed)
+    means = evaluate(_predictor(params, cfg.model), partials, completes, labels, eval_config(cfg))
+    masked = validation_shapes(params, cfg.model, cfg, mask_ratio=0.8)
+    depth = validation_shapes(params, cfg.model, cfg)
+    for key in ("emd_x10", "cd_l1_x1e3"):
+        assert masked[key] == pytest.approx(means[key], rel=1e-6)
+        assert masked[key] != depth[key]
+
+
+def test_mask_variant_masks_a_quarter_and_changes_nothing_else():
+    base = C.preset("cpu-fast")[0]
+    cfg = rs.study_config(base, "mask-aug", scratch=False)
+    assert cfg.augment.mask_prob == 0.25 and base.augment.mask_prob == 0.0
+    same = dataclasses.replace(cfg.augment, mask_prob=0.0)
+    assert same == base.augment
+    assert rs.build_args(["--masked", "0.8"]).masked == 0.8
+    with pytest.raises(SystemExit):
+        rs.build_args(["--masked", "1.5"])
