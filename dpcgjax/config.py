@@ -70,6 +70,19 @@ class DataConfig:
     seed: int = 0
 
 
+# The range of the fraction a masked training input loses (the masking test uses 0.3-0.8).
+MASK_RATIO = (0.3, 0.85)
+
+
+def check_masking(name: str, share: float, ratio: tuple[float, float]) -> None:
+    """Refuses a share of masked inputs outside [0, 1] or a ratio range outside [0, 1)."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {share}")
+    lo, hi = ratio
+    if not 0.0 <= lo <= hi < 1.0:
+        raise ValueError(f"mask_ratio must satisfy 0 <= lo <= hi < 1, got {ratio}")
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     """Training augmentation, applied alike to a view's partial and complete cloud (seeded).
@@ -87,14 +100,10 @@ class AugmentConfig:
     # fraction mask_ratio (uniform in the range) nearest a random point of it: the masking
     # test's kind of input, which depth views never show the encoder.
     mask_prob: float = 0.0
-    mask_ratio: tuple[float, float] = (0.3, 0.85)
+    mask_ratio: tuple[float, float] = MASK_RATIO
 
     def __post_init__(self):
-        if not 0.0 <= self.mask_prob <= 1.0:
-            raise ValueError(f"mask_prob must be in [0, 1], got {self.mask_prob}")
-        lo, hi = self.mask_ratio
-        if not 0.0 <= lo <= hi < 1.0:
-            raise ValueError(f"mask_ratio must satisfy 0 <= lo <= hi < 1, got {self.mask_ratio}")
+        check_masking("mask_prob", self.mask_prob, self.mask_ratio)
 
 
 @dataclass(frozen=True)
@@ -188,7 +197,7 @@ class GANConfig:
     # without a fraction mask_ratio (uniform in the range) nearest a random point: so that G
     # also learns to complete the masking test's kind of input.
     mask_frac: float = 0.0
-    mask_ratio: tuple[float, float] = (0.3, 0.85)
+    mask_ratio: tuple[float, float] = MASK_RATIO
     eval_every: int = 500
     ckpt_every: int = 500
     keep: int = 3
@@ -200,11 +209,7 @@ class GANConfig:
             raise ValueError(
                 f"feature_loss must be one of {FEATURE_LOSSES}, got {self.feature_loss!r}"
             )
-        if not 0.0 <= self.mask_frac <= 1.0:
-            raise ValueError(f"mask_frac must be in [0, 1], got {self.mask_frac}")
-        lo, hi = self.mask_ratio
-        if not 0.0 <= lo <= hi < 1.0:
-            raise ValueError(f"mask_ratio must satisfy 0 <= lo <= hi < 1, got {self.mask_ratio}")
+        check_masking("mask_frac", self.mask_frac, self.mask_ratio)
 
 
 def _paper() -> tuple[EDConfig, GANConfig]:

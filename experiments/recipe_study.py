@@ -255,8 +255,8 @@ def masked_table(results: dict, first_name: str, first: dict | None) -> str:
         for name, r in results.items()
     ]
     if first is not None and "masked" in first:
-        rows.insert(0, ["(start)", first["masked"]["emd_x10"], first["masked"]["cd_l1_x1e3"]])
-        rows[0] += ["", ""]
+        start = first["masked"]
+        rows.insert(0, ["(start)", start["emd_x10"], start["cd_l1_x1e3"], "", ""])
     headers = ["variant", "EMD x10", "CD-L1 x1e3", f"EMD x10 - {first_name}'s"]
     return output.markdown_table(headers + [f"CD-L1 - {first_name}'s"], rows)
 

@@ -132,7 +132,7 @@ def features(
     batch_size: int = 16,
     views=None,
     mask_frac: float = 0.0,
-    mask_ratio: tuple[float, float] = (0.3, 0.85),
+    mask_ratio: tuple[float, float] = C.MASK_RATIO,
 ):
     """x [V, D] for the partial views `views` (default all; resampled once, from `seed`) and
     y [M, D] for every complete cloud (a fixed random n_input-subset: the encoder was trained on
