@@ -36,6 +36,11 @@ def decode(ed_params, model_cfg: ModelConfig, gfv: jnp.ndarray) -> tuple[jnp.nda
     return AutoEncoder(model_cfg).apply({"params": ed_params}, gfv, method=AutoEncoder.decode)
 
 
+def decode_coarse(ed_params, model_cfg: ModelConfig, gfv: jnp.ndarray) -> jnp.ndarray:
+    """GFV [B, D] -> coarse [B, M, 3]; under jit the dense fold it does not use is dropped."""
+    return decode(ed_params, model_cfg, gfv)[0]
+
+
 def generate(g_params, gan_cfg: GANConfig, gfv: jnp.ndarray) -> jnp.ndarray:
     """x [B, D] -> G(x) [B, D] (paper Fig. 2)."""
     return Generator(gan_cfg, gfv.shape[-1]).apply({"params": g_params}, gfv)

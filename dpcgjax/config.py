@@ -198,6 +198,14 @@ class GANConfig:
     # also learns to complete the masking test's kind of input.
     mask_frac: float = 0.0
     mask_ratio: tuple[float, float] = MASK_RATIO
+    # Beyond eq. 6 (both off in the paper's presets). residual: G(x) = x + F(x) with F's last
+    # layer zero at the start, so that G begins as the identity, i.e. as N-DPC. coarse_weight:
+    # gamma of a term gamma * CD-L1(coarse(G(x)), truth) through the frozen decoder's coarse
+    # head, since a G(x) nearer y in L1 can still decode worse (the L1 weighs every feature
+    # alike, the decoder does not); truth_points: the truth subset that term compares with.
+    residual: bool = False
+    coarse_weight: float = 0.0
+    truth_points: int = 2048
     eval_every: int = 500
     ckpt_every: int = 500
     keep: int = 3
@@ -210,6 +218,10 @@ class GANConfig:
                 f"feature_loss must be one of {FEATURE_LOSSES}, got {self.feature_loss!r}"
             )
         check_masking("mask_frac", self.mask_frac, self.mask_ratio)
+        if not self.coarse_weight >= 0:
+            raise ValueError(f"coarse_weight must be >= 0, got {self.coarse_weight}")
+        if self.truth_points < 1:
+            raise ValueError(f"truth_points must be >= 1, got {self.truth_points}")
 
 
 def _paper() -> tuple[EDConfig, GANConfig]:
@@ -332,8 +344,9 @@ def _cpu_fast() -> tuple[EDConfig, GANConfig]:
         ema_decay=0.998,
     )
     # G also trains on masked truths (a quarter of its pairs): at 80 % missing it completes
-    # far better, for a little on depth views (docs/training.md).
-    return ed, dataclasses.replace(gan, name="cpu-fast", mask_frac=0.25)
+    # far better, for a little on depth views. G is residual, starting as the identity
+    # (N-DPC): on depth views it then costs half as much (docs/training.md).
+    return ed, dataclasses.replace(gan, name="cpu-fast", mask_frac=0.25, residual=True)
 
 
 def _tables() -> tuple[EDConfig, GANConfig]:
@@ -348,8 +361,10 @@ def _tables() -> tuple[EDConfig, GANConfig]:
         alpha_boundaries=(n // 6, n // 3, 5 * n // 6), alpha_values=(0.01, 0.1, 0.5, 1.0),
         eval_every=125, n_val=64, init_from=None,
     )  # fmt: skip
-    # The paper's GAN: depth views only, so that Tables II and III test its method.
-    return ed, dataclasses.replace(gan, name="tables", mask_frac=0.0)
+    # The paper's GAN (eq. 6 on depth views, a plain G), so that Tables II and III test its
+    # method.
+    gan = dataclasses.replace(gan, name="tables", mask_frac=0.0, residual=False, coarse_weight=0.0)
+    return ed, gan
 
 
 PRESETS = {

@@ -21,8 +21,11 @@ class Generator(nn.Module):
     max-pool of linear features (see Encoder), so it is real-valued and can be negative, and
     a bounded or non-negative output activation could not reach it.
 
+    With `cfg.residual`, G(x) = x + F(x), F this network with its output layer zero at the
+    start.
+
     Attributes:
-      cfg: `cfg.gen_dims` = (V1, V2, V3, V4) sizes.
+      cfg: `cfg.gen_dims` = (V1, V2, V3, V4) sizes; `cfg.residual`.
       out_dim: size of G(x), the GFV size D.
     """
 
@@ -44,6 +47,16 @@ class Generator(nn.Module):
         v2 = act(nn.Dense(d2, name="fc2")(v1))
         v3 = act(nn.Dense(d3, name="fc3")(v2))
         v4 = act(nn.Dense(d4, name="fc4")(jnp.concatenate([v2, v3], axis=-1)))
-        out = nn.Dense(self.out_dim, name="out")(jnp.concatenate([v1, v4], axis=-1))
+        m2 = jnp.concatenate([v1, v4], axis=-1)
+        if not self.cfg.residual:
+            out = nn.Dense(self.out_dim, name="out")(m2)
+        elif x.shape[-1] != self.out_dim:
+            raise ValueError(
+                f"Generator: a residual G needs out_dim == input size, got {self.out_dim} and "
+                f"{x.shape[-1]}"
+            )
+        else:  # G(x) = x + F(x), F zero at the start: G begins as the identity
+            zeros = nn.initializers.zeros
+            out = x + nn.Dense(self.out_dim, kernel_init=zeros, bias_init=zeros, name="out")(m2)
         chex.assert_shape(out, (x.shape[0], self.out_dim))
         return out

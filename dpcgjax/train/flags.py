@@ -42,6 +42,16 @@ def positive(text: str) -> float:
     return value
 
 
+def boolean(text: str) -> bool:
+    """argparse type of a switch that a preset may set either way: yes/no (true/false, 1/0)."""
+    value = text.strip().lower()
+    if value in ("yes", "true", "1"):
+        return True
+    if value in ("no", "false", "0"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected yes or no, got {text!r}")
+
+
 @dataclass(frozen=True)
 class Override:
     """A flag that sets one config field: `--steps N` -> `num_steps`."""

@@ -16,7 +16,7 @@ import os
 import pathlib
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from functools import partial
 
 import jax
@@ -24,13 +24,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch, encode, map_batches
+from dpcgjax.completion import complete_batch, decode_coarse, encode, map_batches
 from dpcgjax.data.augment import masked_view
 from dpcgjax.data.partials import mask_partial
 from dpcgjax.data.pcn import PackedSplit, load_packed
 from dpcgjax.data.pipeline import resample
 from dpcgjax.data.splits import resolve_data, validation_items
 from dpcgjax.evaluation import EvalConfig, evaluate
+from dpcgjax.losses.chamfer import chamfer
 from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, generator_loss
 from dpcgjax.models.generator import Generator
 from dpcgjax.train import flags, loop, sharding, trainer
@@ -44,12 +45,16 @@ from dpcgjax.train.states import (
 )
 
 
-def make_gan_step(cfg: C.GANConfig):
+def make_gan_step(cfg: C.GANConfig, coarse_fn: Callable | None = None):
     """`gan_step(state, batch) -> (state, metrics)`; batch x, y: [d_steps, B, D].
 
     D is updated on each of the d_steps minibatches (eqs. 2-3), then G once on the last
-    (eqs. 4-6).
+    (eqs. 4-6). With `cfg.coarse_weight` > 0, G's loss adds coarse_weight times the CD-L1
+    between `coarse_fn(G(x))` (the frozen decoder's coarse head, GFV [B, D] -> [B, M, 3]) and
+    the batch's `truth` [1, B, P, 3], the truths of that last minibatch.
     """
+    if cfg.coarse_weight > 0 and coarse_fn is None:
+        raise ValueError("make_gan_step: coarse_weight > 0 needs the decoder's coarse_fn")
 
     def d_update(g_params, apply_g, d_state, xy):
         x, y = xy
@@ -88,6 +93,9 @@ def make_gan_step(cfg: C.GANConfig):
                 adv_weight=cfg.adv_weight,
                 feat_weight=cfg.feat_weight,
             )
+            if cfg.coarse_weight > 0:
+                parts["coarse"] = chamfer(coarse_fn(gx), batch["truth"][-1], "l1").mean()
+                total = total + cfg.coarse_weight * parts["coarse"]
             return total, (total, parts, gx)
 
         g_grads, (total, parts, gx) = jax.grad(g_loss_fn, has_aux=True)(state.g.params)
@@ -95,6 +103,8 @@ def make_gan_step(cfg: C.GANConfig):
         metrics.update(
             loss_g=total, g_adv=parts["adv"], g_feat=parts["feat"], l1_gx_y=jnp.abs(gx - y).mean()
         )
+        if "coarse" in parts:
+            metrics["g_coarse"] = parts["coarse"]
         new = state.replace(
             g=state.g.apply_gradients(grads=g_grads), d=d_state, step=state.step + 1
         )
@@ -171,10 +181,25 @@ def masked_partials(
     return out
 
 
+def truth_subsets(packed: PackedSplit, n: int, seed: int) -> np.ndarray:
+    """[M, n, 3] float32: a fixed seeded n-point subset of every complete cloud (`resample`),
+    the truths that `coarse_weight`'s term compares with."""
+    rng = np.random.default_rng([seed, 17])
+    return np.stack([resample(c, n, rng) for c in packed.complete]).astype(np.float32)
+
+
 def gan_batches(
-    x: np.ndarray, y_of_pair: np.ndarray, cfg: C.GANConfig, start_step: int
+    x: np.ndarray,
+    y_of_pair: np.ndarray,
+    cfg: C.GANConfig,
+    start_step: int,
+    truths: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Iterator[dict]:
-    """Deterministic by (seed, step): epoch e uses permutation rng(seed, e)."""
+    """Deterministic by (seed, step): epoch e uses permutation rng(seed, e).
+
+    `truths` = (clouds [M, P, 3], cloud of each pair [V]): each batch also holds `truth`
+    [1, B, P, 3], the truths of its last minibatch (the one G steps on; the leading axis keeps
+    the batch on axis 1, where the data mesh splits x and y)."""
     n = len(x)
     per = pairs_per_step(cfg)
     spe = loop.steps_per_epoch(n, per)
@@ -186,7 +211,11 @@ def gan_batches(
             if len(idx) < per:  # fewer pairs than one step needs: wrap around
                 idx = np.resize(perm, per)
             idx = idx.reshape(cfg.d_steps, cfg.batch_size)
-            yield {"x": x[idx], "y": y_of_pair[idx]}
+            batch = {"x": x[idx], "y": y_of_pair[idx]}
+            if truths is not None:
+                clouds, cloud_of_pair = truths
+                batch["truth"] = clouds[cloud_of_pair[idx[-1:]]]
+            yield batch
         epoch, skip = epoch + 1, 0
 
 
@@ -285,6 +314,10 @@ class GANTask:
         )
         self.feature_cache_s = time.perf_counter() - t0
         self.y_of_pair = y[train.partial_model[views]]
+        self.truths = None
+        if cfg.coarse_weight > 0:
+            clouds = truth_subsets(train, cfg.truth_points, cfg.seed)
+            self.truths = (clouds, train.partial_model[views])
         self.val_items = validation_items(val, cfg.n_val, cfg.seed)
         self.vx = _encode_all(
             ed_params,
@@ -329,10 +362,11 @@ class GANTask:
         )
 
     def make_step(self):
-        return make_gan_step(self.cfg)
+        ed_params, model_cfg = self.ed_params, self.ed_cfg.model
+        return make_gan_step(self.cfg, lambda gfv: decode_coarse(ed_params, model_cfg, gfv))
 
     def batches(self, start: int) -> Iterator[dict]:
-        return gan_batches(self.x, self.y_of_pair, self.cfg, start)
+        return gan_batches(self.x, self.y_of_pair, self.cfg, start, self.truths)
 
     def evaluate(self, s: GANState, step: int) -> tuple[dict, float]:
         gx = np.asarray(self.gen.apply({"params": s.g.params}, self.vx))
@@ -474,6 +508,21 @@ OVERRIDES = (
         "train G on this share of pairs with the truth masked (30-85 %% removed nearest a "
         "random point) in place of the depth view; a new run's setting",
         metavar="F",
+    ),
+    flags.Override(
+        "--coarse-weight",
+        "coarse_weight",
+        float,
+        "add this weight times CD-L1(coarse(G(x)), truth), through the frozen decoder's coarse "
+        "head, to G's loss (0: eq. 6 alone)",
+        metavar="W",
+    ),
+    flags.Override(
+        "--residual",
+        "residual",
+        flags.boolean,
+        "G(x) = x + F(x), starting as the identity (N-DPC): yes or no",
+        metavar="YES|NO",
     ),
 )
 

@@ -22,6 +22,10 @@ def test_tables_preset_trains_every_decoder_on_one_recipe_from_scratch():
     for field in shared:
         assert len({repr(getattr(c, field)) for c in cfgs.values()}) == 1, field
     ned = cfgs["ndpc"]
+    # its GAN is the paper's method: eq. 6 alone, depth views, a plain G
+    gan = C.preset("tables")[1]
+    assert (gan.mask_frac, gan.residual, gan.coarse_weight) == (0.0, False, 0.0)
+    assert C.preset("paper")[1].residual is False and C.preset("cpu-fast")[1].residual is True
     assert ned.num_steps * ned.batch_size >= 20_000
     assert ned.init_from is None and ned.start_step == 0 and ned.augment.enabled
     assert ned.lr_kind == "cosine" and ned.ema_decay == 0.998 and ned.batch_size == 16

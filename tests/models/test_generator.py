@@ -50,3 +50,25 @@ def test_bad_input_raises():
     gen = Generator(TINY_GAN, 128)
     with pytest.raises(ValueError, match=r"\[B, D\]"):
         gen.init(jax.random.key(0), jnp.zeros((128,)))
+
+
+def test_residual_generator_starts_as_the_identity_and_then_learns_an_offset():
+    """residual=True: G(x) = x + F(x) with F's output layer zero, so that G(x) == x exactly at
+    the start; once that layer is non-zero, G(x) - x is F's output layer applied to M2."""
+    import dataclasses
+
+    cfg = dataclasses.replace(TINY_GAN, residual=True)
+    x = jax.random.normal(jax.random.key(0), (3, 128))
+    gen = Generator(cfg, 128)
+    params = gen.init(jax.random.key(1), x)["params"]
+    np.testing.assert_array_equal(np.asarray(gen.apply({"params": params}, x)), np.asarray(x))
+    rng = np.random.default_rng(0)
+    out = dict(params["out"])
+    out["kernel"] = jnp.asarray(rng.normal(size=out["kernel"].shape), jnp.float32)
+    moved = {**params, "out": out}
+    plain = Generator(TINY_GAN, 128).apply({"params": moved}, x)
+    np.testing.assert_allclose(
+        np.asarray(gen.apply({"params": moved}, x)), np.asarray(x + plain), rtol=1e-5, atol=1e-5
+    )
+    with pytest.raises(ValueError, match="residual"):
+        Generator(cfg, 64).init(jax.random.key(1), x)

@@ -76,3 +76,21 @@ def test_the_trainers_pass_a_zero_on_and_refuse_an_invalid_zero_in_one_line(caps
         flag = "--epochs" if main is gan.main else "--steps"
         code, line = _fails(["--config", "tiny", flag, "0"], capsys, main)
         assert code == 2 and flag in line and "at least 1, got 0" in line
+
+
+def test_a_yes_or_no_switch_sets_the_gan_recipe_either_way_and_refuses_other_words(capsys):
+    """--residual takes yes/no (so a preset's True can be turned off), --coarse-weight a
+    number the config checks: each wrong value is one line."""
+    p = argparse.ArgumentParser(prog="train-gan")
+    add_overrides(p, gan.OVERRIDES)
+    _, cfg = gan.C.preset("cpu-fast")
+    on = apply_overrides(
+        cfg, p.parse_args(["--residual", "yes", "--coarse-weight", "0"]), gan.OVERRIDES, p
+    )
+    assert on.residual is True and on.coarse_weight == 0.0
+    off = apply_overrides(on, p.parse_args(["--residual", "No"]), gan.OVERRIDES, p)
+    assert off.residual is False
+    code, line = _fails(["--config", "tiny", "--residual", "maybe"], capsys, gan.main)
+    assert code == 2 and "--residual" in line and "expected yes or no" in line
+    code, line = _fails(["--config", "tiny", "--coarse-weight", "-1"], capsys, gan.main)
+    assert code == 2 and "coarse_weight must be >= 0" in line

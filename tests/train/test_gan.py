@@ -120,3 +120,49 @@ def test_masked_pairs_replace_a_share_of_the_views_by_their_masked_truth(tiny_ed
     )
     with pytest.raises(ValueError, match="mask_frac"):
         _tiny_gan(mask_frac=-0.1)
+
+
+def test_coarse_term_is_the_chamfer_of_the_decoded_coarse_cloud_and_pulls_g_toward_the_truth():
+    """coarse_weight adds CD-L1(coarse(G(x)), truth) to G's loss: the step reports it equal to a
+    KD-tree chamfer of the frozen decoder's coarse cloud, and a few hundred steps of that term
+    alone (eq. 6's terms off) bring the coarse clouds nearer their truths."""
+    from scipy.spatial import cKDTree
+
+    from dpcgjax.completion import decode_coarse
+
+    ed_cfg, _ = C.preset("tiny")
+    model = ed_cfg.model
+    rng = np.random.default_rng(0)
+    clouds = rng.normal(size=(8, ed_cfg.data.n_input, 3)).astype(np.float32)
+    params = AutoEncoder(model).init(jax.random.key(0), clouds[:1])["params"]
+    x = np.asarray(encode(params, model, clouds))
+    truths = (rng.normal(size=(4, 64, 3)).astype(np.float32), np.arange(8) % 4)
+    cfg = _tiny_gan(coarse_weight=1.0, adv_weight=0.0, feat_weight=0.0, d_steps=1, residual=True)
+    coarse_fn = lambda g: decode_coarse(params, model, g)
+    with pytest.raises(ValueError, match="coarse_fn"):
+        gan.make_gan_step(cfg)
+    step = gan.make_gan_step(cfg, coarse_fn)
+    state = gan.create_gan_state(cfg, x.shape[1], jax.random.key(1))
+    batch = next(gan.gan_batches(x, x, cfg, 0, truths))
+    assert batch["truth"].shape == (1, cfg.batch_size, 64, 3)
+
+    def reference(gx, truth):  # mean over the batch of (mean a->b + mean b->a) / 2
+        coarse = np.asarray(coarse_fn(gx))
+        return np.mean(
+            [
+                (cKDTree(t).query(c)[0].mean() + cKDTree(c).query(t)[0].mean()) / 2
+                for c, t in zip(coarse, truth)
+            ]
+        )
+
+    gx0 = state.g.apply_fn({"params": state.g.params}, batch["x"][-1])
+    np.testing.assert_array_equal(np.asarray(gx0), batch["x"][-1])  # residual: G starts as x
+    state, m = step(state, batch)
+    np.testing.assert_allclose(float(m["g_coarse"]), reference(gx0, batch["truth"][-1]), rtol=1e-4)
+    first = float(m["g_coarse"])
+    batches = gan.gan_batches(x, x, cfg, 1, truths)
+    for _ in range(200):
+        state, m = step(state, next(batches))
+    assert float(m["g_coarse"]) < 0.8 * first
+    with pytest.raises(ValueError, match="coarse_weight"):
+        _tiny_gan(coarse_weight=-1.0)
