@@ -313,11 +313,11 @@ class GANTask:
             mask_ratio=cfg.mask_ratio,
         )
         self.feature_cache_s = time.perf_counter() - t0
-        self.y_of_pair = y[train.partial_model[views]]
+        model_of_pair = train.partial_model[views]
+        self.y_of_pair = y[model_of_pair]
         self.truths = None
         if cfg.coarse_weight > 0:
-            clouds = truth_subsets(train, cfg.truth_points, cfg.seed)
-            self.truths = (clouds, train.partial_model[views])
+            self.truths = (truth_subsets(train, cfg.truth_points, cfg.seed), model_of_pair)
         self.val_items = validation_items(val, cfg.n_val, cfg.seed)
         self.vx = _encode_all(
             ed_params,
