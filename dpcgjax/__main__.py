@@ -53,13 +53,16 @@ def _outputs(inputs: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Path
 
 
 def _check_writable(path: pathlib.Path, what: str) -> None:
-    """Makes the folder of `path` and probes it, so that a path that cannot be written is
-    refused (one line) before any work."""
+    """Probes the folder of `path` (or, where it does not exist yet, the nearest folder above
+    it that does), so that a path that cannot be written is refused (one line) before any work.
+    Nothing is created: a refused command leaves no empty folder behind."""
     import tempfile
 
+    folder = path.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path.parent):
+        with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as e:
         raise ValueError(

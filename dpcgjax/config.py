@@ -489,7 +489,8 @@ CLASSIFIER_PRESETS = {
 
 
 def classifier_preset(name: str) -> ClassifierConfig:
-    """The classifier config of a named preset: ``paper``, ``cpu`` (2 cores) or ``tiny`` (tests)."""
+    """The classifier config of a named preset: ``paper``, ``cpu`` (2 cores), ``tables`` (the
+    ``cpu`` recipe, for the tables' runs) or ``tiny`` (tests)."""
     if name not in CLASSIFIER_PRESETS:
         choices = sorted(CLASSIFIER_PRESETS)
         raise ValueError(f"unknown classifier preset {name!r}; choose one of {choices}")

@@ -32,7 +32,9 @@ class EvalConfig:
     seed: int = 0
 
 
-def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """`n` of the cloud's points drawn by `rng` without replacement (all of them, in order,
+    where it has at most `n`)."""
     if len(points) <= n:
         return points
     return points[rng.choice(len(points), n, replace=False)]
@@ -115,8 +117,8 @@ def score_items(
         m = emd_points(cfg.eval_points, pred.shape[1], gt.shape[1])
         # every prediction's subset first, then the ground truths': the rng order of the
         # committed results
-        pred_sub = np.stack([_subsample(d, m, rng) for d in pred])
-        gt_sub = np.stack([_subsample(g, m, rng) for g in gt])
+        pred_sub = np.stack([subsample(d, m, rng) for d in pred])
+        gt_sub = np.stack([subsample(g, m, rng) for g in gt])
         scores["emd_x10"].append(np.asarray(metrics.emd_x10(pred_sub, gt_sub)))
     return {name: np.concatenate(v) for name, v in scores.items()}
 

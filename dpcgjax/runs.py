@@ -65,9 +65,10 @@ def weights_to_runs(
         ckpts = loop.Checkpoints(workdir, keep=cfg.keep)
         ckpts.save(int(state.step), state, meta, force=True)
         ckpts.close()
-        (workdir / "config.json").write_text(loop.config_json(cfg))
-        (workdir / "summary.json").write_text(
-            json.dumps({"step": int(state.step), **note}, indent=2)
+        # through a temporary file renamed over the old one: a link planted there is replaced
+        loop.write_text_atomic(workdir / "config.json", loop.config_json(cfg))
+        loop.write_text_atomic(
+            workdir / "summary.json", json.dumps({"step": int(state.step), **note}, indent=2)
         )
         written[meta["kind"]] = workdir
 
@@ -88,12 +89,13 @@ def weights_to_runs(
             step=jax.numpy.asarray(steps, jax.numpy.int32),
         )
         write(gan_dir, gstate, gan_cfg, {"kind": "gan", "config": C.to_dict(gan_cfg), **note})
-        (pathlib.Path(gan_dir) / "ed.json").write_text(
+        loop.write_text_atomic(
+            pathlib.Path(gan_dir) / "ed.json",
             json.dumps(
                 {
                     "ed_workdir": str(pathlib.Path(ed_dir).absolute()),
                     "data_root": ed_cfg.data.root or "embedded synthetic set",
                 }
-            )
+            ),
         )
     return written

@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 
 from dpcgjax import config as C
 from dpcgjax.evaluation import EvalConfig, emd_protocol, evaluate, masked_inputs
+from dpcgjax.train import loop
 from experiments import output, registry
 
 LOSS_COLUMN = {"none": "No", "l1": "With-L1", "l2": "With-L2"}
@@ -162,15 +163,12 @@ def build_args(argv=None):
     )
     p.add_argument(
         "--epochs",
-        type=int,
+        type=loop.positive_int,
         default=None,
         help="GAN epochs of every variant (default: the preset's)",
     )
     registry.add_scoring_args(p)
-    args = p.parse_args(argv)
-    if args.epochs is not None and args.epochs < 1:
-        raise ValueError(f"--epochs must be a positive integer, got {args.epochs}")
-    return args
+    return p.parse_args(argv)
 
 
 def main(argv=None) -> None:

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from dpcgjax.data.pcn import CATEGORIES
 from dpcgjax.evaluation import masked_inputs
 from dpcgjax.train import classifier as clf
-from dpcgjax.train import trainer
+from dpcgjax.train import loop, trainer
 from experiments import output, registry
 
 
@@ -165,7 +165,7 @@ def build_args(argv=None):
     )
     p.add_argument(
         "--classifier-steps",
-        type=int,
+        type=loop.positive_int,
         default=None,
         help="override the classifier's training steps",
     )

@@ -36,13 +36,13 @@ def pair_row(
     """Full-resolution certified EMD x10 with its bracket (at most `gap`), and exact EMD x10
     on one seeded random subset per size in `subsets`, of one completion pred [N, 3] against
     gt [N, 3]."""
-    from dpcgjax.evaluation import _subsample
+    from dpcgjax.evaluation import subsample
     from dpcgjax.losses import emd
 
     rng = np.random.default_rng(seed)
     row = {}
     for m in subsets:
-        pair = _subsample(pred, m, rng)[None], _subsample(gt, m, rng)[None]
+        pair = subsample(pred, m, rng)[None], subsample(gt, m, rng)[None]
         row[f"sub{m}"] = 10.0 * float(emd(*pair)[0])
     c0 = time.process_time()
     t0 = time.perf_counter()

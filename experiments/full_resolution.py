@@ -133,12 +133,12 @@ def equal_sizes(pred: np.ndarray, gt: np.ndarray, seed: int, item: int):
     """(pred, gt) float32 of one size, as a bijection needs: a subset of the larger cloud,
     seeded by (seed, item), where they differ (never for the presets, whose outputs have the
     truth's 16384 points)."""
-    from dpcgjax.evaluation import _subsample, emd_points
+    from dpcgjax.evaluation import emd_points, subsample
 
     pred, gt = np.asarray(pred, np.float32), np.asarray(gt, np.float32)
     m = emd_points(None, len(pred), len(gt))
     pick = np.random.default_rng([seed, item])
-    return _subsample(pred, m, pick), _subsample(gt, m, pick)
+    return subsample(pred, m, pick), subsample(gt, m, pick)
 
 
 def check_rows(rows: list[dict], dense: np.ndarray, where: pathlib.Path) -> None:

@@ -48,7 +48,7 @@ def validation_shapes(
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.data.synthetic import CATEGORIES
     from dpcgjax.evaluation import complete_items, masked_inputs, score_items
-    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
+    from dpcgjax.train.ed import eval_config, predictor, resolve_data, validation_items
 
     partials, completes, labels = validation_items(
         load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed
@@ -56,7 +56,7 @@ def validation_shapes(
     if mask_ratio is not None:
         partials = masked_inputs(completes, mask_ratio, seed=cfg.seed)
     ecfg = eval_config(cfg)
-    dense, rng = complete_items(_predictor(params, model_cfg), partials, ecfg)
+    dense, rng = complete_items(predictor(params, model_cfg), partials, ecfg)
     items = score_items(dense, completes, ecfg, rng)
     names = [CATEGORIES[int(c)] for c in labels]
     out: dict = {"labels": [int(c) for c in labels], "per_shape": {}}

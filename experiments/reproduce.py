@@ -24,6 +24,7 @@ import pathlib
 
 from tqdm.auto import tqdm
 
+from dpcgjax.train import loop
 from experiments import output, registry
 from experiments.claims import claims
 from experiments.findings import CURVES, EXPERIMENTS, load_results, ours
@@ -65,7 +66,7 @@ def experiment_argv(args, name: str) -> list[str]:
     if name in ("masking_sweep", "classification") and args.ratios:
         argv += ["--ratios", args.ratios]
     if name == "ablation":
-        argv += ["--epochs", str(args.epochs)] if args.epochs else []
+        argv += ["--epochs", str(args.epochs)] if args.epochs is not None else []
         argv += ["--losses", args.losses] if args.losses else []
         argv += ["--chunks", args.chunks] if args.chunks else []
     return argv
@@ -93,7 +94,7 @@ def full_variants(args) -> str:
     where `--epochs` shortens the retrains (the full rows are of the preset's runs)."""
     from experiments.full_resolution import preset_variants
 
-    if args.epochs:
+    if args.epochs is not None:
         return ""
     losses = args.losses.split(",") if args.losses else None
     chunks = [int(d) for d in args.chunks.split(",")] if args.chunks else None
@@ -122,7 +123,7 @@ def build_args(argv=None):
     p = registry.base_parser(__doc__.splitlines()[0])
     p.add_argument(
         "--epochs",
-        type=int,
+        type=loop.positive_int,
         default=None,
         help="GAN epochs of the ablation's retrains (default: the preset's)",
     )

@@ -155,6 +155,26 @@ def test_weights_back_to_runs(tmp_path, tiny_weights):
         weights_to_runs(path, tmp_path / "ed")
 
 
+def test_weights_back_to_runs_replace_planted_links_instead_of_writing_through(
+    tmp_path, tiny_weights
+):
+    from dpcgjax.runs import load_gan, weights_to_runs
+
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    path = save_weights(tmp_path / "w.npz", ed_params, ed_cfg, g_params, gan_cfg)
+    victim = tmp_path / "victim.json"
+    victim.write_text("precious")
+    planted = [tmp_path / "ed" / "config.json", tmp_path / "ed" / "summary.json"]
+    planted += [tmp_path / "gan" / n for n in ("config.json", "summary.json", "ed.json")]
+    for link in planted:
+        link.parent.mkdir(exist_ok=True)
+        link.symlink_to(victim)
+    weights_to_runs(path, tmp_path / "ed", tmp_path / "gan")
+    assert victim.read_text() == "precious"
+    assert not any(p.is_symlink() for p in planted)
+    load_gan(tmp_path / "gan", ed_cfg.model.gfv_dim)
+
+
 def test_experiments_use_the_shipped_weights(tmp_path):
     """With no runs, the experiments' N-DPC and DPCG-Net are the shipped weights, not a 45-min
     training."""

@@ -13,10 +13,6 @@ from dpcgjax.io import read_points, write_points
 SCANS = pathlib.Path(__file__).resolve().parents[1] / "examples" / "scans"
 
 
-def _empty(folder):
-    return not folder.exists() or not any(folder.iterdir())
-
-
 def _fails(argv, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(argv)
@@ -38,7 +34,7 @@ def test_a_short_file_among_several_is_named(tmp_path, capsys):
     err = _fails(
         ["complete", str(SCANS / "car.pcd"), str(short), "-o", str(tmp_path / "o")], capsys
     )
-    assert f"{short}: 31 points" in err and _empty(tmp_path / "o")
+    assert f"{short}: 31 points" in err and not (tmp_path / "o").exists()
 
 
 def test_a_corrupt_compressed_pcd_is_named(tmp_path, capsys):
@@ -63,12 +59,15 @@ def test_a_bad_render_path_is_refused_before_any_completion(tmp_path, render, ca
     out = tmp_path / "out"
     render = render if render.startswith("/") else str(tmp_path / render)
     err = _fails(["complete", str(SCANS / "car.pcd"), "-o", str(out), "--render", render], capsys)
-    assert "--render" in err and _empty(out)
+    assert "--render" in err and not out.exists()  # not even an empty folder
 
 
 def test_an_unwritable_output_is_refused_before_any_completion(tmp_path, capsys):
     err = _fails(["complete", str(SCANS / "car.pcd"), "-o", "/proc/dpcgjax-test/o.ply"], capsys)
     assert "cannot write there" in err
+    (tmp_path / "f").write_text("x")
+    err = _fails(["complete", str(SCANS / "car.pcd"), "-o", str(tmp_path / "f" / "o.ply")], capsys)
+    assert "cannot write there" in err and (tmp_path / "f").read_text() == "x"
 
 
 def test_render_without_a_suffix_prints_the_file_it_wrote(tmp_path, capsys):

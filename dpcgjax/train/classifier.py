@@ -352,7 +352,7 @@ class ClassifierTask:
         self.items = _eval_items(self.root, cfg)
         meta = {
             "kind": "classifier",
-            "config": dataclasses.asdict(cfg),
+            "config": C.to_dict(cfg),
             "data_root": str(self.root),
         }
         return trainer.Plan(state, start, cfg.steps, meta, batch_rows=cfg.batch_size)
@@ -423,7 +423,8 @@ OVERRIDES = (
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(
-        description="Train the PointNet classifier of the paper's Table VII."
+        prog="train-classifier",
+        description="Train the PointNet classifier of the paper's Table VII.",
     )
     p.add_argument("--config", default="cpu", choices=sorted(PRESETS))
     p.add_argument(

@@ -225,14 +225,15 @@ def with_params(state, params):
 
 def validate(state, cfg: C.EDConfig, val_items, ecfg: EvalConfig) -> dict:
     """Validation metrics of the raw parameters, and of the EMA's under `ema_` names."""
-    m = evaluate(_predictor(state.params, cfg.model), *val_items, ecfg)
+    m = evaluate(predictor(state.params, cfg.model), *val_items, ecfg)
     if isinstance(state, EMATrainState):
-        ema = evaluate(_predictor(state.ema_params, cfg.model), *val_items, ecfg)
+        ema = evaluate(predictor(state.ema_params, cfg.model), *val_items, ecfg)
         m.update({f"ema_{k}": v for k, v in ema.items()})
     return m
 
 
-def _predictor(params, model_cfg: C.ModelConfig):
+def predictor(params, model_cfg: C.ModelConfig):
+    """A batch of partial clouds [B, N, 3] -> the encoder-decoder's dense completions."""
     return lambda points: complete_batch(params, None, points, model_cfg=model_cfg)["dense"]
 
 
@@ -281,7 +282,9 @@ OVERRIDES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description="Train the DPCG-Net encoder-decoder (N-DPC), eq. 1.")
+    p = argparse.ArgumentParser(
+        prog="train-ed", description="Train the DPCG-Net encoder-decoder (N-DPC), eq. 1."
+    )
     p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
     flags.add_run_flags(p, "runs/ed-<config>")
     p.add_argument(

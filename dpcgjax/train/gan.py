@@ -529,7 +529,8 @@ OVERRIDES = (
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(
-        description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder."
+        prog="train-gan",
+        description="Train DPCG-Net's GAN in GFV space on a frozen encoder-decoder.",
     )
     p.add_argument("--config", default="cpu", choices=sorted(C.PRESETS))
     p.add_argument(

@@ -14,7 +14,6 @@ every command line).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import os
@@ -137,15 +136,15 @@ def check_resumable(
     path = workdir / "config.json"
     if not path.exists():
         return
-    saved = dataclasses.asdict(read_config(read_json(path)))
-    changes = changed_settings(saved, dataclasses.asdict(cfg), extends)
+    saved = C.to_dict(read_config(read_json(path)))
+    changes = changed_settings(saved, C.to_dict(cfg), extends)
     for name, content in (sidecars or {}).items():
         side = workdir / name
         if side.exists():
             held = read_json(side)
             # a key the run does not record yet (written before it was recorded) is not compared
             changes += changed_settings(held, {k: v for k, v in content.items() if k in held})
-    wanted = dataclasses.asdict(cfg)
+    wanted = C.to_dict(cfg)
     for key in extends:  # counts may only grow: a shorter count would leave a longer run
         old, new = saved.get(key), wanted.get(key)
         if isinstance(old, int) and isinstance(new, int) and new < old:

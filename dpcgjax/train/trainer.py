@@ -78,6 +78,22 @@ class Outcome:
     reloaded: bool = False
 
 
+def check_kind(workdir: pathlib.Path, kind: str) -> None:
+    """Refuses, in one line naming what it holds, to train into a run of another kind (an ED
+    command on a GAN run): its config would be read as this kind's and misreported."""
+    if not loop.has_checkpoint(workdir):
+        return
+    try:
+        held = loop.read_meta(workdir).get("kind")
+    except Exception:  # a damaged checkpoint is explained when it is restored
+        return
+    if held in loop.RUN_KINDS and held != kind:
+        raise ValueError(
+            f"{workdir} holds {loop.RUN_KINDS[held]} run, not {loop.RUN_KINDS[kind]} run; "
+            "pick another workdir"
+        )
+
+
 def run(
     task: Task,
     cfg: Any,
@@ -97,6 +113,7 @@ def run(
         devices.
     """
     workdir = pathlib.Path(workdir)
+    check_kind(workdir, task.kind)
     desc = f"train-{task.kind}"
     sidecars = task.sidecars(cfg, workdir)
     opened = loop.open_run(

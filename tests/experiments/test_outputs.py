@@ -93,15 +93,29 @@ def test_one_results_folder_holds_one_preset(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "argv", [["--per-category", "0"], ["--eval-points", "0"], ["--eval-points", "-5"]]
+    "name, argv",
+    [
+        ("masking_sweep", ["--per-category", "0"]),
+        ("masking_sweep", ["--eval-points", "0"]),
+        ("masking_sweep", ["--eval-points", "-5"]),
+        ("ablation", ["--epochs", "0"]),
+        ("ablation", ["--epochs", "-1"]),
+        ("reproduce", ["--epochs", "0"]),  # was dropped as falsy: the preset's epochs ran
+        ("reproduce", ["--epochs", "-2"]),  # was passed on to the ablation, after the others
+        ("classification", ["--classifier-steps", "0"]),
+        ("classification", ["--classifier-steps", "-3"]),
+    ],
 )
-def test_counts_below_one_are_refused_when_parsed(argv, capsys):
-    from experiments import masking_sweep
-
-    with mock.patch.object(registry, "runs_from", side_effect=_Worked):
+def test_counts_below_one_are_refused_when_parsed(name, argv, capsys):
+    module = importlib.import_module(f"experiments.{name}")
+    with (
+        mock.patch.object(registry, "runs_from", side_effect=_Worked),
+        mock.patch.object(module, "run", side_effect=_Worked),
+    ):
         with pytest.raises(SystemExit) as e:
-            masking_sweep.main(argv)
-    assert e.value.code == 2 and "at least 1" in capsys.readouterr().err.splitlines()[-1]
+            module.main(argv)
+    line = capsys.readouterr().err.splitlines()[-1]
+    assert e.value.code == 2 and argv[0] in line and "at least 1" in line, line
 
 
 def test_no_train_names_the_command_that_writes_the_missing_gan(tmp_path):

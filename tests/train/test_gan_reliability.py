@@ -136,6 +136,27 @@ def test_a_run_of_another_kind_is_named_not_offered_for_deletion(tiny_gan_run, t
         runs.load_gan(tiny_ed_run, 128)
 
 
+def test_training_into_a_run_of_another_kind_names_what_it_holds(
+    tiny_gan_run, tiny_ed_run, tiny_ed_cfg, tiny_root
+):
+    # Its config read as this kind's was misreported ("holds a run of num_steps 60000;
+    # num_steps 30 would shorten it").
+    from dpcgjax.train import classifier
+
+    workdir, _, _ = tiny_gan_run
+    files = {d: (d / "config.json").read_bytes() for d in (workdir, tiny_ed_run)}
+    with pytest.raises(ValueError, match="holds a GAN run, not an encoder-decoder run") as e:
+        ed.train_and_evaluate(tiny_ed_cfg, workdir)
+    assert "shorten" not in str(e.value) and "delete" not in str(e.value)
+    _, cfg = C.preset("tiny")
+    with pytest.raises(ValueError, match="holds an encoder-decoder run, not a GAN run") as e:
+        gan.train_and_evaluate(dataclasses.replace(cfg, epochs=1), tiny_ed_run, tiny_ed_run)
+    assert "shorten" not in str(e.value)
+    with pytest.raises(ValueError, match="holds an encoder-decoder run, not a classifier run"):
+        classifier.train_classifier(C.classifier_preset("tiny"), tiny_root, tiny_ed_run)
+    assert {d: (d / "config.json").read_bytes() for d in files} == files
+
+
 def test_export_weights_without_the_suffix_names_the_file_it_wrote(tiny_ed_run, tmp_path, capsys):
     from dpcgjax.__main__ import main
 

@@ -75,7 +75,7 @@ def test_grid_variant_trains_on_a_subset_of_the_folding_grid():
 def test_per_shape_scores_agree_with_the_validation_figures(tiny_root):
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.evaluation import evaluate
-    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
+    from dpcgjax.train.ed import eval_config, predictor, resolve_data, validation_items
     from dpcgjax.train.states import create_train_state
     from experiments.learning_curve import validation_shapes
 
@@ -88,7 +88,7 @@ def test_per_shape_scores_agree_with_the_validation_figures(tiny_root):
     params = create_train_state(cfg, jax.random.key(0)).params
     # the trainers' validation protocol, through evaluate
     items = validation_items(load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed)
-    means = evaluate(_predictor(params, cfg.model), *items, eval_config(cfg))
+    means = evaluate(predictor(params, cfg.model), *items, eval_config(cfg))
     shapes = validation_shapes(params, cfg.model, cfg)
     for key in ("emd_x10", "cd_l1_x1e3"):
         assert shapes[key] == pytest.approx(means[key], rel=1e-6)
@@ -119,7 +119,7 @@ def test_paired_cells_are_the_stratified_mean_and_error_of_the_differences():
 def test_masked_scores_are_the_masking_tests_inputs_through_evaluate(tiny_root):
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.evaluation import evaluate, masked_inputs
-    from dpcgjax.train.ed import _predictor, eval_config, resolve_data, validation_items
+    from dpcgjax.train.ed import eval_config, predictor, resolve_data, validation_items
     from dpcgjax.train.states import create_train_state
     from experiments.learning_curve import validation_shapes
 
@@ -134,7 +134,7 @@ def test_masked_scores_are_the_masking_tests_inputs_through_evaluate(tiny_root):
         load_packed(resolve_data(cfg), "val"), cfg.n_val, cfg.seed
     )
     partials = masked_inputs(completes, 0.8, seed=cfg.seed)
-    means = evaluate(_predictor(params, cfg.model), partials, completes, labels, eval_config(cfg))
+    means = evaluate(predictor(params, cfg.model), partials, completes, labels, eval_config(cfg))
     masked = validation_shapes(params, cfg.model, cfg, mask_ratio=0.8)
     depth = validation_shapes(params, cfg.model, cfg)
     for key in ("emd_x10", "cd_l1_x1e3"):

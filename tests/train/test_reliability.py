@@ -459,6 +459,8 @@ def test_counts_below_one_are_refused_in_one_line(module, argv, tmp_path, main_f
     with mock.patch.object(target, trains, side_effect=AssertionError("trained")):
         code, line = main_fails(main, ["--config", "tiny", "--workdir", str(tmp_path), *argv])
     assert code == 2 and argv[0] in line and "at least 1" in line
+    # argparse's refusals carry the same command name as every other trainer error
+    assert line.startswith(f"train-{module}: error:"), line
 
 
 def test_an_ed_data_flag_is_recorded_absolute(tmp_path, monkeypatch):
