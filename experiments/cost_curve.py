@@ -26,6 +26,7 @@ import numpy as np
 
 from dpcgjax.train import loop
 from dpcgjax.train.states import selection_score
+from experiments import registry
 from experiments.learning_curve import PAUSE_S, wall_seconds
 
 # a row of learning_curve.md's tables: | weights | step | samples seen | wall h | EMD | CD-L1 |
@@ -159,26 +160,15 @@ def table(points: list[dict], cores: int) -> list[str]:
     return out
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--lineage", default="results/learning_curve.md")
-    p.add_argument("--lineage-name", default="cpu-long lineage")
-    p.add_argument(
-        "--run", action="append", default=[], help="a later stage (repeatable, in order)"
-    )
-    p.add_argument("--run-name", default="cpu-fast lineage")
-    p.add_argument("--cores", type=int, default=2)
-    p.add_argument("--out", default="results")
-    args = p.parse_args(argv)
+def run(args) -> None:
     text = pathlib.Path(args.lineage).read_text()
     old = lineage_points(text)
     n_val = int(re.search(r"\((\d+) validation shapes", text).group(1))
     lines = [(args.lineage_name, old, "o-C0")]
-    command = ["python -m experiments.cost_curve", *(sys.argv[1:] if argv is None else argv)]
     md = [
         "# Validation error against training compute",
         "",
-        f"`{' '.join(command)}`",
+        f"`{' '.join(args.command)}`",
         "",
         f"Core-hours are wall hours of training times {args.cores}, counted from the shipped "
         "`cpu` weights; each point is validated on the same items.",
@@ -189,8 +179,8 @@ def main(argv=None) -> None:
     ]
     begin, last_step = old[-1], 0
     segments, new = [[old[-1]]], []
-    for run in (pathlib.Path(r) for r in args.run):
-        points, gap = run_points(run, begin, last_step)
+    for stage in (pathlib.Path(r) for r in args.run):
+        points, gap = run_points(stage, begin, last_step)
         if gap is not None:
             # the unlogged steps: one dotted line to the run's first validation
             first, last = gap["steps"]
@@ -199,9 +189,9 @@ def main(argv=None) -> None:
             segments.append([])
             md += [
                 "",
-                f"`{run.name}` starts at step {last}; steps {first}-{last} before it have no "
+                f"`{stage.name}` starts at step {last}; steps {first}-{last} before it have no "
                 f"log, and their {args.cores * gap['wall_h']:.2f} core-hours are estimated at "
-                f"`{run.name}`'s median step time ({gap['step_s']:.1f} s).",
+                f"`{stage.name}`'s median step time ({gap['step_s']:.1f} s).",
             ]
         segments[-1] += points
         new += points
@@ -215,6 +205,26 @@ def main(argv=None) -> None:
     plot(lines, n_val, args.cores, out / "learning_curve.png")
     (out / "cost_curve.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+
+
+def build_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--lineage", default="results/learning_curve.md")
+    p.add_argument("--lineage-name", default="cpu-long lineage")
+    p.add_argument(
+        "--run", action="append", default=[], help="a later stage (repeatable, in order)"
+    )
+    p.add_argument("--run-name", default="cpu-fast lineage")
+    p.add_argument("--cores", type=int, default=2)
+    p.add_argument("--out", default="results")
+    args = p.parse_args(argv)
+    # the command line the table records
+    args.command = ["python -m experiments.cost_curve", *(sys.argv[1:] if argv is None else argv)]
+    return args
+
+
+def main(argv=None) -> None:
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from dpcgjax.data.pcn import CATEGORIES
+from experiments import registry
 
 SUBSETS = (1024, 2048)
 # The tables' bracket: half the solver's default (1 %), since the models they compare differ
@@ -175,7 +176,7 @@ def run(args) -> dict:
     # from its copy (e.g. `git show REV:dpcgjax/weights/cpu-long.npz`), under their first name
     found = {k: rows[0].get(k) for k in run_key} if rows else run_key
     if any(found[k] != run_key[k] for k in ("weights_sha1", "inputs", "per_category")):
-        raise SystemExit(f"{path} holds rows of {found}, not {run_key}: use another --out")
+        raise ValueError(f"{path} holds rows of {found}, not {run_key}: use another --out")
     run_key["weights"] = found["weights"]
     if not args.report_only:
         rows += score_missing(args, {(r["model"], r["item"]) for r in rows}, path, run_key)
@@ -212,11 +213,7 @@ def build_args(argv=None):
 
 
 def main(argv=None) -> None:
-    args = build_args(argv)
-    try:
-        run(args)
-    except FileNotFoundError as e:
-        raise SystemExit(f"emd_calibration: {e}") from None
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from dpcgjax import metrics
 from dpcgjax.data.pcn import CATEGORIES
+from experiments import registry
 from experiments.model_quality import shape_scores
 from experiments.output import markdown_table, out_dir, write_results
 
@@ -256,70 +257,31 @@ def tables(results: dict, model_name: str, k: int) -> dict[str, str]:
     return out
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--weights", default="cpu-fast", help="shipped weights name, .npz or run folder")
-    p.add_argument("--model", default="dpcg", choices=("dpcg", "ned"), help="DPCG-Net or N-DPC")
-    p.add_argument("--data", default=None, help="dataset root (default: the embedded base set)")
-    p.add_argument(
-        "--per-category", type=int, default=None, help="test shapes per category (default: all)"
-    )
-    p.add_argument(
-        "--train-per-category",
-        type=int,
-        default=20,
-        help="training shapes per category the model is scored on (view 0)",
-    )
-    p.add_argument("--k", type=int, default=10, help="the oracle's candidates")
-    p.add_argument("--eval-points", type=int, default=2048, help="EMD on subsets of this size")
-    p.add_argument(
-        "--emd-per-category",
-        type=int,
-        default=4,
-        help="EMD (the slow score) on the first N shapes of each category (0: all)",
-    )
-    p.add_argument("--inputs", default=",".join(INPUTS), help="depth and / or masked80")
-    p.add_argument("--out", default="results", help="writes <out>/fit_gap/")
-    args = p.parse_args(argv)
-    inputs = [t for t in args.inputs.split(",") if t]
-    if not inputs or set(inputs) - set(INPUTS):
-        p.error(
-            f"--inputs takes a comma-separated subset of {','.join(INPUTS)}, got {args.inputs!r}"
-        )
-    for flag in ("per_category", "train_per_category", "k", "eval_points", "emd_per_category"):
-        value = getattr(args, flag)
-        if value is not None and value < (0 if flag == "emd_per_category" else 1):
-            p.error(f"--{flag.replace('_', '-')} must be at least 1, got {value}")
-
+def run(args) -> None:
     from dpcgjax.api import load, resolve_checkpoint, weights_digest
     from dpcgjax.data.build import ensure_dataset
     from dpcgjax.data.pcn import load_packed
     from dpcgjax.evaluation import masked_inputs
 
-    try:
-        path = resolve_checkpoint(args.weights)
-        completer = load(path, model=args.model)
-        digest = weights_digest(path) if path.is_file() else None  # a run folder has none
-    except (FileNotFoundError, ValueError) as e:
-        p.error(str(e))
+    path = resolve_checkpoint(args.weights)
+    completer = load(path, model=args.model)
+    digest = weights_digest(path) if path.is_file() else None  # a run folder has none
     root = ensure_dataset(args.data)
     partials, truths, labels = split_items(root, "test", args.per_category)
     by_name = {"depth": lambda: partials, "masked80": lambda: masked_inputs(truths, 0.8, 0)}
+    inputs = [t for t in args.inputs.split(",") if t]
     test = {name: (by_name[name](), truths, labels) for name in inputs}
     train = load_packed(root, "train")
     bank = (train.complete, train.labels, train.model_ids)
-    try:
-        results = fit_gap(
-            completer.complete,
-            test,
-            split_items(root, "train", args.train_per_category),
-            bank,
-            k=args.k,
-            eval_points=args.eval_points,
-            emd_per_category=args.emd_per_category or None,
-        )
-    except ValueError as e:
-        p.error(str(e))
+    results = fit_gap(
+        completer.complete,
+        test,
+        split_items(root, "train", args.train_per_category),
+        bank,
+        k=args.k,
+        eval_points=args.eval_points,
+        emd_per_category=args.emd_per_category or None,
+    )
     model_name = f"{args.weights} {args.model}"
     results.update(
         weights=str(args.weights),
@@ -355,6 +317,47 @@ def main(argv=None) -> None:
         notes,
     )
     print((out / "table.md").read_text())
+
+
+def build_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", default="cpu-fast", help="shipped weights name, .npz or run folder")
+    p.add_argument("--model", default="dpcg", choices=("dpcg", "ned"), help="DPCG-Net or N-DPC")
+    p.add_argument("--data", default=None, help="dataset root (default: the embedded base set)")
+    p.add_argument(
+        "--per-category", type=int, default=None, help="test shapes per category (default: all)"
+    )
+    p.add_argument(
+        "--train-per-category",
+        type=int,
+        default=20,
+        help="training shapes per category the model is scored on (view 0)",
+    )
+    p.add_argument("--k", type=int, default=10, help="the oracle's candidates")
+    p.add_argument("--eval-points", type=int, default=2048, help="EMD on subsets of this size")
+    p.add_argument(
+        "--emd-per-category",
+        type=int,
+        default=4,
+        help="EMD (the slow score) on the first N shapes of each category (0: all)",
+    )
+    p.add_argument("--inputs", default=",".join(INPUTS), help="depth and / or masked80")
+    p.add_argument("--out", default="results", help="writes <out>/fit_gap/")
+    args = p.parse_args(argv)
+    inputs = [t for t in args.inputs.split(",") if t]
+    if not inputs or set(inputs) - set(INPUTS):
+        p.error(
+            f"--inputs takes a comma-separated subset of {','.join(INPUTS)}, got {args.inputs!r}"
+        )
+    for flag in ("per_category", "train_per_category", "k", "eval_points", "emd_per_category"):
+        value = getattr(args, flag)
+        if value is not None and value < (0 if flag == "emd_per_category" else 1):
+            p.error(f"--{flag.replace('_', '-')} must be at least 1, got {value}")
+    return args
+
+
+def main(argv=None) -> None:
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import pathlib
 
 from dpcgjax import config as C
 from dpcgjax.train import loop
+from experiments import registry
 
 
 def run_config(run: pathlib.Path) -> C.EDConfig:
@@ -159,35 +160,24 @@ HEAD = [
 ]
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", default="runs/ed-cpu-long")
-    p.add_argument("--start", default="cpu", help="the weights the run started from")
-    p.add_argument(
-        "--then",
-        action="append",
-        default=[],
-        help="a later stage, started from the best of the run before it (repeatable, in order)",
-    )
-    p.add_argument("--out", default="results")
-    args = p.parse_args(argv)
-    run = pathlib.Path(args.run)
-    cfg = run_config(run)
+def run(args) -> None:
+    first = pathlib.Path(args.run)
+    cfg = run_config(first)
     s = start_point(args.start, cfg)
-    rows = curve(run, cfg, s["samples"])
+    rows = curve(first, cfg, s["samples"])
     series = [
         (f"{cfg.name} (from {args.start})", [s] + rows, "o-"),
         (f"shipped {args.start}", [s], "ks"),
     ]
     lines = [
-        f"# Validation curve of `{run}` ({cfg.n_val} validation shapes, view 0; EMD x10 exact on "
-        f"{cfg.eval_points}-point subsets)",
+        f"# Validation curve of `{first}` ({cfg.n_val} validation shapes, view 0; EMD x10 exact "
+        f"on {cfg.eval_points}-point subsets)",
         "",
         *HEAD,
         table_row(f"shipped {args.start}", s),
         *(table_row(cfg.name, r) for r in rows),
     ]
-    prev, prev_begin, prev_cfg = run, s["samples"], cfg
+    prev, prev_begin, prev_cfg = first, s["samples"], cfg
     prev_best = None  # the previous stage's best, scored on the first run's items
     for then in (pathlib.Path(t) for t in args.then):
         then_cfg = run_config(then)
@@ -203,7 +193,7 @@ def main(argv=None) -> None:
             "",
             f"## Then `{then}`: from `{prev}`'s best checkpoint, trained on {data}",
             "",
-            f"On the validation items above ({cfg.n_val} shapes of `{run}`'s data):",
+            f"On the validation items above ({cfg.n_val} shapes of `{first}`'s data):",
             "",
             *HEAD,
             *(table_row(f"{then.name} {r['which']}", r) for r in points),
@@ -227,6 +217,24 @@ def _best_step(run: pathlib.Path) -> int:
     from dpcgjax.runs import load_ed_state
 
     return int(load_ed_state(run, "best")[0].step)
+
+
+def build_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", default="runs/ed-cpu-long")
+    p.add_argument("--start", default="cpu", help="the weights the run started from")
+    p.add_argument(
+        "--then",
+        action="append",
+        default=[],
+        help="a later stage, started from the best of the run before it (repeatable, in order)",
+    )
+    p.add_argument("--out", default="results")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import numpy as np
 from dpcgjax import metrics
 from dpcgjax.data.pcn import CATEGORIES
 from dpcgjax.points import resample
+from experiments import registry
 
 DEMO = pathlib.Path(__file__).resolve().parents[1] / "examples" / "scans"
 
@@ -141,47 +142,7 @@ def real_scans_figure(columns: dict, path: pathlib.Path) -> None:
     plot_clouds(rows, titles, path)
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--weights",
-        default="cpu,cpu-long",
-        help="comma-separated shipped weights names or .npz paths",
-    )
-    p.add_argument(
-        "--per-category", type=int, default=None, help="test shapes per category (default: all 20)"
-    )
-    p.add_argument(
-        "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
-    )
-    p.add_argument(
-        "--models", default="ned,dpcg", help="N-DPC (ned) and / or DPCG-Net (dpcg) of each weights"
-    )
-    p.add_argument(
-        "--keep-input",
-        action="store_true",
-        help="score each model's output with the input's points kept in it (Completer's "
-        "keep_input) instead of the network's output alone",
-    )
-    p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
-    p.add_argument(
-        "--figure-keep-input",
-        action="store_true",
-        help="beside each weights' column of the real-scans figure, one with the scan kept in it",
-    )
-    p.add_argument("--out", default="results/model_quality")
-    p.add_argument(
-        "--figure-only", action="store_true", help="draw the real-scans figure, score nothing"
-    )
-    p.add_argument(
-        "--inputs", default="depth,masked80", help="depth views and / or 80 %% masked inputs"
-    )
-    p.add_argument(
-        "--no-floor",
-        action="store_true",
-        help="skip the input-as-it-is row (its exact EMD against the truth is the slow part)",
-    )
-    args = p.parse_args(argv)
+def run(args) -> None:
     from dpcgjax.api import load
 
     names = [n for n in args.weights.split(",") if n]
@@ -193,10 +154,11 @@ def main(argv=None) -> None:
         real_scans_figure(columns, pathlib.Path(args.figure))
         print(f"wrote {args.figure}")
         return
+    # one Completer per (weights, model): each load reads and unpacks the weights file; a
+    # missing one is refused before the test split is read
+    completers = {(n, m): load(n, model=m) for n in names for m in models}
     partials, masked80, completes, labels = test_inputs(args.per_category)
     results = {"inputs": {}, "n_shapes": len(completes), "eval_points": args.eval_points}
-    # one Completer per (weights, model): each load reads and unpacks the weights file
-    completers = {(n, m): load(n, model=m) for n in names for m in models}
     by_tag = {"depth": partials, "masked80": masked80}
     for tag in (t for t in by_tag if t in args.inputs.split(",")):
         inputs = by_tag[tag]
@@ -239,6 +201,53 @@ def main(argv=None) -> None:
         chosen = {n: completers[n, figure_model] for n in names}
         real_scans_figure(figure_columns(chosen, args.figure_keep_input), pathlib.Path(args.figure))
         print(f"wrote {args.figure}")
+
+
+def build_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--weights",
+        default="cpu,cpu-long",
+        help="comma-separated shipped weights names or .npz paths",
+    )
+    p.add_argument(
+        "--per-category", type=int, default=None, help="test shapes per category (default: all 20)"
+    )
+    p.add_argument(
+        "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
+    )
+    p.add_argument(
+        "--models", default="ned,dpcg", help="N-DPC (ned) and / or DPCG-Net (dpcg) of each weights"
+    )
+    p.add_argument(
+        "--keep-input",
+        action="store_true",
+        help="score each model's output with the input's points kept in it (Completer's "
+        "keep_input) instead of the network's output alone",
+    )
+    p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
+    p.add_argument(
+        "--figure-keep-input",
+        action="store_true",
+        help="beside each weights' column of the real-scans figure, one with the scan kept in it",
+    )
+    p.add_argument("--out", default="results/model_quality")
+    p.add_argument(
+        "--figure-only", action="store_true", help="draw the real-scans figure, score nothing"
+    )
+    p.add_argument(
+        "--inputs", default="depth,masked80", help="depth views and / or 80 %% masked inputs"
+    )
+    p.add_argument(
+        "--no-floor",
+        action="store_true",
+        help="skip the input-as-it-is row (its exact EMD against the truth is the slow part)",
+    )
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    registry.cli(run, build_args, argv)
 
 
 if __name__ == "__main__":

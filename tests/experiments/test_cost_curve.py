@@ -87,3 +87,13 @@ def test_the_command_draws_both_lineages_and_writes_their_tables(tmp_path):
     # 2.25 h of the lineage, then 36 s of this run, on 2 cores
     assert f"| ed-next step 20 | {16800 + 20 * 16} | {2 * (2.25 + 36 / 3600):.2f} |" in md
     assert "no log" not in md
+
+
+def test_a_missing_lineage_is_a_one_line_error(tmp_path, capsys):
+    missing = tmp_path / "no-such-lineage.md"
+    with pytest.raises(SystemExit) as e:
+        cc.main(["--lineage", str(missing), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1, err
+    assert err.startswith("error: ") and str(missing) in err
+    assert not (tmp_path / "out").exists()

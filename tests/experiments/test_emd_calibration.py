@@ -42,11 +42,11 @@ def test_summary_ratios_and_rank_correlation():
     assert "| N-DPC | 4 |" in cal.table({"ned": s}, "w", "depth")
 
 
-def test_rows_resume_and_refuse_another_run(tmp_path):
+def test_rows_resume_and_refuse_another_run(tmp_path, capsys):
     path = tmp_path / "rows.jsonl"
     path.write_text(json.dumps({"model": "ned", "item": 0}) + "\n" + '{"model": "ned", "it')
     assert cal.read_rows(path) == [{"model": "ned", "item": 0}]  # a torn last line is dropped
-    args = cal.build_args(["--out", str(tmp_path), "--weights", "cpu-long"])
+    argv = ["--out", str(tmp_path), "--weights", "cpu-long"]
     key = {"inputs": "depth", "per_category": 8}
     for other in (
         {"weights": "cpu", "weights_sha1": weights_digest("cpu"), **key},
@@ -54,8 +54,13 @@ def test_rows_resume_and_refuse_another_run(tmp_path):
         {"weights": "cpu-long", "weights_sha1": weights_digest("cpu"), **key},
     ):
         path.write_text(json.dumps(other) + "\n")
-        with pytest.raises(SystemExit, match="use another --out"):
-            cal.run(args)
+        with pytest.raises(ValueError, match="use another --out"):
+            cal.run(cal.build_args(argv))
+        with pytest.raises(SystemExit) as e:
+            cal.main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1, err
+        assert err.startswith(f"error: {path} holds rows of ") and "use another --out" in err
 
 
 def test_rows_go_on_under_another_name_of_the_same_file(tmp_path):
@@ -73,9 +78,12 @@ def test_rows_go_on_under_another_name_of_the_same_file(tmp_path):
     assert "cpu-long weights" in (tmp_path / "table.md").read_text()
 
 
-def test_unknown_weights_are_a_one_line_error(tmp_path):
-    with pytest.raises(SystemExit, match="no checkpoint at"):
+def test_unknown_weights_are_a_one_line_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
         cal.main(["--out", str(tmp_path), "--weights", "no-such-weights", "--report-only"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1, err
+    assert err.startswith("error: no checkpoint at no-such-weights")
 
 
 def test_bad_arguments_are_one_line_errors():

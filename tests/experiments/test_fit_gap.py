@@ -140,3 +140,13 @@ def test_bad_arguments_give_a_one_line_error(argv, message, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1] and "Traceback" not in "".join(err)
+
+
+def test_missing_weights_are_one_line_without_the_usage(tmp_path, capsys):
+    missing = tmp_path / "no-such-weights.npz"
+    with pytest.raises(SystemExit) as e:
+        fit_gap.main(["--weights", str(missing), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1, err
+    assert err.startswith(f"error: no checkpoint at {missing}")
+    assert not (tmp_path / "fit_gap").exists()

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from dpcgjax import config as C
+from experiments import learning_curve
 from experiments.learning_curve import curve
 
 
@@ -24,3 +25,13 @@ def test_curve_counts_samples_and_skips_pauses_between_runs(tmp_path):
     assert out[0]["wall_h"] == pytest.approx(100 / 3600)
     assert out[1]["wall_h"] == pytest.approx(300 / 3600)
     assert [r["emd_x10"] for r in out] == [0.7, 0.6]
+
+
+def test_a_missing_run_folder_is_a_one_line_error(tmp_path, capsys):
+    missing = tmp_path / "ed-none"
+    with pytest.raises(SystemExit) as e:
+        learning_curve.main(["--run", str(missing), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1, err
+    assert err.startswith("error: ") and str(missing / "config.json") in err
+    assert not (tmp_path / "out").exists()

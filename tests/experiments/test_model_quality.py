@@ -74,3 +74,19 @@ def test_figure_only_draws_the_real_scans_and_scores_nothing(tmp_path, monkeypat
         scan, plain, kept = (np.asarray(a, np.float64) for a in row[:3])
         assert cKDTree(kept).query(scan)[0].max() < 1e-5
         assert cKDTree(plain).query(scan)[0].max() > 1e-3
+
+
+def test_missing_weights_are_a_one_line_error_before_the_test_split_is_read(
+    tmp_path, capsys, monkeypatch
+):
+    from experiments import model_quality
+
+    read = lambda *a, **k: pytest.fail("the test split was read before the weights")
+    monkeypatch.setattr(model_quality, "test_inputs", read)
+    missing, out = tmp_path / "no-such-weights.npz", tmp_path / "mq"
+    with pytest.raises(SystemExit) as e:
+        model_quality.main(["--weights", str(missing), "--out", str(out), "--figure", ""])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1, err
+    assert err.startswith("error: no checkpoint at ") and str(missing) in err
+    assert not out.exists()
