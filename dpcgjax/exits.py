@@ -1,8 +1,8 @@
 """Every command line's error-to-exit wrapper (`cli`), and the errors it knows.
 
-Standard library only, so a command's `--help` and its one-line errors never wait for jax or
-orbax to import, and any layer (the data builder, the trainers, the API's command line) can
-use it without importing what sits above it.
+Standard library only, so any layer (the data builder, the trainers, the API's command line)
+can use it without importing what sits above it. (Importing it through the `dpcgjax` package
+still imports jax: the package's `__init__` loads the API.)
 """
 
 from __future__ import annotations
