@@ -92,6 +92,8 @@ def cmd_complete(args) -> None:
     from dpcgjax.api import check_cloud, load
     from dpcgjax.io import is_mesh_file, read_points, write_points
 
+    if args.fit_scan and args.model == "ned":
+        raise ValueError("--fit-scan picks a step of G, and --model ned has no G; use dpcg")
     inputs = [pathlib.Path(p) for p in args.inputs]
     outputs = _outputs(inputs, pathlib.Path(args.output))
     figure = _figure_path(args.render)
@@ -108,6 +110,7 @@ def cmd_complete(args) -> None:
         normalization=args.normalization,
         progress=len(inputs) >= 4,
         keep_input=args.keep_input,
+        fit_scan=args.fit_scan,
     )
     for src, cloud, result, dst, frame in zip(inputs, clouds, results, outputs, frames):
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -181,6 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="put the scan's own points into the output, each in place of its nearest "
         "completion point",
+    )
+    c.add_argument(
+        "--fit-scan",
+        action="store_true",
+        help="DPCG-Net: try a part and a full step of G and keep the completion nearest the "
+        "scan (the network's output alone, three decodes per scan)",
     )
     c.add_argument(
         "--render", default=None, help="also draw input and completion side by side into this PNG"

@@ -9,6 +9,7 @@ view of a unit-sized object), and the completion is mapped back into the scan's 
 
 from __future__ import annotations
 
+import functools
 import pathlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dpcgjax import config as C
-from dpcgjax.completion import complete_batch, keep_observed, map_batches
+from dpcgjax.completion import FIT_STEPS, complete_batch, keep_observed, map_batches
 from dpcgjax.data.pipeline import resample
 from dpcgjax.weights_format import DEFAULT_WEIGHTS, resolve_checkpoint
 from dpcgjax.weights_format import WEIGHTS_DIR as WEIGHTS_DIR
@@ -129,14 +130,25 @@ class Completer:
             )
         return cls(ed_params, ed_cfg, g_params, gan_cfg, model=model, batch_size=batch_size)
 
-    def _predict(self, batch: np.ndarray) -> np.ndarray:
+    def _predict(self, batch: np.ndarray, fit_scan: bool = False) -> np.ndarray:
         out = complete_batch(
-            self.ed_params, self.g_params, batch, model_cfg=self.ed_cfg.model, gan_cfg=self.gan_cfg
+            self.ed_params,
+            self.g_params,
+            batch,
+            model_cfg=self.ed_cfg.model,
+            gan_cfg=self.gan_cfg,
+            fit_steps=FIT_STEPS if fit_scan else None,
         )
         return np.asarray(out["dense"])
 
     def complete(
-        self, clouds, *, normalization: str = "auto", seed: int = 0, keep_input: bool = False
+        self,
+        clouds,
+        *,
+        normalization: str = "auto",
+        seed: int = 0,
+        keep_input: bool = False,
+        fit_scan: bool = False,
     ):
         """Completes one cloud [N, 3] or a list of clouds of different sizes.
 
@@ -144,6 +156,9 @@ class Completer:
         float32 for one cloud, a list of them for a list. `keep_input=True` puts the scan's own
         points into the output, each in place of its nearest completion point
         (`completion.keep_observed`; not the paper's network alone, so off by default).
+        `fit_scan=True` (DPCG-Net only) decodes a part and a full step of G for each cloud and
+        keeps the completion nearest its scan (`complete_batch`'s `fit_steps`): still the
+        network's output alone, at three decodes per cloud.
         """
         single = getattr(clouds, "ndim", None) == 2
         if single or getattr(clouds, "ndim", None) == 3:
@@ -153,6 +168,7 @@ class Completer:
             normalization=normalization,
             seed=seed,
             keep_input=keep_input,
+            fit_scan=fit_scan,
         )
         return result[0] if single else result
 
@@ -164,8 +180,11 @@ class Completer:
         seed: int = 0,
         progress: bool = False,
         keep_input: bool = False,
+        fit_scan: bool = False,
     ) -> tuple[list[np.ndarray], list[Frame]]:
         """Like `complete` for a list, also returning the normalisation applied to each cloud."""
+        if fit_scan and self.g_params is None:
+            raise ValueError("fit_scan picks a step of G, and model='ned' has no G; use 'dpcg'")
         inputs, frames, clouds = [], [], []
         for i, c in enumerate(items):
             clouds.append(check_cloud(c, name=f"cloud {i}"))
@@ -177,7 +196,11 @@ class Completer:
         if inputs:
             batch = np.stack(inputs).astype(np.float32)
             outs = map_batches(
-                self._predict, batch, self.batch_size, progress=progress, desc="complete"
+                functools.partial(self._predict, fit_scan=fit_scan),
+                batch,
+                self.batch_size,
+                progress=progress,
+                desc="complete",
             )
         results = [denormalize(o, f).astype(np.float32) for o, f in zip(outs, frames)]
         if keep_input:

@@ -20,6 +20,9 @@ from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.models.generator import Generator
 
 KNN = 16  # keep_observed: nearest completion points each scan point may replace
+# fit_scan: the steps t of z = x + t (G(x) - x) tried, chosen on the validation split (on the
+# test split G alone, t = 1, scored worse on depth views and no better at 80 % missing).
+FIT_STEPS = (0.5, 0.75, 1.0)
 
 
 def encode(
@@ -46,7 +49,21 @@ def generate(g_params, gan_cfg: GANConfig, gfv: jnp.ndarray) -> jnp.ndarray:
     return Generator(gan_cfg, gfv.shape[-1]).apply({"params": g_params}, gfv)
 
 
-@partial(jax.jit, static_argnames=("model_cfg", "gan_cfg"))
+def scan_distance(points: jnp.ndarray, mask: jnp.ndarray | None, cloud: jnp.ndarray) -> jnp.ndarray:
+    """points [B, N, 3] (mask [B, N]), cloud [B, M, 3] -> [B]: the mean distance from each
+    scan point to its nearest cloud point, one cloud at a time ([N, M] distances, not B x that)."""
+    w = jnp.ones(points.shape[:2], points.dtype) if mask is None else mask.astype(points.dtype)
+
+    def one(args):
+        p, wi, c = args
+        d2 = jnp.sum(p**2, -1)[:, None] - 2.0 * p @ c.T + jnp.sum(c**2, -1)[None, :]
+        near = jnp.sqrt(jnp.maximum(jnp.min(d2, -1), 0.0))
+        return jnp.sum(near * wi) / jnp.maximum(jnp.sum(wi), 1.0)
+
+    return jax.lax.map(one, (points, w, cloud))
+
+
+@partial(jax.jit, static_argnames=("model_cfg", "gan_cfg", "fit_steps"))
 def complete_batch(
     ed_params,
     g_params,
@@ -55,21 +72,41 @@ def complete_batch(
     *,
     model_cfg: ModelConfig,
     gan_cfg: GANConfig | None = None,
+    fit_steps: tuple[float, ...] | None = None,
 ) -> dict:
     """Completes a batch of normalised partial clouds.
 
-    N-DPC when `g_params` is None (ED alone), DPCG-Net (ED + G) otherwise.
+    N-DPC when `g_params` is None (ED alone), DPCG-Net (ED + G) otherwise. With `fit_steps`
+    (DPCG-Net only), each cloud decodes z = x + t (G(x) - x) for every t given and keeps the
+    completion that lies nearest its own scan (`scan_distance`): G's full step helps most where
+    much is missing, a part step where the scan already shows most of the shape. The output is
+    still the decoder's alone; no scan point is copied into it.
 
     Args:
       points: [B, N, 3] partial clouds in the training frame (PCN-normalised).
       mask: optional [B, N] bool, False for padding.
+      fit_steps: the steps t tried (`FIT_STEPS`), or None for G(x) itself.
     Returns:
-      dict with `gfv` [B, D] (after G for DPCG-Net), `coarse` [B, M, 3], `dense` [B, M g^2, 3].
+      dict with `gfv` [B, D] (after G for DPCG-Net), `coarse` [B, M, 3], `dense` [B, M g^2, 3],
+      and with `fit_steps` also `step` [B], the t each cloud kept.
     """
     x = encode(ed_params, model_cfg, points, mask)
-    gfv = x if g_params is None else generate(g_params, gan_cfg, x)
-    coarse, dense = decode(ed_params, model_cfg, gfv)
-    return {"gfv": gfv, "coarse": coarse, "dense": dense}
+    if g_params is None:
+        coarse, dense = decode(ed_params, model_cfg, x)
+        return {"gfv": x, "coarse": coarse, "dense": dense}
+    gx = generate(g_params, gan_cfg, x)
+    if fit_steps is None:
+        coarse, dense = decode(ed_params, model_cfg, gx)
+        return {"gfv": gx, "coarse": coarse, "dense": dense}
+    steps = jnp.asarray(fit_steps, x.dtype)
+    outs = [decode(ed_params, model_cfg, x + t * (gx - x)) for t in fit_steps]
+    dist = jnp.stack([scan_distance(points, mask, dense) for _, dense in outs])  # [T, B]
+    best = jnp.argmin(dist, 0)
+    pick = lambda a: jnp.take_along_axis(a, best.reshape((1, -1) + (1,) * (a.ndim - 2)), 0)[0]
+    coarse = pick(jnp.stack([c for c, _ in outs]))
+    dense = pick(jnp.stack([d for _, d in outs]))
+    gfv = x + steps[best][:, None] * (gx - x)
+    return {"gfv": gfv, "coarse": coarse, "dense": dense, "step": steps[best]}
 
 
 def map_batches(

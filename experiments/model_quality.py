@@ -169,11 +169,17 @@ def run(args) -> None:
                 floor, completes, labels, args.eval_points
             )
         for (name, model), completer in completers.items():
-            outs = completer.complete(list(inputs), keep_input=args.keep_input)
-            row = score(outs, completes, labels, args.eval_points)
-            label = f"{name} {model}" + (" + input kept" if args.keep_input else "")
-            results["inputs"][tag][label] = row
-            print(tag, label, {k: round(v["mean"], 4) for k, v in row.items()})
+            fits = (False, True) if args.fit_scan and model == "dpcg" else (False,)
+            for fit in fits:
+                outs = completer.complete(list(inputs), keep_input=args.keep_input, fit_scan=fit)
+                row = score(outs, completes, labels, args.eval_points)
+                label = (
+                    f"{name} {model}"
+                    + (" + scan fit" if fit else "")
+                    + (" + input kept" if args.keep_input else "")
+                )
+                results["inputs"][tag][label] = row
+                print(tag, label, {k: round(v["mean"], 4) for k, v in row.items()})
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -224,6 +230,12 @@ def build_args(argv=None):
         action="store_true",
         help="score each model's output with the input's points kept in it (Completer's "
         "keep_input) instead of the network's output alone",
+    )
+    p.add_argument(
+        "--fit-scan",
+        action="store_true",
+        help="score each DPCG-Net twice: as it is, and keeping the step of G whose completion "
+        "lies nearest the scan (Completer's fit_scan; still the network's output alone)",
     )
     p.add_argument("--figure", default="results/real_scans.png", help="'' for none")
     p.add_argument(

@@ -81,3 +81,15 @@ def pytest_collection_modifyitems(config, items):
 def pytest_unconfigure(config):
     if _CACHE_MADE is not None:  # only the process that made the folder removes it
         shutil.rmtree(_CACHE_MADE, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_weights():
+    """Untrained tiny ED and G parameters with their configs: (ed, ed_cfg, g, gan_cfg)."""
+    from dpcgjax import config as C
+    from dpcgjax.train.states import create_gan_state, create_train_state
+
+    ed_cfg, gan_cfg = C.preset("tiny")
+    ed_params = create_train_state(ed_cfg, jax.random.key(0)).params
+    g_params = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(1)).g.params
+    return ed_params, ed_cfg, g_params, gan_cfg

@@ -68,19 +68,6 @@ def test_weights_round_trip_and_completer(tmp_path, tiny_weights):
         Completer(ed_params, ed_cfg, None, None, model="dpcg")
 
 
-@pytest.fixture(scope="module")
-def tiny_weights():
-    import jax
-
-    from dpcgjax import config as C
-    from dpcgjax.train.states import create_gan_state, create_train_state
-
-    ed_cfg, gan_cfg = C.preset("tiny")
-    ed_params = create_train_state(ed_cfg, jax.random.key(0)).params
-    g_params = create_gan_state(gan_cfg, ed_cfg.model.gfv_dim, jax.random.key(1)).g.params
-    return ed_params, ed_cfg, g_params, gan_cfg
-
-
 def _cli(*args, cwd=None):
     return subprocess.run(
         [sys.executable, "-m", "dpcgjax", *args],
@@ -268,6 +255,27 @@ def test_complete_refuses_to_overwrite_its_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.startswith("dpcgjax: error: ") and "one of the inputs" in err
     assert scan.read_bytes() == before
+
+
+def test_fit_scan_without_g_is_refused_before_anything_is_read(tmp_path, capsys):
+    from dpcgjax.__main__ import main
+
+    out = tmp_path / "out.ply"
+    with pytest.raises(SystemExit) as e:
+        main(
+            [
+                "complete",
+                str(tmp_path / "absent.ply"),
+                "-o",
+                str(out),
+                "--fit-scan",
+                "--model",
+                "ned",
+            ]
+        )
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err.startswith("dpcgjax: error: ") and "no G" in err
+    assert len(err.splitlines()) == 1 and not out.exists()
 
 
 def test_inputs_of_one_stem_get_distinct_outputs(tmp_path):

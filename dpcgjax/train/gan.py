@@ -34,7 +34,7 @@ from dpcgjax.evaluation import EvalConfig, evaluate
 from dpcgjax.losses.chamfer import chamfer
 from dpcgjax.losses.gan import discriminator_accuracy, discriminator_loss, generator_loss
 from dpcgjax.models.generator import Generator
-from dpcgjax.train import flags, loop, sharding, trainer
+from dpcgjax.train import feature_cache, flags, loop, sharding, trainer
 from dpcgjax.train.states import (
     GANState,
     create_gan_state,
@@ -143,10 +143,13 @@ def features(
     views=None,
     mask_frac: float = 0.0,
     mask_ratio: tuple[float, float] = C.MASK_RATIO,
+    cache: pathlib.Path | None = None,
 ):
     """x [V, D] for the partial views `views` (default all; resampled once, from `seed`) and
     y [M, D] for every complete cloud (a fixed random n_input-subset: the encoder was trained on
-    n_input points). With `mask_frac`, `masked_partials` replaces that share of the views."""
+    n_input points). With `mask_frac`, `masked_partials` replaces that share of the views.
+    With `cache` (a run folder), features computed before from the same encoder and the same
+    input clouds are read back instead (`feature_cache`)."""
     rng = np.random.default_rng(seed)
     views = np.arange(len(packed)) if views is None else views
     partials = np.stack([resample(packed.partial(v), n_input, rng) for v in views]).astype(
@@ -157,9 +160,20 @@ def features(
     completes = np.stack(
         [c[rng.choice(len(c), n_input, replace=False)] for c in packed.complete]
     ).astype(np.float32)
-    x = _encode_all(ed_params, model_cfg, partials, batch_size, "encode partials")
-    y = _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes")
-    return x, y
+
+    def compute() -> dict[str, np.ndarray]:
+        return {
+            "x": _encode_all(ed_params, model_cfg, partials, batch_size, "encode partials"),
+            "y": _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes"),
+        }
+
+    key = feature_cache.inputs_key(
+        params_digest(ed_params),
+        C.to_dict(model_cfg),
+        {"partials": partials, "completes": completes},
+    )
+    arrays, _ = feature_cache.cached(cache, key, compute)
+    return arrays["x"], arrays["y"]
 
 
 def masked_partials(
@@ -280,6 +294,7 @@ class GANTask:
 
     def sidecars(self, cfg: C.GANConfig, workdir: pathlib.Path) -> dict:
         self.ed_params, self.ed_cfg = load_ed(self.ed_workdir)
+        self.workdir = workdir
         data = self.data
         self.root = (
             pathlib.Path(data).absolute() if data else _ed_data_root(self.ed_workdir, self.ed_cfg)
@@ -311,6 +326,7 @@ class GANTask:
             views=views,
             mask_frac=cfg.mask_frac,
             mask_ratio=cfg.mask_ratio,
+            cache=self.workdir,
         )
         self.feature_cache_s = time.perf_counter() - t0
         model_of_pair = train.partial_model[views]
