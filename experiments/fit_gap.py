@@ -9,18 +9,22 @@ For each test partial (depth view 0, and the 80 %-masked input of `model_quality
 - an oracle: of the k nearest shapes by that distance, the one whose CD-L1 against the truth
   is smallest (it knows the truth: a bound on what retrieval of k candidates can reach);
 
-and the model on the training split's depth views (view 0), the fit gap. Every row gives CD-L1
+and the model on the training split's depth views (view 0), the fit gap. With `--keep-input`
+every row, retrieval's and the oracle's too, has the scan's own points kept in it
+(`completion.keep_observed`), so that the comparison stays like for like. Every row gives CD-L1
 x1e3, F-Score@1 % and EMD x10 (exact, on 2048-point subsets; `model_quality.shape_scores`),
 per-category means then their mean, with the standard error over the shapes; the test rows
 also give their CD-L1 difference to the model with the standard error of that paired
 difference, so a difference smaller than about twice it is noise.
 
     python -m experiments.fit_gap [--weights cpu-fast] [--model dpcg] [--per-category N]
+        [--fit-scan] [--keep-input]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from collections.abc import Callable, Sequence
 
@@ -28,6 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dpcgjax import metrics
+from dpcgjax.completion import keep_observed
 from dpcgjax.data.pcn import CATEGORIES
 from experiments import registry
 from experiments.model_quality import shape_scores
@@ -158,6 +163,7 @@ def fit_gap(
     k: int = 10,
     eval_points: int = 2048,
     emd_per_category: int | None = None,
+    keep_input: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict:
     """Scores the model, retrieval and the best-of-k oracle on each test input, and the model
@@ -173,6 +179,9 @@ def fit_gap(
       eval_points: EMD subset size.
       emd_per_category: EMD on this many shapes of each category (`emd_items`; None: all);
         CD-L1 and F-Score on all.
+      keep_input: keep each scan's points in the retrieved and the oracle's shape
+        (`keep_observed`, as `Completer.complete(keep_input=True)` does; `complete` is then
+        expected to keep them too).
       log: where progress lines go.
 
     Returns:
@@ -191,16 +200,22 @@ def fit_gap(
         log(f"{what}: CD-L1 x1e3 {out['cd_l1_x1e3']['mean']:.2f} ({time.time() - t:.0f} s)")
         return out
 
+    def kept(clouds, inputs):
+        if not keep_input:
+            return clouds
+        return [keep_observed(c, x, np.random.default_rng(0)) for c, x in zip(clouds, inputs)]
+
     results: dict = {"inputs": {}, "picks": {}}
     for name, (inputs, truths, labels) in test.items():
         model = row(f"{name} model", complete(list(inputs)), truths, labels)
         ref = {s: model[s]["per_shape"] for s in SCORES}
         near, dist = nearest_shapes(inputs, labels, shapes, shape_labels, k)
         best = oracle_pick(near, shapes, truths)
+        retrieved, picked = kept(shapes[near[:, 0]], inputs), kept(shapes[best], inputs)
         results["inputs"][name] = {
             "model": model,
-            "retrieval": row(f"{name} retrieval", shapes[near[:, 0]], truths, labels, ref),
-            "oracle": row(f"{name} oracle", shapes[best], truths, labels, ref),
+            "retrieval": row(f"{name} retrieval", retrieved, truths, labels, ref),
+            "oracle": row(f"{name} oracle", picked, truths, labels, ref),
         }
         results["picks"][name] = {
             "retrieval": [str(shape_ids[j]) for j in near[:, 0]],
@@ -225,12 +240,13 @@ def _diff(d: dict) -> str:
     return f"{d['diff']:+.2f}" + _pm(d["se"], ".2f")
 
 
-def tables(results: dict, model_name: str, k: int) -> dict[str, str]:
-    """One markdown table per test input, the training-split row under the depth table."""
+def tables(results: dict, model_name: str, k: int, kept: str = "") -> dict[str, str]:
+    """One markdown table per test input, the training-split row under the depth table;
+    `kept` is appended to the retrieval and oracle rows' names."""
     labels = {
         "model": f"{model_name} (test split)",
-        "retrieval": "retrieval: nearest training shape",
-        "oracle": f"oracle: best of the {k} nearest, by the truth",
+        "retrieval": f"retrieval: nearest training shape{kept}",
+        "oracle": f"oracle: best of the {k} nearest, by the truth{kept}",
     }
     out = {}
     for name, rows in results["inputs"].items():
@@ -273,16 +289,24 @@ def run(args) -> None:
     test = {name: (by_name[name](), truths, labels) for name in inputs}
     train = load_packed(root, "train")
     bank = (train.complete, train.labels, train.model_ids)
+    complete = functools.partial(
+        completer.complete, keep_input=args.keep_input, fit_scan=args.fit_scan
+    )
     results = fit_gap(
-        completer.complete,
+        complete,
         test,
         split_items(root, "train", args.train_per_category),
         bank,
         k=args.k,
         eval_points=args.eval_points,
         emd_per_category=args.emd_per_category or None,
+        keep_input=args.keep_input,
     )
-    model_name = f"{args.weights} {args.model}"
+    model_name = (
+        f"{args.weights} {args.model}"
+        + (" + scan fit" if args.fit_scan else "")
+        + (" + input kept" if args.keep_input else "")
+    )
     results.update(
         weights=str(args.weights),
         weights_sha1=digest,
@@ -291,6 +315,8 @@ def run(args) -> None:
         eval_points=args.eval_points,
         emd_per_category=args.emd_per_category or None,
         n_bank=len(train.complete),
+        fit_scan=args.fit_scan,
+        keep_input=args.keep_input,
     )
     emd_note = (
         f"the first {args.emd_per_category} shapes" if args.emd_per_category else "all shapes"
@@ -308,11 +334,17 @@ def run(args) -> None:
         "masked80: each ground truth without the 80 % of its points nearest a random point "
         "(model_quality's masked input, seed 0); retrieval matches that input.",
     ]
-    out = out_dir("fit_gap", args.out)
+    # each variant its own folder, so that the plain table is never overwritten by another
+    name = (
+        "fit_gap"
+        + ("-fit-scan" if args.fit_scan else "")
+        + ("-keep-input" if args.keep_input else "")
+    )
+    out = out_dir(name, args.out)
     write_results(
         out,
         f"Fit gap and retrieval floor of {model_name}",
-        tables(results, model_name, args.k),
+        tables(results, model_name, args.k, ", scan kept" if args.keep_input else ""),
         results,
         notes,
     )
@@ -342,7 +374,21 @@ def build_args(argv=None):
         help="EMD (the slow score) on the first N shapes of each category (0: all)",
     )
     p.add_argument("--inputs", default=",".join(INPUTS), help="depth and / or masked80")
-    p.add_argument("--out", default="results", help="writes <out>/fit_gap/")
+    p.add_argument(
+        "--fit-scan",
+        action="store_true",
+        help="the model keeps the step of G that fits each scan (Completer's fit_scan)",
+    )
+    p.add_argument(
+        "--keep-input",
+        action="store_true",
+        help="every row (model, retrieval, oracle) with the scan's own points kept in it",
+    )
+    p.add_argument(
+        "--out",
+        default="results",
+        help="writes <out>/fit_gap/ (fit_gap-fit-scan, fit_gap-keep-input with those flags)",
+    )
     args = p.parse_args(argv)
     inputs = [t for t in args.inputs.split(",") if t]
     if not inputs or set(inputs) - set(INPUTS):

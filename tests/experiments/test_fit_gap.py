@@ -84,23 +84,26 @@ def test_category_mean_se_is_the_stratified_sem():
     assert fit_gap.category_mean_se([1.0, 2.0, 3.0], [0, 0, 1])[1] is None  # one shape: no SE
 
 
-def test_fit_gap_scores_the_picked_shapes(bank, test_set):
-    shapes, labels, ids = bank
-    partials, truths, test_labels = test_set
-
-    def complete(clouds):  # the partial itself, repeated up to G points: a model to compare to
-        return [np.resize(c, (G, 3)) for c in clouds]
-
-    res = fit_gap.fit_gap(
-        complete,
-        {"depth": (partials, truths, test_labels)},
-        (partials, truths, test_labels),
-        (shapes, labels, ids),
+def _fit_gap_on(bank, test_set, **kw) -> dict:
+    """fit_gap on the depth test set, with the partial itself, repeated up to G points, as the
+    model's completion (a model to compare to)."""
+    return fit_gap.fit_gap(
+        lambda clouds: [np.resize(c, (G, 3)) for c in clouds],
+        {"depth": test_set},
+        test_set,
+        bank,
         k=3,
         eval_points=64,
         emd_per_category=1,
         log=lambda _: None,
+        **kw,
     )
+
+
+def test_fit_gap_scores_the_picked_shapes(bank, test_set):
+    shapes, labels, ids = bank
+    partials, truths, test_labels = test_set
+    res = _fit_gap_on(bank, test_set)
     np.testing.assert_array_equal(fit_gap.emd_items(test_labels, 1), [0, 2])
     rows = res["inputs"]["depth"]
     model_cd = [_cd_l1_x1e3(np.resize(p, (G, 3)), t) for p, t in zip(partials, truths)]
@@ -124,6 +127,26 @@ def test_fit_gap_scores_the_picked_shapes(bank, test_set):
     assert res["train"]["cd_l1_x1e3"]["mean"] == pytest.approx(rows["model"]["cd_l1_x1e3"]["mean"])
     table = fit_gap.tables(res, "m", 3)["depth (4 test shapes)"]
     assert f"{rows['oracle']['cd_l1_x1e3']['mean']:.2f} ± " in table and "(unpaired)" in table
+
+
+def test_keep_input_keeps_the_scan_in_retrieval_and_the_oracle(bank, test_set):
+    """With keep_input the retrieved shape is scored with the scan's points in it, exactly as
+    `keep_observed` (the Completer's keep_input) puts them there."""
+    from dpcgjax.completion import keep_observed
+
+    shapes, labels, _ = bank
+    partials, truths, test_labels = test_set
+    res = _fit_gap_on(bank, test_set, keep_input=True)
+    for i, p in enumerate(partials):
+        near, _ = _brute_nearest(p, shapes, labels, test_labels[i], 3)
+        kept = keep_observed(shapes[near[0]], p, np.random.default_rng(0))
+        scan_rows = {tuple(r) for r in p.tolist()}
+        assert sum(tuple(r) in scan_rows for r in kept.tolist()) == min(len(p), G // 2)
+        assert res["inputs"]["depth"]["retrieval"]["cd_l1_x1e3"]["per_shape"][i] == pytest.approx(
+            _cd_l1_x1e3(kept, truths[i]), rel=1e-4
+        )
+    table = fit_gap.tables(res, "m", 3, ", scan kept")["depth (4 test shapes)"]
+    assert "retrieval: nearest training shape, scan kept" in table
 
 
 @pytest.mark.parametrize(
