@@ -20,8 +20,8 @@ from dpcgjax.models.autoencoder import AutoEncoder
 from dpcgjax.models.generator import Generator
 
 KNN = 16  # keep_observed: nearest completion points each scan point may replace
-# fit_scan: the steps t of z = x + t (G(x) - x) tried, chosen on the validation split (on the
-# test split G alone, t = 1, scored worse on depth views and no better at 80 % missing).
+# fit_scan: the steps t of z = x + t (G(x) - x) tried, chosen on the validation split (0 and
+# 0.25 fit depth views but pull masked inputs away from G's completion).
 FIT_STEPS = (0.5, 0.75, 1.0)
 
 

@@ -167,12 +167,15 @@ def features(
             "y": _encode_all(ed_params, model_cfg, completes, batch_size, "encode completes"),
         }
 
-    key = feature_cache.inputs_key(
-        params_digest(ed_params),
-        C.to_dict(model_cfg),
-        {"partials": partials, "completes": completes},
-    )
-    arrays, _ = feature_cache.cached(cache, key, compute)
+    if cache is None:  # no digest of 50 MB of inputs for a run that keeps nothing
+        arrays = compute()
+    else:
+        key = feature_cache.inputs_key(
+            params_digest(ed_params),
+            C.to_dict(model_cfg),
+            {"partials": partials, "completes": completes},
+        )
+        arrays, _ = feature_cache.cached(cache, key, compute)
     return arrays["x"], arrays["y"]
 
 
