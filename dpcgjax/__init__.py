@@ -15,12 +15,38 @@ Training: `dpcgjax.train.ed.train_and_evaluate(cfg, workdir)` and
 
 __version__ = "0.1.0"
 
-# first: on a single CPU it sizes XLA's thread pool before anything starts it (see hostcall)
-from dpcgjax import hostcall  # noqa: F401
-from dpcgjax.api import Completer, load
-from dpcgjax.config import preset
-from dpcgjax.io import read_points, write_points
-from dpcgjax.losses import chamfer, emd
-from dpcgjax.metrics import fscore
+# first: on a single CPU it sizes XLA's thread pool before anything starts jax (see hostcall)
+from dpcgjax import threads  # noqa: F401
 
-__all__ = ["Completer", "load", "preset", "read_points", "write_points", "emd", "chamfer", "fscore"]
+# The API loads on first use, so that `python -m dpcgjax --help` and the data builder start
+# without importing jax.
+_EXPORTS = {
+    "Completer": "dpcgjax.api",
+    "load": "dpcgjax.api",
+    "preset": "dpcgjax.config",
+    "read_points": "dpcgjax.io",
+    "write_points": "dpcgjax.io",
+    "chamfer": "dpcgjax.losses",
+    "emd": "dpcgjax.losses",
+    "fscore": "dpcgjax.metrics",
+}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    import importlib
+
+    if name not in _EXPORTS:  # a submodule, as `import dpcgjax` once loaded some: dpcgjax.api
+        try:
+            return importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise  # the submodule exists and lacks a dependency
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])

@@ -9,8 +9,9 @@ import argparse
 import pathlib
 import sys
 
-from dpcgjax.api import DEFAULT_WEIGHTS
+from dpcgjax.config import DEFAULT_WEIGHTS
 from dpcgjax.exits import cli
+from dpcgjax.train.flags import count
 
 OUT_FORMATS = (".pcd", ".ply", ".npy", ".xyz")
 FIGURE_FORMATS = (".png", ".pdf", ".svg", ".jpg")
@@ -178,7 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="DPCG-Net (ED + G) or the encoder-decoder alone",
     )
     c.add_argument("--normalization", default="auto", choices=("auto", "bbox", "none"))
-    c.add_argument("--mesh-points", type=int, default=16384, help="points sampled from mesh inputs")
+    c.add_argument(
+        "--mesh-points", type=count(1), default=16384, help="points sampled from mesh inputs"
+    )
     c.add_argument(
         "--keep-input",
         action="store_true",

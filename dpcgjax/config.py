@@ -22,6 +22,9 @@ LR_KINDS = ("staircase", "cosine")
 MATMUL_DTYPES = ("float32", "bfloat16")
 TRAIN_EMDS = ("entropic", "debiased")  # readouts of the training EMD (`EMDOptions.readout`)
 
+# What `load()`, `dpcgjax complete` and `dpcgjax demo` use: the best-scoring shipped pair.
+DEFAULT_WEIGHTS = "cpu-fast"
+
 
 @dataclass(frozen=True)
 class ModelConfig:

@@ -10,8 +10,8 @@ JAX copies a callback's arguments onto the CPU device with XLA's thread pool, wh
 many threads as the process may use CPUs. With one CPU (`taskset -c 0`, a one-core container)
 that copy can wait for the very thread that waits for the callback, and chamfer's kd-tree or
 the exact EMD hangs for good (seen on the fifth batch of 8 x 16384 points). XLA sizes the pool
-from NPROC when its CPU client starts, so importing this module sets NPROC=2 there
-(`spare_thread`), which is before any computation as long as dpcgjax is imported first.
+from NPROC when its CPU client starts, so importing dpcgjax sets NPROC=2 there
+(`threads.spare_thread`), which is before any computation as long as dpcgjax is imported first.
 """
 
 from __future__ import annotations
@@ -20,25 +20,12 @@ import contextlib
 import ctypes
 import ctypes.util
 import functools
-import os
 from collections.abc import Callable
 from typing import Any
 
 import jax
 
-
-def spare_thread(environ=os.environ) -> bool:
-    """Sets NPROC=2 for XLA's CPU pool where the process may use a single CPU and NPROC is
-    unset (see the module) -> whether it did."""
-    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    cpus = len(affinity) if affinity is not None else (os.cpu_count() or 1)
-    if cpus >= 2 or "NPROC" in environ:
-        return False
-    environ["NPROC"] = "2"
-    return True
-
-
-spare_thread()
+from dpcgjax.threads import spare_thread as spare_thread
 
 _FE_DFL_ENV = ctypes.c_void_p(-1)  # glibc's FE_DFL_ENV is ((const fenv_t *) -1)
 

@@ -11,13 +11,20 @@ state (`dpcgjax.train.states`), never a trainer.
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 
 import jax
 
 from dpcgjax import config as C
+from dpcgjax.data.build import build_root
 from dpcgjax.train import loop
-from dpcgjax.train.states import create_gan_state, create_train_state, pairs_per_step
+from dpcgjax.train.states import (
+    create_gan_state,
+    create_train_state,
+    pairs_per_step,
+    params_digest,
+)
 from dpcgjax.train.states import load_ed as load_ed
 from dpcgjax.train.states import load_ed_state as load_ed_state
 from dpcgjax.train.states import load_gan as load_gan
@@ -37,6 +44,13 @@ def load_models(path: str | pathlib.Path):
         return ed_params, ed_cfg, g_params, gan_cfg
     ed_params, ed_cfg = load_ed(path)
     return ed_params, ed_cfg, None, None
+
+
+def data_root(ed_cfg: C.EDConfig) -> str:
+    """The absolute data folder that a GAN trained on this encoder-decoder reads and records in
+    its `ed.json`: the config's root, or the default build of its size and seed."""
+    data = ed_cfg.data
+    return os.path.abspath(data.root or build_root(data.per_category, data.seed))
 
 
 def weights_to_runs(
@@ -94,7 +108,9 @@ def weights_to_runs(
             json.dumps(
                 {
                     "ed_workdir": str(pathlib.Path(ed_dir).absolute()),
-                    "data_root": ed_cfg.data.root or "embedded synthetic set",
+                    # what a GAN trained here records, so that going on with it is not refused
+                    "data_root": data_root(ed_cfg),
+                    "ed_params_sha256": params_digest(ed_params),
                 }
             ),
         )

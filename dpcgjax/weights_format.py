@@ -18,8 +18,7 @@ from flax import traverse_util
 from dpcgjax import config as C
 
 WEIGHTS_DIR = pathlib.Path(__file__).parent / "weights"
-# What `load()`, `dpcgjax complete` and `dpcgjax demo` use: the best-scoring shipped pair.
-DEFAULT_WEIGHTS = "cpu-fast"
+DEFAULT_WEIGHTS = C.DEFAULT_WEIGHTS
 
 
 def resolve_checkpoint(name_or_path: str | pathlib.Path) -> pathlib.Path:

@@ -215,7 +215,7 @@ def build_args(argv=None):
         "--run", action="append", default=[], help="a later stage (repeatable, in order)"
     )
     p.add_argument("--run-name", default="cpu-fast lineage")
-    p.add_argument("--cores", type=int, default=2)
+    p.add_argument("--cores", type=loop.positive_int, default=2, help="cores the runs used")
     p.add_argument("--out", default="results")
     args = p.parse_args(argv)
     # the command line the table records

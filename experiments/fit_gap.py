@@ -8,6 +8,9 @@ For each test partial (depth view 0, and the 80 %-masked input of `model_quality
   shape), its 16384 points scored as a completion;
 - an oracle: of the k nearest shapes by that distance, the one whose CD-L1 against the truth
   is smallest (it knows the truth: a bound on what retrieval of k candidates can reach);
+- a ceiling: the encoder-decoder given the complete truth itself (`--model ned` on it), what
+  DPCG-Net would decode from a perfect G(x) = E(truth); the model cannot do better than its
+  decoder reproduces the shapes;
 
 and the model on the training split's depth views (view 0), the fit gap. With `--keep-input`
 every row, retrieval's and the oracle's too, has the scan's own points kept in it
@@ -164,6 +167,7 @@ def fit_gap(
     eval_points: int = 2048,
     emd_per_category: int | None = None,
     keep_input: bool = False,
+    reproduce: Callable[[list[np.ndarray]], list[np.ndarray]] | None = None,
     log: Callable[[str], None] = print,
 ) -> dict:
     """Scores the model, retrieval and the best-of-k oracle on each test input, and the model
@@ -182,10 +186,13 @@ def fit_gap(
       keep_input: keep each scan's points in the retrieved and the oracle's shape
         (`keep_observed`, as `Completer.complete(keep_input=True)` does; `complete` is then
         expected to keep them too).
+      reproduce: a list of complete clouds -> the encoder-decoder's outputs from them (the
+        ceiling row; None: no such row).
       log: where progress lines go.
 
     Returns:
-      {"inputs": {name: {"model": row, "retrieval": row, "oracle": row}}, "train": row,
+      {"inputs": {name: {"model": row, "retrieval": row, "oracle": row[, "ceiling": row]}},
+      "train": row,
       "picks": {name: {"retrieval": [model ids], "oracle": [model ids], "distance": [M]}}}
       with rows as `summarise` writes them.
     """
@@ -206,6 +213,7 @@ def fit_gap(
         return [keep_observed(c, x, np.random.default_rng(0)) for c, x in zip(clouds, inputs)]
 
     results: dict = {"inputs": {}, "picks": {}}
+    reproduced: dict[int, list[np.ndarray]] = {}  # one decode of each truth set, whatever input
     for name, (inputs, truths, labels) in test.items():
         model = row(f"{name} model", complete(list(inputs)), truths, labels)
         ref = {s: model[s]["per_shape"] for s in SCORES}
@@ -217,6 +225,13 @@ def fit_gap(
             "retrieval": row(f"{name} retrieval", retrieved, truths, labels, ref),
             "oracle": row(f"{name} oracle", picked, truths, labels, ref),
         }
+        if reproduce is not None:
+            if id(truths) not in reproduced:
+                reproduced[id(truths)] = reproduce(list(truths))
+            ceiling = kept(reproduced[id(truths)], inputs)
+            results["inputs"][name]["ceiling"] = row(
+                f"{name} ceiling", ceiling, truths, labels, ref
+            )
         results["picks"][name] = {
             "retrieval": [str(shape_ids[j]) for j in near[:, 0]],
             "oracle": [str(shape_ids[j]) for j in best],
@@ -247,6 +262,7 @@ def tables(results: dict, model_name: str, k: int, kept: str = "") -> dict[str, 
         "model": f"{model_name} (test split)",
         "retrieval": f"retrieval: nearest training shape{kept}",
         "oracle": f"oracle: best of the {k} nearest, by the truth{kept}",
+        "ceiling": f"ceiling: the encoder-decoder given the complete truth{kept}",
     }
     out = {}
     for name, rows in results["inputs"].items():
@@ -292,6 +308,7 @@ def run(args) -> None:
     complete = functools.partial(
         completer.complete, keep_input=args.keep_input, fit_scan=args.fit_scan
     )
+    reproduce = load(path, model="ned").complete if args.ceiling else None
     results = fit_gap(
         complete,
         test,
@@ -301,6 +318,7 @@ def run(args) -> None:
         eval_points=args.eval_points,
         emd_per_category=args.emd_per_category or None,
         keep_input=args.keep_input,
+        reproduce=reproduce,
     )
     model_name = (
         f"{args.weights} {args.model}"
@@ -334,6 +352,12 @@ def run(args) -> None:
         "masked80: each ground truth without the 80 % of its points nearest a random point "
         "(model_quality's masked input, seed 0); retrieval matches that input.",
     ]
+    if args.ceiling:
+        notes.append(
+            "ceiling: the N-DPC encoder-decoder of the same weights given each complete truth "
+            "(resampled to its input size) instead of the partial; DPCG-Net with a perfect G, "
+            "G(x) = E(truth), decodes exactly this."
+        )
     # each variant its own folder, so that the plain table is never overwritten by another
     name = (
         "fit_gap"
@@ -383,6 +407,12 @@ def build_args(argv=None):
         "--keep-input",
         action="store_true",
         help="every row (model, retrieval, oracle) with the scan's own points kept in it",
+    )
+    p.add_argument(
+        "--no-ceiling",
+        dest="ceiling",
+        action="store_false",
+        help="leave out the ceiling row (the encoder-decoder given the complete truth)",
     )
     p.add_argument(
         "--out",

@@ -309,7 +309,7 @@ def build_args(argv=None):
     p.add_argument("--tracklets", type=int, default=8, help="synthetic set: cars (tracklets)")
     p.add_argument("--frames", type=int, default=6, help="synthetic set: frames per tracklet")
     p.add_argument("--kitti-seed", type=int, default=0, help="synthetic set: seed")
-    p.add_argument("--icp-iters", type=int, default=50)
+    p.add_argument("--icp-iters", type=registry.loop.positive_int, default=50)
     registry.add_scoring_args(p)
     args = p.parse_args(argv)
     if args.kitti is not None and not (pathlib.Path(args.kitti) / "tracklets").is_dir():

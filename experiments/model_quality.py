@@ -217,10 +217,16 @@ def build_args(argv=None):
         help="comma-separated shipped weights names or .npz paths",
     )
     p.add_argument(
-        "--per-category", type=int, default=None, help="test shapes per category (default: all 20)"
+        "--per-category",
+        type=registry.loop.positive_int,
+        default=None,
+        help="test shapes per category (default: all 20)",
     )
     p.add_argument(
-        "--eval-points", type=int, default=2048, help="EMD on random subsets of this size"
+        "--eval-points",
+        type=registry.loop.positive_int,
+        default=2048,
+        help="EMD on random subsets of this size",
     )
     p.add_argument(
         "--models", default="ned,dpcg", help="N-DPC (ned) and / or DPCG-Net (dpcg) of each weights"

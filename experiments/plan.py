@@ -138,7 +138,7 @@ def build_args(argv=None):
     p.add_argument("--steps", type=registry.loop.positive_int, default=20, help="steps a round")
     p.add_argument("--rounds", type=registry.loop.positive_int, default=2)
     p.add_argument("--gan", action="store_true", help="also time a short GAN run")
-    p.add_argument("--gan-runs", type=int, default=5, help="GAN runs in the plan")
+    p.add_argument("--gan-runs", type=flags.count(0), default=5, help="GAN runs in the plan")
     p.add_argument("--classifier-min", type=float, default=0.0, help="classifier minutes")
     p.add_argument("--scoring-min", type=float, default=0.0, help="the experiments' scoring")
     p.add_argument("--workdir", default=None, help="folder of the timing runs (default: temp)")

@@ -318,8 +318,8 @@ def build_args(argv=None):
         metavar="RATIO",
         help="also score every variant on the masking test's inputs at this ratio (e.g. 0.8)",
     )
-    p.add_argument("--n-val", type=int, default=64, help="validation shapes")
-    p.add_argument("--eval-points", type=int, default=1024, help="EMD subset size")
+    p.add_argument("--n-val", type=flags.count(1), default=64, help="validation shapes")
+    p.add_argument("--eval-points", type=flags.count(1), default=1024, help="EMD subset size")
     p.add_argument("--runs", default="runs", help="folder of the study's runs")
     p.add_argument("--out", default="results", help="results folder")
     args = p.parse_args(argv)

@@ -1,5 +1,6 @@
 """The user-facing API and CLI: Completer, normalisation, shipped weights, one-line errors."""
 
+import pathlib
 import subprocess
 import sys
 
@@ -86,6 +87,30 @@ def test_cli_errors_are_one_line(tmp_path):
     bad.write_text("1 2 3\n")
     out = _cli("complete", str(bad), "-o", str(tmp_path / "x.ply"))
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+    out = _cli("complete", str(bad), "-o", str(tmp_path / "x.ply"), "--mesh-points", "0")
+    last = out.stderr.strip().splitlines()[-1]
+    assert out.returncode == 2 and "--mesh-points" in last and "at least 1" in last
+    assert "Traceback" not in out.stderr
+
+
+def test_help_and_import_start_without_jax():
+    """`dpcgjax --help` answers at once: neither it nor `import dpcgjax` imports jax, whose
+    import takes seconds; the API still loads on first use."""
+    code = (
+        "import runpy, sys\n"
+        "import dpcgjax\n"
+        "assert 'jax' not in sys.modules\n"
+        "sys.argv = ['dpcgjax', 'complete', '--help']\n"
+        "try:\n"
+        "    runpy.run_module('dpcgjax', run_name='__main__')\n"
+        "except SystemExit as e:\n"
+        "    assert e.code == 0, e.code\n"
+        "assert 'jax' not in sys.modules, 'jax imported'\n"
+        "assert dpcgjax.load.__module__ == 'dpcgjax.api' and 'jax' in sys.modules\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "--fit-scan" in out.stdout
 
 
 def test_shipped_weights_complete_a_real_scan(tmp_path, example_scans):
@@ -140,6 +165,28 @@ def test_weights_back_to_runs(tmp_path, tiny_weights):
     np.testing.assert_array_equal(from_file, from_runs)
     with pytest.raises(FileExistsError, match="already holds a run"):
         weights_to_runs(path, tmp_path / "ed")
+
+
+def test_weights_back_to_runs_record_what_a_gan_trained_there_records(tmp_path, tiny_weights):
+    """The imported GAN's ed.json is the one `train.gan` writes for that folder, so that training
+    on in it is not refused as a run of other settings."""
+    import dataclasses
+    import json
+
+    from dpcgjax.runs import data_root, weights_to_runs
+    from dpcgjax.train.gan import GANTask
+
+    ed_params, ed_cfg, g_params, gan_cfg = tiny_weights
+    (tmp_path / "data").mkdir()
+    cfg = dataclasses.replace(ed_cfg, data=dataclasses.replace(ed_cfg.data, root="data"))
+    path = save_weights(tmp_path / "w.npz", ed_params, cfg, g_params, gan_cfg, dtype=np.float32)
+    with pytest.MonkeyPatch.context() as m:
+        m.chdir(tmp_path)  # the config's relative root is read from here
+        weights_to_runs(path, "ed", "gan")
+        written = json.loads(pathlib.Path("gan/ed.json").read_text())
+        assert written["data_root"] == str(tmp_path / "data") == data_root(cfg)
+        want = GANTask(tmp_path / "ed").sidecars(gan_cfg, tmp_path / "gan")["ed.json"]
+    assert written == want
 
 
 def test_weights_back_to_runs_replace_planted_links_instead_of_writing_through(

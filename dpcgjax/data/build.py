@@ -481,6 +481,17 @@ def is_built(
     return all(cache_path(root, s).exists() for s in SPLITS)
 
 
+def build_root(
+    per_category: int = DEFAULT_PER_CATEGORY, seed: int = 0, variety: str = "base"
+) -> pathlib.Path:
+    """Where `ensure_dataset(None, ...)` keeps the default build of these parameters (whether
+    or not it is built): `default_root(variety)`, or its ``-n<N>-s<seed>`` sibling."""
+    base = default_root(variety)
+    if (per_category, seed) == (DEFAULT_PER_CATEGORY, 0):
+        return base
+    return base.with_name(f"{base.name}-n{per_category}-s{seed}")
+
+
 def ensure_dataset(
     root: str | os.PathLike | None = None,
     per_category: int | None = None,
@@ -499,15 +510,9 @@ def ensure_dataset(
     parameters raises ValueError.
     """
     if root is None:
-        base = default_root("base" if variety is None else variety)
-        n = DEFAULT_PER_CATEGORY if per_category is None else per_category
-        s = 0 if seed is None else seed
-        root = (
-            base
-            if (n, s) == (DEFAULT_PER_CATEGORY, 0)
-            else base.with_name(f"{base.name}-n{n}-s{s}")
-        )
-        per_category, seed = n, s
+        per_category = DEFAULT_PER_CATEGORY if per_category is None else per_category
+        seed = 0 if seed is None else seed
+        root = build_root(per_category, seed, "base" if variety is None else variety)
     root = pathlib.Path(root)
     found = _read_manifest(root) or {}
     per_category = (

@@ -6,8 +6,9 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import IO, Any
 
 import jax
 import orbax.checkpoint as ocp
@@ -170,12 +171,22 @@ def restore_or_explain(
 RUN_KINDS = {"ed": "an encoder-decoder", "gan": "a GAN", "classifier": "a classifier"}
 
 
-def write_text_atomic(path: str | pathlib.Path, text: str) -> None:
-    """Writes `path` through a temporary file renamed over it: a symbolic link planted at
-    `path` is replaced, never followed, and a crash never leaves half a file."""
+def write_atomic(path: str | pathlib.Path, write: Callable[[IO[bytes]], None]) -> None:
+    """Calls `write(f)` on a temporary file, then renames it over `path`: a symbolic link
+    planted at `path` (or at the temporary name) is replaced, never followed, and a crash never
+    leaves half a file."""
     path = pathlib.Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
+
+
+def write_text_atomic(path: str | pathlib.Path, text: str) -> None:
+    """`write_atomic` of a text (UTF-8)."""
+    write_atomic(path, lambda f: f.write(text.encode()))

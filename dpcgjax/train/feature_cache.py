@@ -9,13 +9,14 @@ setting or data gives another key, and the features are computed afresh.
 from __future__ import annotations
 
 import hashlib
-import os
 import pathlib
 import sys
 import zipfile
 from collections.abc import Callable
 
 import numpy as np
+
+from dpcgjax.train.checkpoints import write_atomic
 
 FILE = "features.npz"
 
@@ -42,11 +43,9 @@ def _read(path: pathlib.Path, key: str) -> dict[str, np.ndarray] | None:
 
 
 def _write(path: pathlib.Path, key: str, arrays: dict[str, np.ndarray]) -> None:
-    """Through a temporary file renamed over `path`: an interrupted write leaves no cache."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, key=np.array(key), **arrays)
-    os.replace(tmp, path)
+    """Through a temporary file renamed over `path` (`write_atomic`): an interrupted write
+    leaves no cache, and a link planted at `path` is replaced, not followed."""
+    write_atomic(path, lambda f: np.savez(f, key=np.array(key), **arrays))
 
 
 def cached(

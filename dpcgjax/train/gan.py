@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import pathlib
@@ -40,6 +39,7 @@ from dpcgjax.train.states import (
     create_gan_state,
     load_ed,
     pairs_per_step,
+    params_digest,
     read_ed_config,
     read_gan_config,
 )
@@ -144,12 +144,14 @@ def features(
     mask_frac: float = 0.0,
     mask_ratio: tuple[float, float] = C.MASK_RATIO,
     cache: pathlib.Path | None = None,
+    params_sha256: str | None = None,
 ):
     """x [V, D] for the partial views `views` (default all; resampled once, from `seed`) and
     y [M, D] for every complete cloud (a fixed random n_input-subset: the encoder was trained on
     n_input points). With `mask_frac`, `masked_partials` replaces that share of the views.
     With `cache` (a run folder), features computed before from the same encoder and the same
-    input clouds are read back instead (`feature_cache`)."""
+    input clouds are read back instead (`feature_cache`); `params_sha256` is
+    `params_digest(ed_params)` when the caller has it already."""
     rng = np.random.default_rng(seed)
     views = np.arange(len(packed)) if views is None else views
     partials = np.stack([resample(packed.partial(v), n_input, rng) for v in views]).astype(
@@ -171,7 +173,7 @@ def features(
         arrays = compute()
     else:
         key = feature_cache.inputs_key(
-            params_digest(ed_params),
+            params_sha256 or params_digest(ed_params),
             C.to_dict(model_cfg),
             {"partials": partials, "completes": completes},
         )
@@ -298,6 +300,7 @@ class GANTask:
     def sidecars(self, cfg: C.GANConfig, workdir: pathlib.Path) -> dict:
         self.ed_params, self.ed_cfg = load_ed(self.ed_workdir)
         self.workdir = workdir
+        self.ed_sha256 = params_digest(self.ed_params)
         data = self.data
         self.root = (
             pathlib.Path(data).absolute() if data else _ed_data_root(self.ed_workdir, self.ed_cfg)
@@ -305,7 +308,7 @@ class GANTask:
         ed_json = {
             "ed_workdir": _same_path(workdir, "ed_workdir", self.ed_workdir),
             "data_root": _same_path(workdir, "data_root", self.root),
-            "ed_params_sha256": params_digest(self.ed_params),
+            "ed_params_sha256": self.ed_sha256,
         }
         return {"ed.json": ed_json}
 
@@ -330,6 +333,7 @@ class GANTask:
             mask_frac=cfg.mask_frac,
             mask_ratio=cfg.mask_ratio,
             cache=self.workdir,
+            params_sha256=self.ed_sha256,
         )
         self.feature_cache_s = time.perf_counter() - t0
         model_of_pair = train.partial_model[views]
@@ -444,17 +448,6 @@ def train_and_evaluate(
     are spent; calling again goes on."""
     task = GANTask(ed_workdir, data)
     return trainer.run(task, cfg, workdir, time_limit_s=time_limit_s).summary
-
-
-def params_digest(params) -> str:
-    """SHA-256 of a parameter tree (paths, dtypes, shapes and bytes): the frozen encoder-decoder
-    a GAN run trains on, recorded in its `ed.json` so a resume on other weights is refused."""
-    h = hashlib.sha256()
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        a = np.ascontiguousarray(np.asarray(leaf))
-        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape};".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def _same_path(workdir: pathlib.Path, key: str, path) -> str:

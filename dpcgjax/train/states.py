@@ -7,12 +7,14 @@ target and its config, never a trainer. `dpcgjax.runs` is the public place of th
 
 from __future__ import annotations
 
+import hashlib
 import pathlib
 from typing import Any
 
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax.training import train_state
 
@@ -113,6 +115,17 @@ class GANState(flax.struct.PyTreeNode):
     g: train_state.TrainState
     d: train_state.TrainState
     step: jnp.ndarray
+
+
+def params_digest(params) -> str:
+    """SHA-256 of a parameter tree (paths, dtypes, shapes and bytes): the frozen encoder-decoder
+    a GAN run trains on, recorded in its `ed.json` so a resume on other weights is refused."""
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def create_gan_state(cfg: C.GANConfig, dim: int, rng: jax.Array) -> GANState:

@@ -149,6 +149,38 @@ def test_keep_input_keeps_the_scan_in_retrieval_and_the_oracle(bank, test_set):
     assert "retrieval: nearest training shape, scan kept" in table
 
 
+def test_the_ceiling_row_scores_the_reproduced_truths_once(bank, test_set):
+    """The ceiling row scores what `reproduce` makes of each truth, against that truth, and
+    two inputs with the same truths share one call."""
+    partials, truths, test_labels = test_set
+    calls = []
+
+    def reproduce(clouds):
+        calls.append(len(clouds))
+        return [c + np.float32(0.01) for c in clouds]  # a decoder that shifts every point
+
+    res = fit_gap.fit_gap(
+        lambda clouds: [np.resize(c, (G, 3)) for c in clouds],
+        {"depth": test_set, "again": test_set},
+        test_set,
+        bank,
+        k=3,
+        eval_points=64,
+        emd_per_category=1,
+        reproduce=reproduce,
+        log=lambda _: None,
+    )
+    assert calls == [len(truths)]
+    want = [_cd_l1_x1e3(t + np.float32(0.01), t) for t in truths]
+    for name in ("depth", "again"):
+        row = res["inputs"][name]["ceiling"]
+        np.testing.assert_allclose(row["cd_l1_x1e3"]["per_shape"], want, rtol=1e-4)
+        assert row["vs_model"]["cd_l1_x1e3"]["diff"] < 0  # nearer than the repeated partial
+    table = fit_gap.tables(res, "m", 3)["depth (4 test shapes)"]
+    assert "ceiling: the encoder-decoder given the complete truth" in table
+    assert "ceiling" not in _fit_gap_on(bank, test_set)["inputs"]["depth"]
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

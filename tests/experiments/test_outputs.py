@@ -104,6 +104,12 @@ def test_one_results_folder_holds_one_preset(tmp_path):
         ("reproduce", ["--epochs", "-2"]),  # was passed on to the ablation, after the others
         ("classification", ["--classifier-steps", "0"]),
         ("classification", ["--classifier-steps", "-3"]),
+        ("model_quality", ["--per-category", "0"]),
+        ("model_quality", ["--eval-points", "-1"]),
+        ("recipe_study", ["--n-val", "0"]),
+        ("recipe_study", ["--eval-points", "0"]),
+        ("kitti_registration", ["--icp-iters", "0"]),
+        ("cost_curve", ["--cores", "0"]),
     ],
 )
 def test_counts_below_one_are_refused_when_parsed(name, argv, capsys):

@@ -1,5 +1,7 @@
 """The GAN's feature cache: read back only for the same encoder and the same input clouds."""
 
+import os
+
 import jax
 import numpy as np
 
@@ -69,3 +71,21 @@ def test_the_key_covers_the_inputs():
     assert k != feature_cache.inputs_key("sha", {"width": 8}, b)
     assert k != feature_cache.inputs_key("sha2", {"width": 8}, a)
     assert k != feature_cache.inputs_key("sha", {"width": 16}, a)
+
+
+def test_links_planted_at_the_cache_are_replaced_not_written_through(tmp_path):
+    victim = tmp_path / "victim.bin"
+    victim.write_bytes(b"precious")
+    (tmp_path / feature_cache.FILE).symlink_to(victim)
+    tmp_name = tmp_path / f".{feature_cache.FILE}.tmp-{os.getpid()}"
+    tmp_name.symlink_to(victim)  # the temporary name a write would open
+    arrays, hit = feature_cache.cached(tmp_path, "k", lambda: {"x": np.ones(3)})
+    assert not hit and victim.read_bytes() == b"precious"
+    # The O_NOFOLLOW open refused the planted temporary link: no cache, and a warning only.
+    assert (tmp_path / feature_cache.FILE).is_symlink()
+    tmp_name.unlink()
+    feature_cache.cached(tmp_path, "k", lambda: {"x": np.ones(3)})
+    assert victim.read_bytes() == b"precious"
+    assert not (tmp_path / feature_cache.FILE).is_symlink()
+    again, hit = feature_cache.cached(tmp_path, "k", lambda: {"x": np.zeros(3)})
+    assert hit and np.array_equal(again["x"], np.ones(3))
