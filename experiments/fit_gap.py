@@ -8,9 +8,10 @@ For each test partial (depth view 0, and the 80 %-masked input of `model_quality
   shape), its 16384 points scored as a completion;
 - an oracle: of the k nearest shapes by that distance, the one whose CD-L1 against the truth
   is smallest (it knows the truth: a bound on what retrieval of k candidates can reach);
-- a ceiling: the encoder-decoder given the complete truth itself (`--model ned` on it), what
-  DPCG-Net would decode from a perfect G(x) = E(truth); the model cannot do better than its
-  decoder reproduces the shapes;
+- a reference for G: the encoder-decoder given the complete truth itself (`--model ned` on
+  it), which is what DPCG-Net decodes when G(x) reaches its training target E(truth); a
+  completion nearer than this needs a better decoder, or a G that finds a better feature than
+  its target;
 
 and the model on the training split's depth views (view 0), the fit gap. With `--keep-input`
 every row, retrieval's and the oracle's too, has the scan's own points kept in it
@@ -355,8 +356,8 @@ def run(args) -> None:
     if args.ceiling:
         notes.append(
             "ceiling: the N-DPC encoder-decoder of the same weights given each complete truth "
-            "(resampled to its input size) instead of the partial; DPCG-Net with a perfect G, "
-            "G(x) = E(truth), decodes exactly this."
+            "(resampled to its input size) instead of the partial: what DPCG-Net decodes when "
+            "G(x) reaches its training target E(truth)."
         )
     # each variant its own folder, so that the plain table is never overwritten by another
     name = (
