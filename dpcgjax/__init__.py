@@ -15,7 +15,7 @@ Training: `dpcgjax.train.ed.train_and_evaluate(cfg, workdir)` and
 
 __version__ = "0.1.0"
 
-# first: on a single CPU it sizes XLA's thread pool before anything starts jax (see hostcall)
+# first: on a single CPU it sizes XLA's thread pool before anything starts jax (see threads)
 from dpcgjax import threads  # noqa: F401
 
 # The API loads on first use, so that `python -m dpcgjax --help` and the data builder start

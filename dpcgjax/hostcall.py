@@ -25,8 +25,6 @@ from typing import Any
 
 import jax
 
-from dpcgjax.threads import spare_thread as spare_thread
-
 _FE_DFL_ENV = ctypes.c_void_p(-1)  # glibc's FE_DFL_ENV is ((const fenv_t *) -1)
 
 

@@ -78,11 +78,11 @@ def test_callbacks_finish_on_a_single_cpu():
 
 
 def test_spare_thread_only_where_one_cpu_and_no_nproc(monkeypatch):
-    from dpcgjax import hostcall
+    from dpcgjax import threads
 
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
     env = {}
-    assert hostcall.spare_thread(env) and env == {"NPROC": "2"}
-    assert not hostcall.spare_thread({"NPROC": "1"})  # the user's own setting stands
+    assert threads.spare_thread(env) and env == {"NPROC": "2"}
+    assert not threads.spare_thread({"NPROC": "1"})  # the user's own setting stands
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
-    assert not hostcall.spare_thread({})
+    assert not threads.spare_thread({})
